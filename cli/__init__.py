@@ -1,0 +1,1 @@
+"""The ``lidia`` command line."""

@@ -1,0 +1,32 @@
+"""Errors of the LIDIA core.
+
+Every failure caused by what a caller passed in is an :class:`InvalidInput` whose message names the
+offending field; the service and the CLI translate these classes once (HTTP status, exit code).
+"""
+
+from __future__ import annotations
+
+
+class LidiaError(Exception):
+    """Base class of every error the core raises on purpose."""
+
+    code = "lidia_error"
+
+
+class InvalidInput(LidiaError, ValueError):
+    """An argument is malformed: wrong shape, non-finite, out of range. The message names the field."""
+
+    code = "invalid_input"
+
+    def __init__(self, field: str, message: str):
+        self.field = field
+        super().__init__(f"{field}: {message}")
+
+
+class MapNotFound(LidiaError, KeyError):
+    """No map of that name exists in the store."""
+
+    code = "map_not_found"
+
+    def __str__(self) -> str:  # KeyError quotes its argument; we want the plain message
+        return str(self.args[0]) if self.args else "map not found"

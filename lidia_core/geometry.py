@@ -1,0 +1,301 @@
+"""Poses, rotations, the pinhole camera and direction lattices.
+
+Frames and units
+----------------
+- World frame: the frame of the landmark map, metres.
+- Camera frame: the optical frame, x right, y down, z forward (COLMAP and OpenCV).
+- ``T_cw`` maps world points into the camera frame, ``x_c = R_cw @ x_w + t_cw`` (COLMAP's ``cam_from_world``);
+  ``T_wc`` is its inverse, the camera's pose in the world (ROS). The camera centre is ``C = -R_cwᵀ t_cw``.
+- Quaternions are Hamilton, unit norm. Functions say their order in the name: ``_wxyz`` or ``_xyzw``.
+- Angles are radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lidia_core.errors import InvalidInput
+
+#: A quaternion whose norm differs from 1 by more than this is refused rather than normalised.
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Validation helpers shared by the core's entry points
+# ----------------------------------------------------------------------------------------------------------------
+def as_finite_array(value, field: str, shape: tuple[int | None, ...], dtype=np.float64) -> np.ndarray:
+    """Convert ``value`` to a finite array of the given shape (``None`` = any length) or raise InvalidInput."""
+    try:
+        arr = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput(field, f"not a numeric array ({exc})") from None
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise InvalidInput(field, f"expected shape {want}, got {arr.shape}")
+    if np.issubdtype(arr.dtype, np.floating) and not np.all(np.isfinite(arr)):
+        raise InvalidInput(field, "contains NaN or infinite values")
+    return arr
+
+
+def unit_vector(value, field: str) -> np.ndarray:
+    """A finite, non-zero 3-vector normalised to unit length; ``(3,) float64``."""
+    vec = as_finite_array(value, field, (3,))
+    norm = float(np.linalg.norm(vec))
+    if not norm > 1e-12:
+        raise InvalidInput(field, "zero-length direction")
+    return vec / norm
+
+
+def frozen(arr: np.ndarray) -> np.ndarray:
+    """A read-only, C-contiguous copy, for arrays held by frozen dataclasses."""
+    out = np.array(arr, copy=True, order="C")
+    out.setflags(write=False)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Camera
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera without distortion.
+
+    Pixel coordinates follow COLMAP: the image spans the continuous domain ``[0, width] × [0, height]`` and
+    ``u = fx·x/z + cx``, ``v = fy·y/z + cy``. A point is in the field of view when its depth is positive and its
+    projection lies in that closed domain.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        for name in ("fx", "fy", "cx", "cy"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise InvalidInput(f"camera.{name}", f"not a number: {value!r}")
+            if not np.isfinite(value):
+                raise InvalidInput(f"camera.{name}", "not finite")
+            object.__setattr__(self, name, float(value))
+        for name in ("fx", "fy"):
+            if getattr(self, name) <= 0:
+                raise InvalidInput(f"camera.{name}", f"focal length must be positive, got {getattr(self, name)}")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+                raise InvalidInput(f"camera.{name}", f"image size must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
+
+    @classmethod
+    def from_K(cls, K, width: int, height: int) -> Camera:
+        """From a 3 × 3 calibration matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` (skew must be 0)."""
+        K = as_finite_array(K, "K", (3, 3))
+        if abs(K[0, 1]) > 1e-9 * abs(K[0, 0]) or np.any(K[2] != (0.0, 0.0, 1.0)) or K[1, 0] != 0:
+            raise InvalidInput("K", "expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+        return cls(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width, height=height)
+
+    @property
+    def K(self) -> np.ndarray:
+        """The calibration matrix, ``(3, 3) float64``."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def project(self, points_c: np.ndarray) -> np.ndarray:
+        """Pixel coordinates of camera-frame points.
+
+        points_c : (..., 3) float64, camera frame
+        returns  : (..., 2) float64 (u, v); meaningless where z <= 0
+        """
+        z = points_c[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.stack(
+                [self.fx * points_c[..., 0] / z + self.cx, self.fy * points_c[..., 1] / z + self.cy], axis=-1
+            )
+
+    def to_dict(self) -> dict:
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Rotations and poses
+# ----------------------------------------------------------------------------------------------------------------
+def _check_quaternion_norm(q: np.ndarray, field: str) -> np.ndarray:
+    norms = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(np.abs(norms - 1.0) > QUATERNION_NORM_TOLERANCE):
+        worst = float(np.max(np.abs(norms - 1.0)))
+        raise InvalidInput(field, f"quaternion norm off 1 by {worst:.3g} (tolerance {QUATERNION_NORM_TOLERANCE})")
+    return q / norms
+
+
+def quat_wxyz_to_matrix(q_wxyz) -> np.ndarray:
+    """Rotation matrices from unit quaternions ordered (w, x, y, z).
+
+    q_wxyz  : (..., 4) float64; norms within 1e-3 of 1 are normalised, others refused
+    returns : (..., 3, 3) float64
+    """
+    q = np.asarray(q_wxyz, dtype=np.float64)
+    if q.shape[-1:] != (4,) or not np.all(np.isfinite(q)):
+        raise InvalidInput("quaternion", f"expected finite (..., 4), got shape {q.shape}")
+    q = _check_quaternion_norm(q, "quaternion")
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def matrix_to_quat_wxyz(R) -> np.ndarray:
+    """Unit quaternions (w, x, y, z) with w >= 0 of rotation matrices.
+
+    R       : (..., 3, 3) float64
+    returns : (..., 4) float64
+    """
+    R = np.asarray(R, dtype=np.float64)
+    m = R.reshape(-1, 3, 3)
+    tr = np.trace(m, axis1=1, axis2=2)
+    # Shepperd's method: pick the largest of (w, x, y, z) to divide by.
+    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
+    k = np.argmax(cand, axis=1)
+    q = np.empty((m.shape[0], 4))
+    s = np.sqrt(np.maximum(1.0 + 2.0 * cand[np.arange(len(k)), k] - tr, 1e-300)) * 2.0
+    i0 = k == 0
+    q[i0, 0] = 0.25 * s[i0]
+    q[i0, 1] = (m[i0, 2, 1] - m[i0, 1, 2]) / s[i0]
+    q[i0, 2] = (m[i0, 0, 2] - m[i0, 2, 0]) / s[i0]
+    q[i0, 3] = (m[i0, 1, 0] - m[i0, 0, 1]) / s[i0]
+    i1 = k == 1
+    q[i1, 0] = (m[i1, 2, 1] - m[i1, 1, 2]) / s[i1]
+    q[i1, 1] = 0.25 * s[i1]
+    q[i1, 2] = (m[i1, 0, 1] + m[i1, 1, 0]) / s[i1]
+    q[i1, 3] = (m[i1, 0, 2] + m[i1, 2, 0]) / s[i1]
+    i2 = k == 2
+    q[i2, 0] = (m[i2, 0, 2] - m[i2, 2, 0]) / s[i2]
+    q[i2, 1] = (m[i2, 0, 1] + m[i2, 1, 0]) / s[i2]
+    q[i2, 2] = 0.25 * s[i2]
+    q[i2, 3] = (m[i2, 1, 2] + m[i2, 2, 1]) / s[i2]
+    i3 = k == 3
+    q[i3, 0] = (m[i3, 1, 0] - m[i3, 0, 1]) / s[i3]
+    q[i3, 1] = (m[i3, 0, 2] + m[i3, 2, 0]) / s[i3]
+    q[i3, 2] = (m[i3, 1, 2] + m[i3, 2, 1]) / s[i3]
+    q[i3, 3] = 0.25 * s[i3]
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def pose_matrix(R, t) -> np.ndarray:
+    """Homogeneous 4 × 4 transforms from rotations ``(..., 3, 3)`` and translations ``(..., 3)``."""
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def invert_pose(T) -> np.ndarray:
+    """Inverse of rigid transforms; ``(..., 4, 4) float64`` to the same shape (``T_wc`` ↔ ``T_cw``)."""
+    T = np.asarray(T, dtype=np.float64)
+    R_inv = np.swapaxes(T[..., :3, :3], -1, -2)
+    return pose_matrix(R_inv, -np.einsum("...ij,...j->...i", R_inv, T[..., :3, 3]))
+
+
+def validate_poses_T_cw(T_cw, field: str = "poses") -> np.ndarray:
+    """Check a batch of world-to-camera transforms and return it as ``(B, 4, 4) float64``.
+
+    Accepts ``(4, 4)`` or ``(B, 4, 4)``. The rotation block must be orthonormal with determinant +1 (within
+    1e-6) and the last row ``[0, 0, 0, 1]``.
+    """
+    T = as_finite_array(T_cw, field, (None, 4, 4) if np.ndim(T_cw) == 3 else (4, 4))
+    T = T.reshape(-1, 4, 4)
+    if T.shape[0] == 0:
+        return T
+    if np.any(np.abs(T[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])) > 1e-9):
+        raise InvalidInput(field, "last row of a pose must be [0, 0, 0, 1]")
+    R = T[:, :3, :3]
+    err = np.abs(np.einsum("bij,bkj->bik", R, R) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = np.flatnonzero((err > 1e-6) | (np.abs(det - 1.0) > 1e-6))
+    if bad.size:
+        raise InvalidInput(f"{field}[{bad[0]}]", "rotation block is not orthonormal with determinant +1")
+    return T
+
+
+def camera_centers(T_cw: np.ndarray) -> np.ndarray:
+    """Camera centres in the world, ``C = -R_cwᵀ t_cw``; ``(B, 4, 4)`` to ``(B, 3) float64``."""
+    return -np.einsum("bji,bj->bi", T_cw[:, :3, :3], T_cw[:, :3, 3])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Looking along directions
+# ----------------------------------------------------------------------------------------------------------------
+#: The world's "up" used to fix a camera's roll: image up (-y of the camera) points as close to it as it can.
+WORLD_UP = np.array([0.0, 0.0, 1.0])
+#: Used instead of WORLD_UP when the viewing direction is (anti)parallel to it.
+WORLD_UP_FALLBACK = np.array([0.0, 1.0, 0.0])
+
+
+def look_rotations(directions, rolls=None) -> np.ndarray:
+    """World-to-camera rotations of cameras looking along ``directions``.
+
+    Roll convention: at roll 0 the image's up (the camera's -y) is the projection of world +z onto the image
+    plane, so the horizon is level; when a direction is within 1e-6 rad of ±z, world +y takes the place of +z.
+    A roll ρ turns the camera by ρ about its optical axis: the new x axis is ``cos ρ·x + sin ρ·y``.
+
+    directions : (N, 3) float64, unit or not (normalised here), world frame
+    rolls      : (N,) float64 radians, or None for 0
+    returns    : (N, 3, 3) float64, rows are the camera's x, y, z axes in the world (R_cw)
+    """
+    f = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    f = f / np.linalg.norm(f, axis=1, keepdims=True)
+    up = np.broadcast_to(WORLD_UP, f.shape).copy()
+    near_pole = np.linalg.norm(np.cross(f, up), axis=1) < 1e-6
+    up[near_pole] = WORLD_UP_FALLBACK
+    down = -(up - np.sum(up * f, axis=1, keepdims=True) * f)
+    down /= np.linalg.norm(down, axis=1, keepdims=True)
+    right = np.cross(down, f)
+    if rolls is not None:
+        rolls = np.broadcast_to(np.asarray(rolls, dtype=np.float64), (f.shape[0],))
+        c, s = np.cos(rolls)[:, None], np.sin(rolls)[:, None]
+        right, down = c * right + s * down, -s * right + c * down
+    return np.stack([right, down, f], axis=1)
+
+
+def look_poses_T_cw(position, directions, rolls=None) -> np.ndarray:
+    """World-to-camera poses of cameras at one ``position (3,)`` looking along ``directions (N, 3)``.
+
+    returns : (N, 4, 4) float64 T_cw, with the roll convention of :func:`look_rotations`
+    """
+    position = np.asarray(position, dtype=np.float64)
+    R = look_rotations(directions, rolls)
+    return pose_matrix(R, -R @ position)
+
+
+def look_at_T_cw(positions, target) -> np.ndarray:
+    """Poses of cameras at ``positions (B, 3)`` pointing at ``target (3,)``; ``(B, 4, 4) float64`` T_cw."""
+    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    R = look_rotations(np.asarray(target, dtype=np.float64) - positions)
+    return pose_matrix(R, -np.einsum("bij,bj->bi", R, positions))
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """``n`` nearly uniform unit vectors on the sphere (the Fibonacci lattice); ``(n, 3) float64``.
+
+    Point i has z = 1 - (2i + 1)/n and azimuth i·π(3 - √5).
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise InvalidInput("n_directions", f"must be a positive integer, got {n!r}")
+    i = np.arange(n, dtype=np.float64)
+    z = 1.0 - (2.0 * i + 1.0) / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)

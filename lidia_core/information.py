@@ -1,0 +1,149 @@
+"""Per-landmark Fisher information of a bearing measurement, eq. (10)–(14), and scalar metrics of sums.
+
+Frames and units: world frame, metres; the bearing noise σ is in radians.
+
+The paper's Jacobian (13) is ``J = (1/‖X^c‖)(I − ffᵀ) R_cw [−I₃ | [X]×]`` for a world-frame perturbation
+δξ^w = (δρ, δω). Because ``R_cwᵀ (I − ffᵀ) R_cw = I − uuᵀ`` with ``u = (X − C)/‖X − C‖`` the unit bearing in
+world axes, the rotation drops out of ``JᵀJ``::
+
+    FIM = σ⁻² / d² · AᵀPA,   A = [−I₃ | [p]×],   P = I − uuᵀ,   d = ‖X − C‖
+
+with ``p = X`` for the paper's world-frame perturbation. Expanded with ``m = p × u`` and ``q = (u, m)``::
+
+    AᵀPA = [[I, −[p]×], [[p]×, ‖p‖²I − ppᵀ]] − q qᵀ,     trace(AᵀPA) = 2 + ‖p‖² + (p·u)²
+
+so the information depends only on the camera *position* and the landmark; the orientation matters only
+through which landmarks are visible.
+
+``perturbation="camera"`` is the right (body-frame) perturbation ``T_wc ← T_wc·exp(δξ)``. Its FIM is the same
+expression with ``p = X − C`` rotated by ``blockdiag(R_cw, R_cw)``, a similarity: trace, log-det and the
+eigenvalues are those of the expression with ``p = X − C``, which this module returns. It does not depend on
+where the world origin is; its trace is ``σ⁻² (2/d² + 2)`` per landmark.
+
+Metrics of a summed FIM: ``trace`` (the paper's, additive over landmarks), ``logdet`` and ``min_eig``. A sum of
+fewer than three landmarks, or of landmarks on one line through the camera, is rank-deficient: ``logdet`` is
+then −inf and ``min_eig`` is 0. Rank deficiency is declared when the smallest eigenvalue is at most 1e-10 of
+the largest.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lidia_core.errors import InvalidInput
+
+METRICS = ("trace", "logdet", "min_eig")
+PERTURBATIONS = ("world", "camera")
+
+#: Relative eigenvalue floor under which a summed FIM counts as rank-deficient.
+RANK_TOLERANCE = 1e-10
+
+_SUM_BLOCK = 65_536
+
+
+def check_metric(metric: str) -> str:
+    if metric not in METRICS:
+        raise InvalidInput("metric", f"must be one of {', '.join(METRICS)}; got {metric!r}")
+    return metric
+
+
+def check_perturbation(perturbation: str) -> str:
+    if perturbation not in PERTURBATIONS:
+        raise InvalidInput("perturbation", f"must be 'world' or 'camera'; got {perturbation!r}")
+    return perturbation
+
+
+def _lever_arms(points: np.ndarray, centers: np.ndarray, perturbation: str) -> np.ndarray:
+    return points if perturbation == "world" else points - centers
+
+
+def pair_trace(points: np.ndarray, centers: np.ndarray, sigma: float, perturbation: str = "world") -> np.ndarray:
+    """Trace of each landmark's FIM seen from each camera centre.
+
+    points  : (P, 3) float64, world
+    centers : (P, 3) or (3,) float64, world
+    returns : (P,) float64; 0 where a landmark coincides with the camera
+    """
+    v = points - centers
+    d2 = np.einsum("ij,ij->i", v, v)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if perturbation == "camera":
+            tr = 2.0 / d2 + 2.0
+        else:
+            pu2 = np.einsum("ij,ij->i", points, v) ** 2 / d2  # (p·u)²
+            tr = (2.0 + np.einsum("ij,ij->i", points, points) + pu2) / d2
+    return np.where(d2 > 0, tr, 0.0) / sigma**2
+
+
+def pair_fim(points: np.ndarray, centers: np.ndarray, sigma: float, perturbation: str = "world") -> np.ndarray:
+    """Each landmark's 6 × 6 FIM (translation first, then rotation) seen from each camera centre.
+
+    points  : (P, 3) float64, world
+    centers : (P, 3) or (3,) float64, world
+    returns : (P, 6, 6) float64, symmetric positive semi-definite of rank 2; zeros where d = 0
+    """
+    v = points - centers
+    d2 = np.einsum("ij,ij->i", v, v)
+    ok = d2 > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(ok, 1.0 / (sigma**2 * d2), 0.0)
+        u = v / np.sqrt(np.where(ok, d2, 1.0))[:, None]
+    p = _lever_arms(points, centers, perturbation)
+    p = np.broadcast_to(p, v.shape)
+    q = np.concatenate([u, np.cross(p, u)], axis=1)
+    S = np.zeros((v.shape[0], 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
+    F = np.empty((v.shape[0], 6, 6))
+    F[:, :3, :3] = np.eye(3)
+    F[:, :3, 3:] = -S
+    F[:, 3:, :3] = S
+    F[:, 3:, 3:] = np.einsum("p,ij->pij", np.einsum("pi,pi->p", p, p), np.eye(3)) - np.einsum("pi,pj->pij", p, p)
+    F -= np.einsum("pi,pj->pij", q, q)
+    return F * w[:, None, None]
+
+
+def sum_by_pose(values: np.ndarray, pose_idx: np.ndarray, n_poses: int) -> np.ndarray:
+    """Sums of per-pair values grouped by pose.
+
+    values   : (P, ...) float64
+    pose_idx : (P,) int, sorted ascending
+    returns  : (n_poses, ...) float64
+    """
+    out = np.zeros((n_poses,) + values.shape[1:])
+    for a in range(0, values.shape[0], _SUM_BLOCK):
+        idx = pose_idx[a : a + _SUM_BLOCK]
+        starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
+        out[idx[starts]] += np.add.reduceat(values[a : a + _SUM_BLOCK], starts, axis=0)
+    return out
+
+
+def summed_fim_by_pose(points: np.ndarray, centers: np.ndarray, pose_idx: np.ndarray, n_poses: int, sigma: float, perturbation: str) -> np.ndarray:
+    """Σ of :func:`pair_fim` over the pairs of each pose, in blocks to bound memory.
+
+    points, centers : (P, 3) float64, pair-aligned; pose_idx : (P,) int sorted
+    returns         : (n_poses, 6, 6) float64
+    """
+    out = np.zeros((n_poses, 6, 6))
+    for a in range(0, points.shape[0], _SUM_BLOCK):
+        sl = slice(a, a + _SUM_BLOCK)
+        out += sum_by_pose(pair_fim(points[sl], centers[sl], sigma, perturbation), pose_idx[sl], n_poses)
+    return out
+
+
+def fim_metric(fim: np.ndarray, metric: str) -> np.ndarray:
+    """Scalar metric of summed FIMs.
+
+    fim     : (B, 6, 6) float64, symmetric
+    returns : (B,) float64; rank-deficient sums give −inf (logdet) or 0 (min_eig)
+    """
+    if metric == "trace":
+        return np.trace(fim, axis1=1, axis2=2)
+    eig = np.linalg.eigvalsh(fim) if fim.shape[0] else np.zeros((0, 6))
+    top = np.maximum(eig[:, -1], 0.0)
+    deficient = eig[:, 0] <= RANK_TOLERANCE * top
+    if metric == "min_eig":
+        return np.where(deficient, 0.0, eig[:, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        logdet = np.sum(np.log(np.where(deficient[:, None], 1.0, eig)), axis=1)
+    return np.where(deficient, -np.inf, logdet)

@@ -1,0 +1,66 @@
+"""The landmark map: 3D points in the world frame (metres), their ids and the bearing noise."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from lidia_core.errors import InvalidInput
+from lidia_core.geometry import as_finite_array, frozen
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkMap:
+    """A sparse landmark map.
+
+    points : (L, 3) float64, world frame, metres; L >= 1, all finite
+    ids    : (L,) int64, unique; defaults to 0 … L-1
+    sigma  : bearing noise standard deviation in radians (> 0), the σ of the paper's eq. (14)
+    """
+
+    points: np.ndarray
+    ids: np.ndarray | None = None
+    sigma: float = 1.0
+    checksum: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        points = as_finite_array(self.points, "landmarks.points", (None, 3))
+        if points.shape[0] == 0:
+            raise InvalidInput("landmarks.points", "the map has no landmarks")
+        if self.ids is None:
+            ids = np.arange(points.shape[0], dtype=np.int64)
+        else:
+            raw = np.asarray(self.ids)
+            if raw.shape != (points.shape[0],):
+                raise InvalidInput("landmarks.ids", f"expected shape ({points.shape[0]},), got {raw.shape}")
+            if not np.issubdtype(raw.dtype, np.integer):
+                if not (np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw)) and np.all(raw == np.round(raw))):
+                    raise InvalidInput("landmarks.ids", "ids must be integers")
+            ids = raw.astype(np.int64)
+            if np.unique(ids).size != ids.size:
+                raise InvalidInput("landmarks.ids", "ids must be unique")
+        sigma = self.sigma
+        if isinstance(sigma, bool) or not isinstance(sigma, (int, float, np.floating, np.integer)):
+            raise InvalidInput("landmarks.sigma", f"not a number: {sigma!r}")
+        if not (np.isfinite(sigma) and sigma > 0):
+            raise InvalidInput("landmarks.sigma", f"must be a positive finite number of radians, got {sigma}")
+        object.__setattr__(self, "points", frozen(points))
+        object.__setattr__(self, "ids", frozen(ids))
+        object.__setattr__(self, "sigma", float(sigma))
+        h = hashlib.sha256()
+        h.update(b"lidia.LandmarkMap.v1")
+        h.update(np.ascontiguousarray(self.points, dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(self.ids, dtype="<i8").tobytes())
+        h.update(np.float64(self.sigma).astype("<f8").tobytes())
+        object.__setattr__(self, "checksum", h.hexdigest())
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    @cached_property
+    def points_checksum(self) -> str:
+        """Hash of the points alone: what illumination masks depend on (not ids, not σ)."""
+        return hashlib.sha256(np.ascontiguousarray(self.points, dtype="<f8").tobytes()).hexdigest()

@@ -1,0 +1,237 @@
+"""Light sources and the directly illuminated sets of the paper, eq. (22)–(26).
+
+Frames and units: a light lives in the world frame (``frame="world"``) or is mounted on the camera
+(``frame="camera"``: its position and direction are given in the camera's optical frame, x right, y down,
+z forward, and move with every query pose, like a robot's headlamp). Metres, radians; ``intensity`` is
+unitless (1 by default) and does not change the binary LIDIA sets.
+
+- :class:`Sun`: a directional light; ``direction`` is the way the light *travels* (ℓ_d). A landmark is lit when
+  the segment from it towards -ℓ_d, as long as the scene's diameter, is free (eq. 25–26).
+- :class:`Spotlight`: the paper's flashlight, a cone of half-angle θ ∈ (0, π] around ``direction`` from
+  ``position``. A landmark is lit when it lies inside the cone (eq. 23) and the segment light → landmark is
+  free (eq. 22); eq. (24) is their intersection.
+
+Without a mesh (``scene is None``) nothing casts shadows: a sun lights every landmark, a spotlight every
+landmark in its cone.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from typing import Union
+
+import numpy as np
+
+from lidia_core.errors import InvalidInput
+from lidia_core.geometry import as_finite_array, frozen, unit_vector
+from lidia_core.landmarks import LandmarkMap
+from lidia_core.raycast import Scene
+
+FRAMES = ("world", "camera")
+
+
+def _check_frame(frame: str) -> str:
+    if frame not in FRAMES:
+        raise InvalidInput("light.frame", f"must be 'world' or 'camera', got {frame!r}")
+    return frame
+
+
+def _check_intensity(intensity) -> float:
+    if isinstance(intensity, bool) or not isinstance(intensity, (int, float, np.floating, np.integer)):
+        raise InvalidInput("light.intensity", f"not a number: {intensity!r}")
+    if not (np.isfinite(intensity) and intensity >= 0):
+        raise InvalidInput("light.intensity", f"must be a non-negative finite number, got {intensity}")
+    return float(intensity)
+
+
+def _canon(values) -> str:
+    return ",".join(repr(float(v)) for v in np.ravel(values))
+
+
+@dataclass(frozen=True, eq=False)
+class Sun:
+    """A directional light. direction : (3,) float64, unit after construction, the way the light travels."""
+
+    direction: np.ndarray
+    frame: str = "world"
+    intensity: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "direction", frozen(unit_vector(self.direction, "light.direction")))
+        object.__setattr__(self, "frame", _check_frame(self.frame))
+        object.__setattr__(self, "intensity", _check_intensity(self.intensity))
+
+    @property
+    def key(self) -> str:
+        """Canonical text of the parameters that decide which landmarks it lights."""
+        return f"sun|{self.frame}|{_canon(self.direction)}"
+
+
+@dataclass(frozen=True, eq=False)
+class Spotlight:
+    """A conic spotlight (the paper's flashlight).
+
+    position   : (3,) float64, metres
+    direction  : (3,) float64, the cone's axis, unit after construction
+    half_angle : radians in (0, π]; π lights every direction
+    """
+
+    position: np.ndarray
+    direction: np.ndarray
+    half_angle: float
+    frame: str = "world"
+    intensity: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position", frozen(as_finite_array(self.position, "light.position", (3,))))
+        object.__setattr__(self, "direction", frozen(unit_vector(self.direction, "light.direction")))
+        theta = self.half_angle
+        if isinstance(theta, bool) or not isinstance(theta, (int, float, np.floating, np.integer)):
+            raise InvalidInput("light.half_angle", f"not a number: {theta!r}")
+        if not (np.isfinite(theta) and 0.0 < theta <= np.pi):
+            raise InvalidInput("light.half_angle", f"must lie in (0, π] radians, got {theta}")
+        object.__setattr__(self, "half_angle", float(theta))
+        object.__setattr__(self, "frame", _check_frame(self.frame))
+        object.__setattr__(self, "intensity", _check_intensity(self.intensity))
+
+    @classmethod
+    def from_degrees(cls, position, direction, half_angle_deg: float, frame: str = "world", intensity: float = 1.0) -> Spotlight:
+        if isinstance(half_angle_deg, bool) or not isinstance(half_angle_deg, (int, float, np.floating, np.integer)):
+            raise InvalidInput("light.half_angle_deg", f"not a number: {half_angle_deg!r}")
+        if not (np.isfinite(half_angle_deg) and 0.0 < half_angle_deg <= 180.0):
+            raise InvalidInput("light.half_angle_deg", f"must lie in (0, 180] degrees, got {half_angle_deg}")
+        return cls(position, direction, min(np.deg2rad(half_angle_deg), np.pi), frame, intensity)
+
+    @property
+    def cos_half_angle(self) -> float:
+        return -1.0 if self.half_angle >= np.pi else float(np.cos(self.half_angle))
+
+    @property
+    def key(self) -> str:
+        return f"spot|{self.frame}|{_canon(self.position)}|{_canon(self.direction)}|{self.half_angle!r}"
+
+
+Light = Union[Sun, Spotlight]
+
+
+def check_lights(lights) -> tuple[Light, ...]:
+    """Validate a sequence of lights; returns a tuple."""
+    if isinstance(lights, (Sun, Spotlight)):
+        lights = (lights,)
+    try:
+        lights = tuple(lights)
+    except TypeError:
+        raise InvalidInput("lights", "expected a sequence of Sun / Spotlight") from None
+    for i, light in enumerate(lights):
+        if not isinstance(light, (Sun, Spotlight)):
+            raise InvalidInput(f"lights[{i}]", f"not a Sun or Spotlight: {type(light).__name__}")
+    return lights
+
+
+def shadow_length(points: np.ndarray, scene: Scene | None) -> float:
+    """D_X of eq. (25): the diagonal of the box holding the mesh and the landmarks, metres."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    if scene is not None:
+        b = scene.bounds
+        lo, hi = np.minimum(lo, b[0]), np.maximum(hi, b[1])
+    return float(np.linalg.norm(hi - lo)) + (scene.surface_epsilon if scene is not None else 0.0) + 1e-9
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The tests of eq. (22)–(26), on points paired with (possibly per-point) light placements
+# ----------------------------------------------------------------------------------------------------------------
+def sun_lit(points: np.ndarray, travel_directions: np.ndarray, scene: Scene | None, length: float, threads: int | None = None) -> np.ndarray:
+    """Eq. (25)–(26): points whose ray towards -ℓ_d is free over ``length``.
+
+    points            : (P, 3) float64, world
+    travel_directions : (P, 3) or (3,) float64, unit, world: the way the light travels at each point
+    returns           : (P,) bool
+    """
+    if scene is None or points.shape[0] == 0:
+        return np.ones(points.shape[0], dtype=bool)
+    towards_sun = -np.broadcast_to(travel_directions, points.shape)
+    return ~scene.occluded_rays(points, towards_sun, length, threads=threads)
+
+
+def spot_cone(points: np.ndarray, positions: np.ndarray, axes: np.ndarray, cos_half_angle: float) -> np.ndarray:
+    """Eq. (23): points within the cone; the angle between light → point and the axis is at most θ.
+
+    points : (P, 3); positions, axes : (P, 3) or (3,), world; returns (P,) bool. A point at the light's
+    position is outside.
+    """
+    v = points - positions
+    norm = np.sqrt(np.einsum("ij,ij->i", v, v))
+    cos = np.einsum("ij,ij->i", v, np.broadcast_to(axes, v.shape))
+    return (norm > 0) & (cos >= cos_half_angle * norm)
+
+
+def spot_lit(points: np.ndarray, positions: np.ndarray, axes: np.ndarray, cos_half_angle: float, scene: Scene | None, threads: int | None = None) -> np.ndarray:
+    """Eq. (24): in the cone (eq. 23) and unoccluded from the light (eq. 22). Shapes as :func:`spot_cone`."""
+    inside = spot_cone(points, positions, axes, cos_half_angle)
+    if scene is None:
+        return inside
+    idx = np.flatnonzero(inside)
+    lit = np.zeros(points.shape[0], dtype=bool)
+    ends = np.broadcast_to(positions, points.shape)[idx]
+    lit[idx] = ~scene.occluded_segments(points[idx], ends, threads=threads)
+    return lit
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# World-fixed lights: masks over the whole map, cacheable
+# ----------------------------------------------------------------------------------------------------------------
+def illumination_cache_key(landmarks: LandmarkMap, scene: Scene | None, light: Light) -> str:
+    """A stable key of the mask :func:`illumination_mask` returns: it depends on the points, the mesh and the light."""
+    h = hashlib.sha256(b"lidia.illumination.v1|")
+    h.update(landmarks.points_checksum.encode())
+    h.update(b"|" + (scene.checksum if scene is not None else "no-mesh").encode())
+    h.update(b"|" + light.key.encode())
+    return h.hexdigest()
+
+
+def illumination_mask(landmarks: LandmarkMap, scene: Scene | None, light: Light, threads: int | None = None) -> np.ndarray:
+    """P_illum(ℓ) of a world-fixed light as a mask over the map: eq. (26) for a sun, eq. (24) for a spotlight.
+
+    returns : (L,) bool, read-only
+    """
+    if light.frame != "world":
+        raise InvalidInput("light.frame", "a camera-mounted light has no pose-independent mask")
+    points = landmarks.points
+    if isinstance(light, Sun):
+        mask = sun_lit(points, light.direction, scene, shadow_length(points, scene), threads=threads)
+    else:
+        mask = spot_lit(points, light.position, light.direction, light.cos_half_angle, scene, threads=threads)
+    mask.setflags(write=False)
+    return mask
+
+
+def lit_by_mounted_light(
+    points: np.ndarray,
+    light: Light,
+    R_wc: np.ndarray,
+    centers: np.ndarray,
+    scene: Scene | None,
+    length: float,
+    viewing_segment_free: bool = False,
+    threads: int | None = None,
+) -> tuple[np.ndarray, int]:
+    """P_illum of a camera-mounted light, for points each paired with the pose that carries the light.
+
+    points               : (P, 3) float64, world
+    R_wc                 : (P, 3, 3) float64, camera-to-world rotation of each point's pose
+    centers              : (P, 3) float64, camera centre of each point's pose
+    viewing_segment_free : the caller knows camera ↔ point is unoccluded (a P_geo point): a spotlight at the
+                           optical centre then needs no ray of its own
+    returns              : (P,) bool, and the number of rays cast
+    """
+    direction_w = np.einsum("pij,j->pi", R_wc, light.direction)
+    if isinstance(light, Sun):
+        return sun_lit(points, direction_w, scene, length, threads=threads), (points.shape[0] if scene else 0)
+    position_w = centers + np.einsum("pij,j->pi", R_wc, light.position)
+    inside = spot_cone(points, position_w, direction_w, light.cos_half_angle)
+    if scene is None or (viewing_segment_free and not np.any(light.position)):
+        return inside, 0
+    idx = np.flatnonzero(inside)
+    inside[idx] = ~scene.occluded_segments(points[idx], position_w[idx], threads=threads)
+    return inside, int(idx.size)

@@ -1,0 +1,281 @@
+"""Localization-quality prediction for batches of poses: LIDIA (eq. 27–28) and its geometric baseline FIF.
+
+Frames and units: poses are world-to-camera ``T_cw`` (B, 4, 4) float64; world frame, metres, radians.
+
+For each pose the sets of the paper are built as masks over the map:
+
+- P_FoV (eq. 20): positive depth and a projection inside the closed image domain ``[0, W] × [0, H]``; tested as
+  four half-spaces ``n·(X − C) ≥ 0`` whose normals are rows of ``K·R_cw`` (no division, exact at the edges);
+- P_¬occ (eq. 19): the segment camera ↔ landmark does not hit the mesh (one ray per FoV landmark and pose);
+- P_geo = P_FoV ∩ P_¬occ (eq. 21), the set FIF sums over;
+- P_LIDIA = P_geo ∩ ⋃ P_illum(ℓ) (eq. 27), with world-fixed masks computed once per light (cacheable) and
+  camera-mounted lights tested only on the P_geo landmarks that no world light reaches.
+
+The quality is a scalar metric of the summed per-landmark FIM (eq. 14, 28).
+
+Work is done in chunks of poses (bounded memory), the chunks spread over every core; no Python loop runs
+over landmarks or poses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from lidia_core.errors import InvalidInput
+from lidia_core.geometry import Camera, camera_centers, validate_poses_T_cw
+from lidia_core.information import (
+    check_metric,
+    check_perturbation,
+    fim_metric,
+    pair_trace,
+    summed_fim_by_pose,
+)
+from lidia_core.landmarks import LandmarkMap
+from lidia_core.lights import Light, check_lights, illumination_mask, lit_by_mounted_light, shadow_length
+from lidia_core.raycast import Scene, thread_pool, worker_count
+
+#: A function returning the (L,) bool illumination mask of a world-fixed light; the service passes a cached one.
+MaskProvider = Callable[[Light], np.ndarray]
+
+#: Default bound on (pose, landmark) pairs held at once per chunk.
+CHUNK_PAIRS = 1 << 20
+
+
+@dataclass(frozen=True, eq=False)
+class ScoreResult:
+    """Per-pose predictions, in request order.
+
+    lidia, fif            : (B,) float64, Q(P_LIDIA) and Q(P_geo) under ``metric``
+    n_fov, n_geo, n_lidia : (B,) int64, |P_FoV|, |P_geo|, |P_LIDIA|
+    lidia_ids             : per pose, the (n_lidia,) int64 landmark ids of P_LIDIA, or None if not requested
+    occlusion_modelled    : False when there was no mesh (no occlusion, no cast shadows)
+    n_rays                : segment tests cast (occlusion plus camera-mounted lights)
+    """
+
+    lidia: np.ndarray
+    fif: np.ndarray
+    n_fov: np.ndarray
+    n_geo: np.ndarray
+    n_lidia: np.ndarray
+    lidia_ids: list[np.ndarray] | None
+    metric: str
+    perturbation: str
+    occlusion_modelled: bool
+    n_rays: int
+
+    def __len__(self) -> int:
+        return int(self.lidia.shape[0])
+
+
+def fov_normals(T_cw: np.ndarray, camera: Camera) -> np.ndarray:
+    """Normals of the four half-spaces bounding each pose's field of view, in world axes.
+
+    A world point X is in P_FoV exactly when ``n_k · (X − C) >= 0`` for k = 0…3 and X ≠ C: the rows are
+    u >= 0, u <= W, v >= 0, v <= H (multiplied through by the depth z), and the first two imply z > 0 (W > 0).
+
+    T_cw    : (B, 4, 4) float64
+    returns : (B, 4, 3) float64
+    """
+    R = T_cw[:, :3, :3]
+    r1, r2, r3 = R[:, 0], R[:, 1], R[:, 2]
+    return np.stack(
+        [
+            camera.fx * r1 + camera.cx * r3,
+            (camera.width - camera.cx) * r3 - camera.fx * r1,
+            camera.fy * r2 + camera.cy * r3,
+            (camera.height - camera.cy) * r3 - camera.fy * r2,
+        ],
+        axis=1,
+    )
+
+
+def _min_over_planes(S: np.ndarray) -> np.ndarray:
+    """Element-wise minimum of ``S[0..3]``; S : (4, B, L) → (B, L)."""
+    m = np.minimum(S[0], S[1])
+    np.minimum(m, S[2], out=m)
+    np.minimum(m, S[3], out=m)
+    return m
+
+
+def fov_mask(points: np.ndarray, T_cw: np.ndarray, camera: Camera) -> np.ndarray:
+    """P_FoV of eq. (20) for each pose, in float64 (exact up to rounding at the image border).
+
+    points  : (L, 3) float64, world
+    T_cw    : (B, 4, 4) float64
+    returns : (B, L) bool; a landmark at the camera centre itself counts as inside (callers drop d = 0)
+    """
+    normals = fov_normals(T_cw, camera)  # (B, 4, 3)
+    C = camera_centers(T_cw)
+    planes = np.concatenate([normals, -np.einsum("bki,bi->bk", normals, C)[..., None]], axis=2)
+    planes = np.ascontiguousarray(planes.transpose(1, 0, 2)).reshape(-1, 4)  # (4B, 4), plane-major
+    Xh = np.concatenate([points, np.ones((points.shape[0], 1))], axis=1)
+    S = (planes @ Xh.T).reshape(4, T_cw.shape[0], points.shape[0])
+    return _min_over_planes(S) >= 0
+
+
+def fov_mask_relative32(offsets32: np.ndarray, T_cw: np.ndarray, camera: Camera) -> np.ndarray:
+    """P_FoV for poses sharing one camera centre, in float32: the fast path of orientation sweeps.
+
+    offsets32 : (L, 3) float32, X − C for the common centre C
+    returns   : (B, L) bool; may differ from :func:`fov_mask` only within ~1e-6 rad of the image border
+    """
+    normals = np.ascontiguousarray(fov_normals(T_cw, camera).transpose(1, 0, 2), dtype=np.float32).reshape(-1, 3)
+    S = (normals @ offsets32.T).reshape(4, T_cw.shape[0], offsets32.shape[0])
+    return _min_over_planes(S) >= 0
+
+
+@dataclass(frozen=True)
+class _Job:
+    points: np.ndarray
+    ids: np.ndarray
+    sigma: float
+    scene: Scene | None
+    camera: Camera
+    lit_world: np.ndarray
+    mounted: tuple[Light, ...]
+    shadow_len: float
+    metric: str
+    perturbation: str
+    include_ids: bool
+
+
+def _score_chunk(job: _Job, T_cw: np.ndarray, threads: int | None) -> dict:
+    n = T_cw.shape[0]
+    points = job.points
+    pose_idx, lm_idx = np.nonzero(fov_mask(points, T_cw, job.camera))
+    centers = camera_centers(T_cw)
+    X = points[lm_idx]
+    C = centers[pose_idx]
+    away = np.einsum("ij,ij->i", X - C, X - C) > 0  # a landmark at the optical centre has no bearing
+    if not np.all(away):
+        pose_idx, lm_idx, X, C = pose_idx[away], lm_idx[away], X[away], C[away]
+    n_rays = 0
+    if job.scene is not None:
+        occluded = job.scene.occluded_segments(X, C, threads=threads)
+        n_rays += X.shape[0]
+        geo = ~occluded
+    else:
+        geo = np.ones(X.shape[0], dtype=bool)
+    geo_idx = np.flatnonzero(geo)
+    lit = job.lit_world[lm_idx[geo_idx]].copy()
+    for light in job.mounted:
+        pending = np.flatnonzero(~lit)
+        if pending.size == 0:
+            break
+        todo = geo_idx[pending]
+        R_wc = np.swapaxes(T_cw[pose_idx[todo], :3, :3], 1, 2)
+        got, cast = lit_by_mounted_light(
+            X[todo], light, R_wc, C[todo], job.scene, job.shadow_len, viewing_segment_free=True, threads=threads
+        )
+        lit[pending[got]] = True
+        n_rays += cast
+    lidia_idx = geo_idx[lit]
+
+    n_fov = np.bincount(pose_idx, minlength=n)
+    n_geo = np.bincount(pose_idx[geo_idx], minlength=n)
+    n_lidia = np.bincount(pose_idx[lidia_idx], minlength=n)
+    if job.metric == "trace":
+        info = pair_trace(X[geo_idx], C[geo_idx], job.sigma, job.perturbation)
+        fif = np.bincount(pose_idx[geo_idx], weights=info, minlength=n)
+        lidia = np.bincount(pose_idx[geo_idx], weights=np.where(lit, info, 0.0), minlength=n)
+    else:
+        fim_geo = summed_fim_by_pose(X[geo_idx], C[geo_idx], pose_idx[geo_idx], n, job.sigma, job.perturbation)
+        fim_lidia = summed_fim_by_pose(X[lidia_idx], C[lidia_idx], pose_idx[lidia_idx], n, job.sigma, job.perturbation)
+        fif = fim_metric(fim_geo, job.metric)
+        lidia = fim_metric(fim_lidia, job.metric)
+    ids = None
+    if job.include_ids:
+        ids = np.split(job.ids[lm_idx[lidia_idx]], np.cumsum(n_lidia)[:-1])
+    return {"lidia": lidia, "fif": fif, "n_fov": n_fov, "n_geo": n_geo, "n_lidia": n_lidia, "ids": ids, "n_rays": n_rays}
+
+
+def world_light_union(
+    landmarks: LandmarkMap, scene: Scene | None, lights: Sequence[Light], masks: MaskProvider | None = None
+) -> np.ndarray:
+    """⋃ P_illum over the world-fixed lights, ``(L,) bool``; ``masks`` supplies (cached) per-light masks."""
+    lit = np.zeros(len(landmarks), dtype=bool)
+    for light in lights:
+        if light.frame == "world":
+            mask = masks(light) if masks is not None else illumination_mask(landmarks, scene, light)
+            if mask.shape != lit.shape or mask.dtype != bool:
+                raise InvalidInput("light_masks", f"mask of shape {mask.shape} does not fit the map")
+            lit |= mask
+    return lit
+
+
+def score(
+    landmarks: LandmarkMap,
+    scene: Scene | None,
+    camera: Camera,
+    T_cw,
+    lights: Sequence[Light] = (),
+    *,
+    metric: str = "trace",
+    perturbation: str = "world",
+    include_landmark_ids: bool = False,
+    light_masks: MaskProvider | None = None,
+    chunk_pairs: int = CHUNK_PAIRS,
+) -> ScoreResult:
+    """Predict the localization quality of each pose under LIDIA and FIF.
+
+    landmarks : the map; scene : its mesh, or None (then nothing occludes and nothing casts shadows)
+    camera    : intrinsics; T_cw : (B, 4, 4) or (4, 4) float64 world-to-camera poses
+    lights    : Suns and Spotlights, world-fixed or camera-mounted; no light leaves P_LIDIA empty
+    metric    : "trace" (the paper's), "logdet" or "min_eig"; perturbation : "world" (paper) or "camera"
+    returns   : :class:`ScoreResult`, poses in input order
+    """
+    if not isinstance(landmarks, LandmarkMap):
+        raise InvalidInput("landmarks", "expected a LandmarkMap")
+    if scene is not None and not isinstance(scene, Scene):
+        raise InvalidInput("scene", "expected a Scene or None")
+    if not isinstance(camera, Camera):
+        raise InvalidInput("camera", "expected a Camera")
+    T = validate_poses_T_cw(T_cw)
+    lights = check_lights(lights)
+    metric = check_metric(metric)
+    perturbation = check_perturbation(perturbation)
+    job = _Job(
+        points=landmarks.points,
+        ids=landmarks.ids,
+        sigma=landmarks.sigma,
+        scene=scene,
+        camera=camera,
+        lit_world=world_light_union(landmarks, scene, lights, light_masks),
+        mounted=tuple(light for light in lights if light.frame == "camera"),
+        shadow_len=shadow_length(landmarks.points, scene),
+        metric=metric,
+        perturbation=perturbation,
+        include_ids=include_landmark_ids,
+    )
+    B = T.shape[0]
+    per_chunk = max(1, int(chunk_pairs) // len(landmarks))
+    bounds = list(range(0, B, per_chunk)) + [B]
+    chunks = [T[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+    workers = worker_count()
+    if len(chunks) >= 2 and workers > 1:
+        # Chunks in parallel, each casting its rays on its own thread (Embree and NumPy release the GIL).
+        parts = list(thread_pool().map(lambda c: _score_chunk(job, c, threads=1), chunks))
+    else:
+        parts = [_score_chunk(job, c, threads=None) for c in chunks]
+
+    def cat(key, dtype):
+        return np.concatenate([p[key] for p in parts]).astype(dtype) if parts else np.zeros(0, dtype)
+
+    ids = None
+    if include_landmark_ids:
+        ids = [a for p in parts for a in p["ids"]]
+    return ScoreResult(
+        lidia=cat("lidia", np.float64),
+        fif=cat("fif", np.float64),
+        n_fov=cat("n_fov", np.int64),
+        n_geo=cat("n_geo", np.int64),
+        n_lidia=cat("n_lidia", np.int64),
+        lidia_ids=ids,
+        metric=metric,
+        perturbation=perturbation,
+        occlusion_modelled=scene is not None,
+        n_rays=int(sum(p["n_rays"] for p in parts)),
+    )

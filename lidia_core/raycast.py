@@ -1,0 +1,234 @@
+"""Segment and ray occlusion queries against a triangle mesh, on Embree through embreex.
+
+Frames and units: everything public is world frame, metres, float64. Inside, the mesh is recentred on its
+bounding-box centre and divided by its bounding-box diagonal, so coordinates are O(1) in float32; rays are
+converted the same way just before they are handed to Embree.
+
+Every query starts its ray at a *landmark* (near the scene, where float32 is precise) and walks towards the
+camera, the light or the sun. The first ``surface_epsilon`` metres are skipped so that a landmark lying on a
+surface does not occlude itself; segments stop exactly at their far end.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from lidia_core.errors import InvalidInput
+from lidia_core.geometry import as_finite_array, frozen
+
+#: Default self-occlusion tolerance, relative to the scene's bounding-box diagonal.
+SURFACE_EPSILON_REL = 1e-4
+
+#: Below this many rays a query runs on the calling thread.
+_PARALLEL_MIN_RAYS = 20_000
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def worker_count() -> int:
+    """Threads used for ray casts and scoring chunks: the cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def thread_pool() -> ThreadPoolExecutor:
+    """The process-wide pool for CPU work that releases the GIL (Embree, large NumPy kernels)."""
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=worker_count(), thread_name_prefix="lidia-cpu")
+    return _POOL
+
+
+def clean_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a triangle mesh and drop its degenerate faces.
+
+    vertices : (V, 3) float64, finite
+    faces    : (F, 3) int, indices into vertices
+    returns  : vertices (V, 3) float64, faces (F', 3) int64 with F' >= 1 non-degenerate faces
+    """
+    vertices = as_finite_array(vertices, "mesh.vertices", (None, 3))
+    faces_raw = np.asarray(faces)
+    if faces_raw.ndim != 2 or faces_raw.shape[1] != 3:
+        raise InvalidInput("mesh.faces", f"expected shape (F, 3), got {faces_raw.shape}")
+    if faces_raw.size and not np.issubdtype(faces_raw.dtype, np.integer):
+        raise InvalidInput("mesh.faces", "face indices must be integers")
+    faces = faces_raw.astype(np.int64)
+    if faces.shape[0] == 0 or vertices.shape[0] == 0:
+        raise InvalidInput("mesh", "the mesh is empty")
+    if faces.min() < 0 or faces.max() >= vertices.shape[0]:
+        raise InvalidInput("mesh.faces", "face index out of range")
+    tri = vertices[faces]
+    doubled_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    extent = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    # A face whose area is below 1e-12 of the squared extent is a sliver or a repeated vertex: it blocks nothing.
+    keep = doubled_area > 2e-12 * extent**2
+    faces = faces[keep]
+    if faces.shape[0] == 0:
+        raise InvalidInput("mesh", "the mesh has no non-degenerate faces")
+    return vertices, faces
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A triangle mesh and its Embree ray caster, built once.
+
+    vertices        : (V, 3) float64, world frame, metres
+    faces           : (F, 3) int64 (degenerate faces are dropped at construction)
+    surface_epsilon : metres skipped at the landmark end of every query; default 1e-4 × the bounding-box diagonal
+
+    Multi-body, non-watertight meshes with holes are fine: only ray–triangle hits matter.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    surface_epsilon: float | None = None
+    center: np.ndarray = field(init=False)
+    diameter: float = field(init=False)
+    n_degenerate_dropped: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        n_in = int(np.shape(self.faces)[0]) if np.ndim(self.faces) == 2 else 0
+        vertices, faces = clean_mesh(self.vertices, self.faces)
+        lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+        diameter = float(np.linalg.norm(hi - lo))
+        if not diameter > 0:
+            raise InvalidInput("mesh", "the mesh has zero extent")
+        eps = self.surface_epsilon
+        if eps is None:
+            eps = SURFACE_EPSILON_REL * diameter
+        elif isinstance(eps, bool) or not isinstance(eps, (int, float)) or not (np.isfinite(eps) and eps >= 0):
+            raise InvalidInput("surface_epsilon", f"must be a non-negative number of metres, got {eps!r}")
+        object.__setattr__(self, "vertices", frozen(vertices))
+        object.__setattr__(self, "faces", frozen(faces))
+        object.__setattr__(self, "surface_epsilon", float(eps))
+        object.__setattr__(self, "center", frozen((lo + hi) / 2.0))
+        object.__setattr__(self, "diameter", diameter)
+        object.__setattr__(self, "n_degenerate_dropped", n_in - int(faces.shape[0]))
+
+    @classmethod
+    def from_trimesh(cls, mesh, surface_epsilon: float | None = None) -> Scene:
+        """From a ``trimesh.Trimesh`` or ``trimesh.Scene`` (flattened with its transforms applied)."""
+        import trimesh
+
+        if isinstance(mesh, trimesh.Scene):
+            mesh = mesh.to_geometry() if hasattr(mesh, "to_geometry") else mesh.dump(concatenate=True)
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise InvalidInput("mesh", f"not a triangle mesh: {type(mesh).__name__}")
+        return cls(np.asarray(mesh.vertices), np.asarray(mesh.faces), surface_epsilon)
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    @cached_property
+    def checksum(self) -> str:
+        """Content hash of the cleaned mesh and the epsilon: a stable cache key."""
+        h = hashlib.sha256(b"lidia.Scene.v1")
+        h.update(np.ascontiguousarray(self.vertices, dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(self.faces, dtype="<i8").tobytes())
+        h.update(np.float64(self.surface_epsilon).astype("<f8").tobytes())
+        return h.hexdigest()
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """Axis-aligned bounding box ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``, ``(2, 3) float64``."""
+        return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+
+    @property
+    def nbytes(self) -> int:
+        """Approximate memory held, including Embree's BVH (about 4× the float32 triangles)."""
+        return int(self.vertices.nbytes + self.faces.nbytes + self.faces.shape[0] * 36 * 5)
+
+    @cached_property
+    def _embree(self):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        scene = rtcore_scene.EmbreeScene()
+        verts = np.ascontiguousarray((self.vertices - self.center) / self.diameter, dtype=np.float32)
+        TriangleMesh(scene, verts, np.ascontiguousarray(self.faces, dtype=np.int32))
+        # The first run commits the scene; do it here, once, so later concurrent runs never race on it.
+        scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), dists=np.zeros(1, np.float32), query="OCCLUDED")
+        return scene
+
+    def warm(self) -> Scene:
+        """Build the Embree structure now (it is otherwise built on first use)."""
+        _ = self._embree
+        return self
+
+    # ------------------------------------------------------------------------------------------------------------
+    def run_normalized(self, origins32: np.ndarray, directions32: np.ndarray, tfar32: np.ndarray, threads: int | None = None) -> np.ndarray:
+        """Raw Embree occlusion query in the scene's normalised frame.
+
+        origins32, directions32 : (N, 3) float32, C-contiguous; ray points are ``o + t·d`` for t in [0, tfar]
+        tfar32                  : (N,) float32
+        threads                 : None uses every core for large batches; 1 runs on the calling thread
+        returns                 : (N,) bool, True where the ray hits a triangle
+        """
+        n = origins32.shape[0]
+        if n == 0:
+            return np.zeros(0, dtype=bool)
+        embree = self._embree
+        workers = worker_count() if threads is None else max(1, threads)
+        if workers == 1 or n < _PARALLEL_MIN_RAYS:
+            return embree.run(origins32, directions32, dists=tfar32, query="OCCLUDED") != -1
+        bounds = np.linspace(0, n, workers + 1).astype(int)
+        futures = [
+            thread_pool().submit(
+                embree.run,
+                origins32[a:b],
+                directions32[a:b],
+                dists=np.ascontiguousarray(tfar32[a:b]),
+                query="OCCLUDED",
+            )
+            for a, b in zip(bounds[:-1], bounds[1:])
+        ]
+        return np.concatenate([f.result() for f in futures]) != -1
+
+    def segment_rays(self, starts: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Normalised float32 rays for segments from ``starts`` to ``ends``, skipping the first epsilon.
+
+        starts, ends : (N, 3) float64, world frame (starts are the landmarks)
+        returns      : origins (N, 3) float32, directions (N, 3) float32, tfar (N,) float32
+        """
+        inv = 1.0 / self.diameter
+        span = ends - starts
+        length = np.sqrt(np.einsum("ij,ij->i", span, span))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            skip = np.where(length > 0, self.surface_epsilon / length, 1.0)
+        origins = (starts - self.center + span * skip[:, None]) * inv
+        return (
+            np.ascontiguousarray(origins, dtype=np.float32),
+            np.ascontiguousarray(span * inv, dtype=np.float32),
+            np.maximum(1.0 - skip, 0.0).astype(np.float32),
+        )
+
+    def occluded_segments(self, starts, ends, threads: int | None = None) -> np.ndarray:
+        """Whether the segment from each start (a landmark) to its end (a camera, a light) hits the mesh.
+
+        starts, ends : (N, 3) float64, world frame, metres
+        returns      : (N,) bool
+        """
+        starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
+        ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
+        return self.run_normalized(*self.segment_rays(starts, ends), threads=threads)
+
+    def occluded_rays(self, origins, directions, length: float | np.ndarray, threads: int | None = None) -> np.ndarray:
+        """Whether the ray from each origin (a landmark) along its unit direction hits the mesh within ``length``.
+
+        origins    : (N, 3) float64, world frame
+        directions : (N, 3) or (3,) float64, unit
+        length     : metres, scalar or (N,)
+        returns    : (N,) bool
+        """
+        origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        directions = np.broadcast_to(np.asarray(directions, dtype=np.float64), origins.shape)
+        return self.occluded_segments(origins, origins + directions * np.reshape(length, (-1, 1)), threads=threads)

@@ -1,0 +1,201 @@
+"""View selection (paper §VI): the best viewing direction from a fixed camera position.
+
+Frames and units: world frame, metres, radians. Candidate orientations are cameras looking along the
+directions of a Fibonacci lattice (:func:`lidia_core.geometry.fibonacci_sphere`), with the roll convention of
+:func:`lidia_core.geometry.look_rotations` (image up towards world +z). A non-square image is also tried at
+rolls of 45°, 90° and 135° unless ``rolls`` says otherwise.
+
+The information of a landmark depends only on the camera position and the landmark (see
+:mod:`lidia_core.information`), and so does its occlusion: one ray per landmark serves every orientation.
+Each orientation then costs four half-space tests per unoccluded landmark and one matrix product.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from lidia_core.errors import InvalidInput
+from lidia_core.geometry import Camera, as_finite_array, fibonacci_sphere, look_poses_T_cw
+from lidia_core.information import check_metric, check_perturbation, fim_metric, pair_fim, pair_trace
+from lidia_core.landmarks import LandmarkMap
+from lidia_core.lights import Light, check_lights, lit_by_mounted_light, shadow_length
+from lidia_core.quality import MaskProvider, fov_mask, fov_mask_relative32, world_light_union
+from lidia_core.raycast import Scene, thread_pool, worker_count
+
+PREDICTORS = ("lidia", "fif")
+
+_ORIENTATION_CHUNK_PAIRS = 1 << 21
+
+
+@dataclass(frozen=True, eq=False)
+class ViewChoice:
+    """The best orientation under one predictor: its pose ``T_cw (4, 4) float64``, direction (3,), roll (rad)."""
+
+    T_cw: np.ndarray
+    direction: np.ndarray
+    roll: float
+    quality: float
+    index: int
+
+
+@dataclass(frozen=True, eq=False)
+class BestViewResult:
+    """Qualities of every candidate orientation and the best one per predictor.
+
+    directions : (N, 3) float64 unit; rolls : (R,) float64 radians
+    lidia, fif : (N, R) float64 qualities; best : {"lidia": ViewChoice, "fif": ViewChoice}
+    """
+
+    position: np.ndarray
+    directions: np.ndarray
+    rolls: np.ndarray
+    lidia: np.ndarray
+    fif: np.ndarray
+    best: dict[str, ViewChoice]
+    metric: str
+    perturbation: str
+    n_rays: int
+
+
+def default_rolls(camera: Camera) -> np.ndarray:
+    """Rolls tried per direction: 0 for a square image, else 0°, 45°, 90°, 135° (radians)."""
+    if camera.width == camera.height:
+        return np.zeros(1)
+    return np.deg2rad([0.0, 45.0, 90.0, 135.0])
+
+
+def best_view(
+    landmarks: LandmarkMap,
+    scene: Scene | None,
+    camera: Camera,
+    position,
+    lights: Sequence[Light] = (),
+    *,
+    n_directions: int = 1000,
+    directions=None,
+    rolls=None,
+    metric: str = "trace",
+    perturbation: str = "world",
+    light_masks: MaskProvider | None = None,
+) -> BestViewResult:
+    """Score every lattice direction (× roll) at one position and pick the best under LIDIA and under FIF.
+
+    position   : (3,) float64, world
+    directions : (N, 3) float64 to use instead of the Fibonacci lattice of ``n_directions``
+    rolls      : (R,) float64 radians, default :func:`default_rolls`
+    Ties go to the first orientation in lattice order (direction-major, then roll).
+    """
+    if not isinstance(landmarks, LandmarkMap):
+        raise InvalidInput("landmarks", "expected a LandmarkMap")
+    if not isinstance(camera, Camera):
+        raise InvalidInput("camera", "expected a Camera")
+    C = as_finite_array(position, "position", (3,))
+    lights = check_lights(lights)
+    metric = check_metric(metric)
+    perturbation = check_perturbation(perturbation)
+    if directions is None:
+        dirs = fibonacci_sphere(n_directions)
+    else:
+        dirs = as_finite_array(directions, "directions", (None, 3))
+        norms = np.linalg.norm(dirs, axis=1)
+        if dirs.shape[0] == 0 or np.any(norms < 1e-12):
+            raise InvalidInput("directions", "need at least one non-zero direction")
+        dirs = dirs / norms[:, None]
+    roll_list = default_rolls(camera) if rolls is None else as_finite_array(rolls, "rolls", (None,))
+    if roll_list.shape[0] == 0:
+        raise InvalidInput("rolls", "need at least one roll")
+
+    points = landmarks.points
+    v = points - C
+    candidate = np.einsum("ij,ij->i", v, v) > 0
+    n_rays = 0
+    if scene is not None:
+        idx = np.flatnonzero(candidate)
+        candidate[idx] = ~scene.occluded_segments(points[idx], np.broadcast_to(C, (idx.size, 3)))
+        n_rays += int(idx.size)
+    g = np.flatnonzero(candidate)
+    Xg = points[g]
+    lit_g = world_light_union(landmarks, scene, lights, light_masks)[g]
+    mounted = tuple(light for light in lights if light.frame == "camera")
+    if metric == "trace":
+        info = pair_trace(Xg, C, landmarks.sigma, perturbation)[:, None]
+    else:
+        info = pair_fim(Xg, C, landmarks.sigma, perturbation).reshape(-1, 36)
+    length = shadow_length(points, scene)
+
+    n_orient = dirs.shape[0] * roll_list.shape[0]
+    T_all = look_poses_T_cw(C, np.repeat(dirs, roll_list.shape[0], axis=0), np.tile(roll_list, dirs.shape[0]))
+    per_chunk = max(1, _ORIENTATION_CHUNK_PAIRS // max(1, g.size))
+
+    offsets32 = np.ascontiguousarray(Xg - C, dtype=np.float32)
+
+    def lit_in_view(T: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, int]:
+        """(M, G) bool: in view and lit by some light, given the FoV mask of poses T (M, 4, 4)."""
+        lit = mask & lit_g
+        cast = 0
+        for light in mounted:
+            o_idx, l_idx = np.nonzero(mask & ~lit)
+            if o_idx.size == 0:
+                break
+            R_wc = np.swapaxes(T[o_idx, :3, :3], 1, 2)
+            got, k = lit_by_mounted_light(
+                Xg[l_idx], light, R_wc, np.broadcast_to(C, (o_idx.size, 3)), scene, length,
+                viewing_segment_free=True, threads=1,
+            )
+            lit[o_idx[got], l_idx[got]] = True
+            cast += k
+        return lit, cast
+
+    def run(a: int, b: int):
+        T = T_all[a:b]
+        mask = fov_mask_relative32(offsets32, T, camera)
+        lit, cast = lit_in_view(T, mask)
+        return mask.astype(np.float64) @ info, lit.astype(np.float64) @ info, cast
+
+    bounds = list(range(0, n_orient, per_chunk)) + [n_orient]
+    spans = list(zip(bounds[:-1], bounds[1:]))
+    if len(spans) > 1 and worker_count() > 1:
+        parts = list(thread_pool().map(lambda ab: run(*ab), spans))
+    else:
+        parts = [run(a, b) for a, b in spans]
+    fif_raw = np.concatenate([p[0] for p in parts])
+    lidia_raw = np.concatenate([p[1] for p in parts])
+    n_rays += sum(p[2] for p in parts)
+    if metric == "trace":
+        fif_q, lidia_q = fif_raw[:, 0], lidia_raw[:, 0]
+    else:
+        fif_q = fim_metric(fif_raw.reshape(-1, 6, 6), metric)
+        lidia_q = fim_metric(lidia_raw.reshape(-1, 6, 6), metric)
+
+    best = {}
+    for name, q in (("lidia", lidia_q), ("fif", fif_q)):
+        k = int(np.argmax(q))
+        # Report the winner's quality from the exact float64 field-of-view test, as score() would.
+        T = T_all[k : k + 1]
+        mask = fov_mask(Xg, T, camera)
+        if name == "lidia":
+            mask, _ = lit_in_view(T, mask)
+        exact = mask.astype(np.float64) @ info
+        quality = float(exact[0, 0]) if metric == "trace" else float(fim_metric(exact.reshape(1, 6, 6), metric)[0])
+        best[name] = ViewChoice(
+            T_cw=T_all[k],
+            direction=dirs[k // roll_list.shape[0]],
+            roll=float(roll_list[k % roll_list.shape[0]]),
+            quality=quality,
+            index=k,
+        )
+    shape = (dirs.shape[0], roll_list.shape[0])
+    return BestViewResult(
+        position=C,
+        directions=dirs,
+        rolls=roll_list,
+        lidia=lidia_q.reshape(shape),
+        fif=fif_q.reshape(shape),
+        best=best,
+        metric=metric,
+        perturbation=perturbation,
+        n_rays=n_rays,
+    )
