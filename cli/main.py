@@ -10,9 +10,10 @@ that the core refuses; the message names it) · 4 unknown map · 1 any other fai
 
 from __future__ import annotations
 
+import functools
 import json
-import sys
-from typing import Annotated
+from collections.abc import Callable
+from typing import Annotated, TypeVar
 
 import numpy as np
 import typer
@@ -44,16 +45,39 @@ def fail(message: str, code: int) -> None:
     raise typer.Exit(code)
 
 
+F = TypeVar("F", bound=Callable)
+
+
+def translate_errors(command: F) -> F:
+    """Turn the core's errors into one line on stderr and the documented exit code."""
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except MapNotFound as exc:
+            fail(str(exc), EXIT_MAP_NOT_FOUND)
+        except InvalidInput as exc:
+            fail(str(exc), EXIT_INVALID_INPUT)
+        except LidiaError as exc:
+            fail(str(exc), EXIT_FAILURE)
+
+    return wrapper  # type: ignore[return-value]
+
+
 def _float(value: float) -> float | None:
     """JSON has no infinity: −inf (a rank-deficient log-det) travels as null."""
     return float(value) if np.isfinite(value) else None
 
 
 @app.command()
+@translate_errors
 def demo(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document instead of tables.")] = False,
     n_poses: Annotated[int, typer.Option(min=1, max=10000, help="Poses on the ring around the spacecraft.")] = 24,
-    n_directions: Annotated[int, typer.Option(min=1, max=200000, help="Fibonacci directions for the best view.")] = 1000,
+    n_directions: Annotated[
+        int, typer.Option(min=1, max=200000, help="Fibonacci directions for the best view.")
+    ] = 1000,
     metric: Annotated[str, typer.Option(help="trace (the paper's), logdet or min_eig.")] = "trace",
 ) -> None:
     """Score a ring of poses around the built-in spacecraft under several suns; pick the best view at one spot."""
@@ -67,7 +91,9 @@ def demo(
     rows = []
     for name, sun in demo_suns().items():
         result = score(scene.landmarks, scene.scene, scene.camera, T_cw, [sun], metric=metric)
-        view = best_view(scene.landmarks, scene.scene, scene.camera, position, [sun], n_directions=n_directions, metric=metric)
+        view = best_view(
+            scene.landmarks, scene.scene, scene.camera, position, [sun], n_directions=n_directions, metric=metric
+        )
         rows.append(
             {
                 "sun": name,
@@ -125,8 +151,13 @@ def _print_demo(doc: dict) -> None:
         r = row["ring"]
         ratio = r["lidia_mean"] / r["fif_mean"] if r["lidia_mean"] is not None and r["fif_mean"] else float("nan")
         ring.add_row(
-            row["sun"], _fmt(r["lidia_mean"]), _fmt(r["fif_mean"]), f"{ratio:.2f}",
-            f"{r['n_fov_mean']:.0f}", f"{r['n_geo_mean']:.0f}", f"{r['n_lidia_mean']:.0f}",
+            row["sun"],
+            _fmt(r["lidia_mean"]),
+            _fmt(r["fif_mean"]),
+            f"{ratio:.2f}",
+            f"{r['n_fov_mean']:.0f}",
+            f"{r['n_geo_mean']:.0f}",
+            f"{r['n_lidia_mean']:.0f}",
         )
     console.print(ring)
     pos = ", ".join(f"{x:.1f}" for x in doc["best_view_position"])
@@ -136,8 +167,11 @@ def _print_demo(doc: dict) -> None:
     for row in doc["suns"]:
         b = row["best_view"]
         views.add_row(
-            row["sun"], _vec(b["lidia"]["direction"]), _fmt(b["lidia"]["quality"]),
-            _vec(b["fif"]["direction"]), _fmt(b["fif"]["quality"]),
+            row["sun"],
+            _vec(b["lidia"]["direction"]),
+            _fmt(b["lidia"]["quality"]),
+            _vec(b["fif"]["direction"]),
+            _fmt(b["fif"]["quality"]),
         )
     console.print(views)
 
@@ -151,18 +185,8 @@ def _vec(v) -> str:
 
 
 def main() -> None:
-    """Console entry point: translate the core's errors into one line on stderr and an exit code."""
-    try:
-        app(standalone_mode=True)
-    except MapNotFound as exc:
-        typer.echo(f"lidia: error: {exc}", err=True)
-        sys.exit(EXIT_MAP_NOT_FOUND)
-    except InvalidInput as exc:
-        typer.echo(f"lidia: error: {exc}", err=True)
-        sys.exit(EXIT_INVALID_INPUT)
-    except LidiaError as exc:
-        typer.echo(f"lidia: error: {exc}", err=True)
-        sys.exit(EXIT_FAILURE)
+    """Console entry point."""
+    app()
 
 
 if __name__ == "__main__":

@@ -118,7 +118,9 @@ def sum_by_pose(values: np.ndarray, pose_idx: np.ndarray, n_poses: int) -> np.nd
     return out
 
 
-def summed_fim_by_pose(points: np.ndarray, centers: np.ndarray, pose_idx: np.ndarray, n_poses: int, sigma: float, perturbation: str) -> np.ndarray:
+def summed_fim_by_pose(
+    points: np.ndarray, centers: np.ndarray, pose_idx: np.ndarray, n_poses: int, sigma: float, perturbation: str
+) -> np.ndarray:
     """Σ of :func:`pair_fim` over the pairs of each pose, in blocks to bound memory.
 
     points, centers : (P, 3) float64, pair-aligned; pose_idx : (P,) int sorted

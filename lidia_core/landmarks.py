@@ -37,7 +37,9 @@ class LandmarkMap:
             if raw.shape != (points.shape[0],):
                 raise InvalidInput("landmarks.ids", f"expected shape ({points.shape[0]},), got {raw.shape}")
             if not np.issubdtype(raw.dtype, np.integer):
-                if not (np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw)) and np.all(raw == np.round(raw))):
+                if not (
+                    np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw)) and np.all(raw == np.round(raw))
+                ):
                     raise InvalidInput("landmarks.ids", "ids must be integers")
             ids = raw.astype(np.int64)
             if np.unique(ids).size != ids.size:

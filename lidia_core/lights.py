@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from typing import Union
 
 import numpy as np
 
@@ -96,7 +95,9 @@ class Spotlight:
         object.__setattr__(self, "intensity", _check_intensity(self.intensity))
 
     @classmethod
-    def from_degrees(cls, position, direction, half_angle_deg: float, frame: str = "world", intensity: float = 1.0) -> Spotlight:
+    def from_degrees(
+        cls, position, direction, half_angle_deg: float, frame: str = "world", intensity: float = 1.0
+    ) -> Spotlight:
         if isinstance(half_angle_deg, bool) or not isinstance(half_angle_deg, (int, float, np.floating, np.integer)):
             raise InvalidInput("light.half_angle_deg", f"not a number: {half_angle_deg!r}")
         if not (np.isfinite(half_angle_deg) and 0.0 < half_angle_deg <= 180.0):
@@ -112,7 +113,7 @@ class Spotlight:
         return f"spot|{self.frame}|{_canon(self.position)}|{_canon(self.direction)}|{self.half_angle!r}"
 
 
-Light = Union[Sun, Spotlight]
+Light = Sun | Spotlight
 
 
 def check_lights(lights) -> tuple[Light, ...]:
@@ -141,7 +142,9 @@ def shadow_length(points: np.ndarray, scene: Scene | None) -> float:
 # ----------------------------------------------------------------------------------------------------------------
 # The tests of eq. (22)–(26), on points paired with (possibly per-point) light placements
 # ----------------------------------------------------------------------------------------------------------------
-def sun_lit(points: np.ndarray, travel_directions: np.ndarray, scene: Scene | None, length: float, threads: int | None = None) -> np.ndarray:
+def sun_lit(
+    points: np.ndarray, travel_directions: np.ndarray, scene: Scene | None, length: float, threads: int | None = None
+) -> np.ndarray:
     """Eq. (25)–(26): points whose ray towards -ℓ_d is free over ``length``.
 
     points            : (P, 3) float64, world
@@ -166,7 +169,14 @@ def spot_cone(points: np.ndarray, positions: np.ndarray, axes: np.ndarray, cos_h
     return (norm > 0) & (cos >= cos_half_angle * norm)
 
 
-def spot_lit(points: np.ndarray, positions: np.ndarray, axes: np.ndarray, cos_half_angle: float, scene: Scene | None, threads: int | None = None) -> np.ndarray:
+def spot_lit(
+    points: np.ndarray,
+    positions: np.ndarray,
+    axes: np.ndarray,
+    cos_half_angle: float,
+    scene: Scene | None,
+    threads: int | None = None,
+) -> np.ndarray:
     """Eq. (24): in the cone (eq. 23) and unoccluded from the light (eq. 22). Shapes as :func:`spot_cone`."""
     inside = spot_cone(points, positions, axes, cos_half_angle)
     if scene is None:
@@ -190,7 +200,9 @@ def illumination_cache_key(landmarks: LandmarkMap, scene: Scene | None, light: L
     return h.hexdigest()
 
 
-def illumination_mask(landmarks: LandmarkMap, scene: Scene | None, light: Light, threads: int | None = None) -> np.ndarray:
+def illumination_mask(
+    landmarks: LandmarkMap, scene: Scene | None, light: Light, threads: int | None = None
+) -> np.ndarray:
     """P_illum(ℓ) of a world-fixed light as a mask over the map: eq. (26) for a sun, eq. (24) for a spotlight.
 
     returns : (L,) bool, read-only

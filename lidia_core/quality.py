@@ -189,7 +189,15 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, threads: int | None) -> dict:
     ids = None
     if job.include_ids:
         ids = np.split(job.ids[lm_idx[lidia_idx]], np.cumsum(n_lidia)[:-1])
-    return {"lidia": lidia, "fif": fif, "n_fov": n_fov, "n_geo": n_geo, "n_lidia": n_lidia, "ids": ids, "n_rays": n_rays}
+    return {
+        "lidia": lidia,
+        "fif": fif,
+        "n_fov": n_fov,
+        "n_geo": n_geo,
+        "n_lidia": n_lidia,
+        "ids": ids,
+        "n_rays": n_rays,
+    }
 
 
 def world_light_union(

@@ -156,7 +156,9 @@ class Scene:
         verts = np.ascontiguousarray((self.vertices - self.center) / self.diameter, dtype=np.float32)
         TriangleMesh(scene, verts, np.ascontiguousarray(self.faces, dtype=np.int32))
         # The first run commits the scene; do it here, once, so later concurrent runs never race on it.
-        scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), dists=np.zeros(1, np.float32), query="OCCLUDED")
+        scene.run(
+            np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), dists=np.zeros(1, np.float32), query="OCCLUDED"
+        )
         return scene
 
     def warm(self) -> Scene:
@@ -165,7 +167,9 @@ class Scene:
         return self
 
     # ------------------------------------------------------------------------------------------------------------
-    def run_normalized(self, origins32: np.ndarray, directions32: np.ndarray, tfar32: np.ndarray, threads: int | None = None) -> np.ndarray:
+    def run_normalized(
+        self, origins32: np.ndarray, directions32: np.ndarray, tfar32: np.ndarray, threads: int | None = None
+    ) -> np.ndarray:
         """Raw Embree occlusion query in the scene's normalised frame.
 
         origins32, directions32 : (N, 3) float32, C-contiguous; ray points are ``o + t·d`` for t in [0, tfar]

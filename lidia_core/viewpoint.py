@@ -142,8 +142,14 @@ def best_view(
                 break
             R_wc = np.swapaxes(T[o_idx, :3, :3], 1, 2)
             got, k = lit_by_mounted_light(
-                Xg[l_idx], light, R_wc, np.broadcast_to(C, (o_idx.size, 3)), scene, length,
-                viewing_segment_free=True, threads=1,
+                Xg[l_idx],
+                light,
+                R_wc,
+                np.broadcast_to(C, (o_idx.size, 3)),
+                scene,
+                length,
+                viewing_segment_free=True,
+                threads=1,
             )
             lit[o_idx[got], l_idx[got]] = True
             cast += k

@@ -1,0 +1,277 @@
+"""score(): the sets of eq. (17)–(27) and the qualities of eq. (28), against hand-built scenes and a brute force."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from lidia_core import Camera, InvalidInput, LandmarkMap, Scene, Spotlight, Sun, look_at_T_cw, score
+from lidia_core.geometry import camera_centers, invert_pose, look_poses_T_cw, pose_matrix
+from lidia_core.information import pair_trace
+from tests.scenes import lm
+
+IDENTITY = np.eye(4)[None]
+
+
+def brute_force(landmarks: LandmarkMap, scene, camera: Camera, T_cw, lit_world: np.ndarray):
+    """A per-pose, per-landmark reference: literal projection (eq. 6, 20), one segment per landmark (eq. 19)."""
+    out = []
+    for T in T_cw:
+        C = -T[:3, :3].T @ T[:3, 3]
+        fov, geo = [], []
+        for i, X in enumerate(landmarks.points):
+            Xc = T[:3, :3] @ X + T[:3, 3]
+            if Xc[2] <= 0:
+                continue
+            u, v = camera.fx * Xc[0] / Xc[2] + camera.cx, camera.fy * Xc[1] / Xc[2] + camera.cy
+            if not (0 <= u <= camera.width and 0 <= v <= camera.height):
+                continue
+            fov.append(i)
+            if scene is None or not scene.occluded_segments(X[None], C[None])[0]:
+                geo.append(i)
+        lit = [i for i in geo if lit_world[i]]
+        tr = pair_trace(landmarks.points, C, landmarks.sigma)
+        out.append((len(fov), len(geo), len(lit), tr[geo].sum(), tr[lit].sum(), set(lit)))
+    return out
+
+
+def test_score_wall_hides_what_is_behind_it(wall_scene, square_camera):
+    points = np.array([[-1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.0, 0.5, 0.5]])
+    T = look_at_T_cw([[-5.0, 0.0, 0.0]], [1.0, 0.0, 0.0])
+    result = score(lm(points), wall_scene, square_camera, T, [Sun((1.0, 0.0, 0.0))], include_landmark_ids=True)
+    assert (result.n_fov[0], result.n_geo[0]) == (3, 1)
+    assert result.lidia_ids[0].tolist() == [0]
+    expected = pair_trace(points[:1], camera_centers(T)[0], 1.0).sum()
+    assert result.fif[0] == pytest.approx(expected, rel=1e-12)
+
+
+def test_score_fov_edges_are_inclusive_and_exact(square_camera):
+    # Identity pose, z = 1: u = 50 x + 50, v = 50 y + 50; the image is [0, 100] × [0, 100].
+    points = np.array(
+        [
+            [1.0, 0.0, 1.0],  # u = 100: on the right edge, inside
+            [1.0 + 2e-5, 0.0, 1.0],  # u = 100.001: outside
+            [-1.0, 0.0, 1.0],  # u = 0: on the left edge, inside
+            [-1.0 - 2e-5, 0.0, 1.0],  # u = -0.001: outside
+            [0.0, 1.0, 1.0],  # v = 100: inside
+            [0.0, 1.0 + 2e-5, 1.0],  # outside
+            [0.0, -1.0 - 2e-5, 1.0],  # outside
+            [0.3, -0.2, 1.0],  # well inside
+        ]
+    )
+    result = score(lm(points), None, square_camera, IDENTITY, [], include_landmark_ids=True)
+    assert result.n_fov[0] == 4
+
+
+def test_score_points_behind_the_camera_are_not_in_view(square_camera):
+    points = np.array([[0.0, 0.0, -1.0], [0.2, 0.1, -5.0], [0.0, 0.0, 2.0], [0.0, 0.0, 0.0]])
+    result = score(lm(points), None, square_camera, IDENTITY, [Sun((0.0, 0.0, 1.0))], include_landmark_ids=True)
+    assert result.n_fov[0] == 1  # only z = 2; the point at the optical centre has no bearing
+    assert result.lidia_ids[0].tolist() == [2]
+
+
+def test_score_without_mesh_models_no_occlusion(wall_scene, square_camera):
+    points = np.array([[-1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    T = look_at_T_cw([[-5.0, 0.0, 0.0]], [1.0, 0.0, 0.0])
+    result = score(lm(points), None, square_camera, T, [Sun((1.0, 0.0, 0.0))])
+    assert not result.occlusion_modelled
+    assert result.n_geo[0] == result.n_fov[0] == result.n_lidia[0] == 2
+    assert score(lm(points), wall_scene, square_camera, T).occlusion_modelled
+
+
+def test_score_with_no_light_has_empty_lidia_set(cube_scene, cube_faces, square_camera):
+    T = look_at_T_cw([[0.0, 0.0, 6.0]], [0.0, 0.0, 0.0])
+    result = score(lm(cube_faces["+z"]), cube_scene, square_camera, T, [])
+    assert result.n_geo[0] == 25 and result.n_lidia[0] == 0 and result.lidia[0] == 0.0
+
+
+@pytest.fixture
+def box_world():
+    """Two boxes on a floor, landmarks sampled on everything, cameras around: a scene with real occlusion."""
+    parts = [trimesh.creation.box(extents=(8.0, 8.0, 0.2))]
+    parts[0].apply_translation((0.0, 0.0, -0.1))
+    for center in ((-1.2, 0.3, 0.75), (1.4, -0.6, 0.5)):
+        box = trimesh.creation.box(extents=(1.2, 1.5, 2 * center[2]))
+        box.apply_translation(center)
+        parts.append(box)
+    mesh = trimesh.util.concatenate(parts)
+    points, _ = trimesh.sample.sample_surface(mesh, 400, seed=4)
+    ids = np.arange(400, dtype=np.int64) * 7 + 1000
+    landmarks = LandmarkMap(points=np.asarray(points), ids=ids, sigma=0.01)
+    rng = np.random.default_rng(5)
+    angles = rng.uniform(0, 2 * np.pi, 6)
+    positions = np.stack([5 * np.cos(angles), 5 * np.sin(angles), rng.uniform(0.5, 3.0, 6)], axis=1)
+    T = look_at_T_cw(positions, [0.0, 0.0, 0.5]) @ pose_matrix(np.eye(3), [0.0, 0.0, 0.0])
+    camera = Camera(fx=300.0, fy=300.0, cx=160.0, cy=120.0, width=320, height=240)
+    return landmarks, Scene.from_trimesh(mesh), camera, T
+
+
+def test_score_matches_per_landmark_brute_force(box_world):
+    landmarks, scene, camera, T = box_world
+    sun = Sun((0.4, -0.3, -1.0))
+    from lidia_core import illumination_mask
+
+    lit = illumination_mask(landmarks, scene, sun)
+    assert 0 < lit.sum() < len(landmarks)
+    result = score(landmarks, scene, camera, T, [sun], include_landmark_ids=True)
+    for b, (n_fov, n_geo, n_lidia, fif, lidia, lit_set) in enumerate(brute_force(landmarks, scene, camera, T, lit)):
+        assert (result.n_fov[b], result.n_geo[b], result.n_lidia[b]) == (n_fov, n_geo, n_lidia)
+        assert result.fif[b] == pytest.approx(fif, rel=1e-10)
+        assert result.lidia[b] == pytest.approx(lidia, rel=1e-10)
+        assert set(result.lidia_ids[b].tolist()) == {int(landmarks.ids[i]) for i in lit_set}
+    assert result.n_rays == result.n_fov.sum()  # one segment per FoV landmark and pose, no more
+
+
+def test_score_chunking_and_threads_do_not_change_results(box_world):
+    landmarks, scene, camera, T = box_world
+    T_many = np.concatenate([T] * 20)
+    lights = [Sun((0.4, -0.3, -1.0)), Spotlight.from_degrees((0.0, 0.0, 0.3), (0.0, 0.0, 1.0), 25.0, frame="camera")]
+    one = score(landmarks, scene, camera, T_many, lights, metric="logdet", include_landmark_ids=True)
+    many = score(landmarks, scene, camera, T_many, lights, metric="logdet", include_landmark_ids=True, chunk_pairs=900)
+    for name in ("lidia", "fif"):
+        np.testing.assert_allclose(getattr(many, name), getattr(one, name), rtol=1e-10)
+    for name in ("n_fov", "n_geo", "n_lidia"):
+        np.testing.assert_array_equal(getattr(many, name), getattr(one, name))
+    assert all(np.array_equal(a, b) for a, b in zip(one.lidia_ids, many.lidia_ids))
+
+
+def test_score_several_lights_light_the_union_of_their_sets(box_world):
+    landmarks, scene, camera, T = box_world
+    a = Spotlight.from_degrees((-3.0, 0.0, 4.0), (1.0, 0.0, -1.0), 20.0)
+    b = Sun((-0.5, 0.8, -1.0))
+    ids = {}
+    for name, lights in (("a", [a]), ("b", [b]), ("ab", [a, b])):
+        r = score(landmarks, scene, camera, T, lights, include_landmark_ids=True)
+        ids[name] = [set(x.tolist()) for x in r.lidia_ids]
+    assert all(ab == sa | sb for ab, sa, sb in zip(ids["ab"], ids["a"], ids["b"]))
+    assert any(sa - sb for sa, sb in zip(ids["a"], ids["b"]))
+
+
+def _world_equivalent(light, T_cw: np.ndarray):
+    """The world-fixed light that a camera-mounted light is at one pose."""
+    T_wc = invert_pose(T_cw)
+    direction = T_wc[:3, :3] @ light.direction
+    if isinstance(light, Sun):
+        return Sun(direction)
+    return Spotlight(T_wc[:3, :3] @ light.position + T_wc[:3, 3], direction, light.half_angle)
+
+
+@pytest.mark.parametrize(
+    "light",
+    [
+        Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 12.0, frame="camera"),  # a headlamp
+        Spotlight.from_degrees((0.4, -0.2, 0.1), (0.1, 0.2, 1.0), 20.0, frame="camera"),  # offset and tilted
+        Sun((0.3, 0.2, 1.0), frame="camera"),
+    ],
+    ids=["headlamp", "offset-spot", "mounted-sun"],
+)
+def test_camera_mounted_light_moves_with_the_camera(box_world, light):
+    landmarks, scene, camera, T = box_world
+    mounted = score(landmarks, scene, camera, T, [light], include_landmark_ids=True)
+    sets = []
+    for b in range(T.shape[0]):
+        fixed = score(
+            landmarks, scene, camera, T[b : b + 1], [_world_equivalent(light, T[b])], include_landmark_ids=True
+        )
+        assert mounted.n_lidia[b] == fixed.n_lidia[0]
+        assert mounted.lidia[b] == pytest.approx(fixed.lidia[0], rel=1e-12)
+        assert set(mounted.lidia_ids[b].tolist()) == set(fixed.lidia_ids[0].tolist())
+        sets.append(frozenset(mounted.lidia_ids[b].tolist()))
+    assert len(set(sets)) > 1 and sum(map(len, sets)) > 0  # the lit set changes as the camera moves
+
+
+def test_headlamp_lights_what_the_optical_axis_points_at(square_camera):
+    floor_points = np.array([[x, 0.0, 0.0] for x in np.linspace(-3, 3, 13)])
+    lamp = Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 5.0, frame="camera")
+    T = look_poses_T_cw([0.0, 0.0, 4.0], [[0.0, 0.0, -1.0], [0.5, 0.0, -1.0]])
+    result = score(lm(floor_points), None, square_camera, T, [lamp], include_landmark_ids=True)
+    assert result.lidia_ids[0].tolist() == [6]  # x = 0, straight below
+    assert result.lidia_ids[1].tolist() == [10]  # x = 2 = 4 · 0.5
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n_boxes=st.integers(1, 4),
+    sun=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 0.1),
+    spot_deg=st.floats(1.0, 180.0),
+    mounted=st.booleans(),
+)
+def test_lidia_set_is_a_subset_of_the_geometric_set(seed, n_boxes, sun, spot_deg, mounted):
+    rng = np.random.default_rng(seed)
+    boxes = []
+    for _ in range(n_boxes):
+        box = trimesh.creation.box(extents=rng.uniform(0.2, 2.0, 3))
+        box.apply_translation(rng.uniform(-2, 2, 3))
+        boxes.append(box)
+    mesh = trimesh.util.concatenate(boxes)
+    points, _ = trimesh.sample.sample_surface(mesh, 150, seed=int(seed % 1000))
+    landmarks = lm(points)
+    scene = Scene.from_trimesh(mesh)
+    camera = Camera(fx=200.0, fy=200.0, cx=100.0, cy=80.0, width=200, height=160)
+    T = look_at_T_cw(rng.normal(size=(5, 3)) * 3 + np.array([0, 0, 6]), rng.uniform(-1, 1, 3))
+    lights = [Sun(sun), Spotlight.from_degrees(rng.uniform(-4, 4, 3), rng.normal(size=3) + 1e-3, spot_deg,
+                                              frame="camera" if mounted else "world")]  # fmt: skip
+    result = score(landmarks, scene, camera, T, lights, include_landmark_ids=True)
+    everything = score(landmarks, scene, camera, T, lights, include_landmark_ids=True,
+                       light_masks=lambda light: np.ones(len(landmarks), dtype=bool))  # fmt: skip
+    assert np.all(result.n_lidia <= result.n_geo) and np.all(result.n_geo <= result.n_fov)
+    assert np.all(result.lidia <= result.fif * (1 + 1e-12))
+    np.testing.assert_array_equal(everything.n_lidia, result.n_geo)  # all lit: P_LIDIA = P_geo
+    for lit_ids, geo_ids in zip(result.lidia_ids, everything.lidia_ids):
+        assert set(lit_ids.tolist()) <= set(geo_ids.tolist())
+
+
+def test_score_empty_batch_gives_empty_results(cube_faces, square_camera):
+    result = score(lm(cube_faces["+z"]), None, square_camera, np.zeros((0, 4, 4)), [], include_landmark_ids=True)
+    assert len(result) == 0 and result.fif.shape == (0,) and result.n_geo.dtype == np.int64
+    assert result.lidia_ids == []
+
+
+def test_score_metrics_of_a_single_landmark_are_rank_deficient(square_camera):
+    result = score(lm([[0.0, 0.0, 3.0]]), None, square_camera, IDENTITY, [Sun((0, 0, 1))], metric="logdet")
+    assert result.fif[0] == -np.inf and result.lidia[0] == -np.inf
+    result = score(lm([[0.0, 0.0, 3.0]]), None, square_camera, IDENTITY, [Sun((0, 0, 1))], metric="min_eig")
+    assert result.fif[0] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"T_cw": np.full((1, 4, 4), np.nan)}, "poses"),
+        ({"T_cw": np.eye(4)[:3]}, "poses"),
+        ({"T_cw": np.diag([2.0, 1.0, 1.0, 1.0])[None]}, "poses[0]"),
+        ({"T_cw": np.diag([1.0, 1.0, -1.0, 1.0])[None]}, "poses[0]"),
+        ({"metric": "det"}, "metric"),
+        ({"perturbation": "left"}, "perturbation"),
+        ({"lights": ["sun"]}, "lights[0]"),
+    ],
+)
+def test_score_bad_input_raises_invalid_input(kwargs, field, cube_faces, square_camera):
+    args = {"T_cw": IDENTITY, "lights": []}
+    args.update(kwargs)
+    T_cw, lights = args.pop("T_cw"), args.pop("lights")
+    with pytest.raises(InvalidInput) as err:
+        score(lm(cube_faces["+z"]), None, square_camera, T_cw, lights, **args)
+    assert err.value.field == field
+
+
+@pytest.mark.parametrize(
+    ("make", "field"),
+    [
+        (lambda: LandmarkMap(np.zeros((0, 3))), "landmarks.points"),
+        (lambda: LandmarkMap(np.zeros((4, 2))), "landmarks.points"),
+        (lambda: LandmarkMap(np.array([[0.0, 0.0, np.inf]])), "landmarks.points"),
+        (lambda: LandmarkMap(np.zeros((2, 3)), ids=[1, 1]), "landmarks.ids"),
+        (lambda: LandmarkMap(np.zeros((2, 3)), ids=[1]), "landmarks.ids"),
+        (lambda: LandmarkMap(np.zeros((1, 3)), sigma=0.0), "landmarks.sigma"),
+        (lambda: LandmarkMap(np.zeros((1, 3)), sigma=float("nan")), "landmarks.sigma"),
+    ],
+)
+def test_bad_map_raises_invalid_input_naming_the_field(make, field):
+    with pytest.raises(InvalidInput) as err:
+        make()
+    assert err.value.field == field
