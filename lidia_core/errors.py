@@ -30,3 +30,21 @@ class MapNotFound(LidiaError, KeyError):
 
     def __str__(self) -> str:  # KeyError quotes its argument; we want the plain message
         return str(self.args[0]) if self.args else "map not found"
+
+
+class MapExists(LidiaError):
+    """A map of that name already exists and replacing it was not asked for."""
+
+    code = "map_exists"
+
+
+class MapCorrupt(LidiaError):
+    """A stored map cannot be read back: a missing or truncated file, a checksum that does not match."""
+
+    code = "map_corrupt"
+
+
+class TooLarge(LidiaError, ValueError):
+    """An input is over its size limit (bytes of a file, poses in a batch)."""
+
+    code = "too_large"
