@@ -1,28 +1,41 @@
 """The ``lidia`` command.
 
-Results go to stdout (a table, or one JSON document with ``--json``); messages and progress go to stderr.
+Results go to stdout (a table, or one JSON document with ``--json``); messages, warnings and progress go to
+stderr. The store is ``--store DIR``, else ``$LIDIA_STORE``, else the user's data directory.
 
 Exit codes
 ----------
-0 success · 2 usage error (bad option or argument, from click) · 3 invalid input (a file, field or value
-that the core refuses; the message names it) · 4 unknown map · 1 any other failure.
+0 success · 1 any other failure · 2 usage error (bad option or argument, from click) · 3 invalid input (a file,
+field or value that is refused; the message names it) · 4 unknown map · 5 map name taken (use ``--replace``) ·
+6 a stored map is corrupted · 7 an input is over its size limit.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import os
+import tempfile
+import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Annotated, TypeVar
 
 import numpy as np
 import typer
 
 from lidia_core import InvalidInput, LidiaError, MapNotFound
+from lidia_core.errors import MapCorrupt, MapExists, TooLarge
 
+EXIT_FAILURE = 1
 EXIT_INVALID_INPUT = 3
 EXIT_MAP_NOT_FOUND = 4
-EXIT_FAILURE = 1
+EXIT_MAP_EXISTS = 5
+EXIT_MAP_CORRUPT = 6
+EXIT_TOO_LARGE = 7
+
+_EXIT_CODES = ((MapNotFound, EXIT_MAP_NOT_FOUND), (MapExists, EXIT_MAP_EXISTS), (MapCorrupt, EXIT_MAP_CORRUPT),
+               (TooLarge, EXIT_TOO_LARGE), (InvalidInput, EXIT_INVALID_INPUT), (LidiaError, EXIT_FAILURE))  # fmt: skip
 
 app = typer.Typer(
     name="lidia",
@@ -31,17 +44,25 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+ingest_app = typer.Typer(help="Bring a map into the store: a COLMAP model or a point file, with an optional mesh.",
+                         no_args_is_help=True)  # fmt: skip
+maps_app = typer.Typer(help="List, show and remove stored maps.", no_args_is_help=True)
+app.add_typer(ingest_app, name="ingest")
+app.add_typer(maps_app, name="maps")
 
 
 @app.callback()
 def _root() -> None:
-    """LIDIA: illumination-aware localization-quality prediction. Exit codes: 0 ok, 1 failure, 2 usage,
-    3 invalid input, 4 unknown map."""
+    """LIDIA: illumination-aware localization-quality prediction.
+
+    Exit codes: 0 ok, 1 failure, 2 usage, 3 invalid input, 4 unknown map, 5 name taken, 6 corrupted map,
+    7 over a size limit.
+    """
 
 
 def fail(message: str, code: int) -> None:
     """Print one line on stderr and exit with ``code``."""
-    typer.echo(f"lidia: error: {message}", err=True)
+    typer.echo(f"lidia: error: {' '.join(str(message).split())}", err=True)
     raise typer.Exit(code)
 
 
@@ -49,31 +70,88 @@ F = TypeVar("F", bound=Callable)
 
 
 def translate_errors(command: F) -> F:
-    """Turn the core's errors into one line on stderr and the documented exit code."""
+    """Turn the core's errors into one line on stderr and the documented exit code; show warnings on stderr."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
-        try:
-            return command(*args, **kwargs)
-        except MapNotFound as exc:
-            fail(str(exc), EXIT_MAP_NOT_FOUND)
-        except InvalidInput as exc:
-            fail(str(exc), EXIT_INVALID_INPUT)
-        except LidiaError as exc:
-            fail(str(exc), EXIT_FAILURE)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                return command(*args, **kwargs)
+            except LidiaError as exc:
+                code = next(c for cls, c in _EXIT_CODES if isinstance(exc, cls))
+                fail(str(exc), code)
+            finally:
+                from lidia_core.ingest import IngestWarning
+
+                for w in caught:
+                    if issubclass(w.category, IngestWarning):
+                        typer.echo(f"lidia: warning: {w.message}", err=True)
 
     return wrapper  # type: ignore[return-value]
 
 
-def _float(value: float) -> float | None:
+StoreOption = Annotated[
+    Path | None, typer.Option("--store", help="Map store root (default $LIDIA_STORE or the user data dir).")
+]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON document on stdout.")]
+
+
+def _store(path: Path | None):
+    from lidia_core.store import MapStore
+    from lidia_service.settings import default_store_root
+
+    return MapStore(path if path is not None else default_store_root())
+
+
+def open_map(name: str, store: Path | None):
+    """A stored map by name; ``demo`` is the built-in demo map."""
+    if name == "demo":
+        from lidia_core.demo import demo_map
+
+        return demo_map()
+    return _store(store).load(name)
+
+
+def _jsonable(value):
     """JSON has no infinity: −inf (a rank-deficient log-det) travels as null."""
-    return float(value) if np.isfinite(value) else None
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
 
 
+def _echo_json(document) -> None:
+    typer.echo(json.dumps(document, indent=2, allow_nan=False, default=_jsonable))
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
+    """Write through a temporary file in the same directory, then rename over ``path``."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(
+        dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.", suffix=path.suffix
+    )
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# demo
+# ----------------------------------------------------------------------------------------------------------------
 @app.command()
 @translate_errors
 def demo(
-    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document instead of tables.")] = False,
+    as_json: JsonOption = False,
     n_poses: Annotated[int, typer.Option(min=1, max=10000, help="Poses on the ring around the spacecraft.")] = 24,
     n_directions: Annotated[
         int, typer.Option(min=1, max=200000, help="Fibonacci directions for the best view.")
@@ -99,22 +177,22 @@ def demo(
                 "sun": name,
                 "sun_direction": sun.direction.tolist(),
                 "ring": {
-                    "lidia_mean": _float(np.mean(result.lidia)),
-                    "fif_mean": _float(np.mean(result.fif)),
+                    "lidia_mean": _jsonable(float(np.mean(result.lidia))),
+                    "fif_mean": _jsonable(float(np.mean(result.fif))),
                     "n_fov_mean": float(np.mean(result.n_fov)),
                     "n_geo_mean": float(np.mean(result.n_geo)),
                     "n_lidia_mean": float(np.mean(result.n_lidia)),
-                    "lidia": [_float(q) for q in result.lidia],
-                    "fif": [_float(q) for q in result.fif],
+                    "lidia": [_jsonable(float(q)) for q in result.lidia],
+                    "fif": [_jsonable(float(q)) for q in result.fif],
                 },
                 "best_view": {
-                    name_: {
+                    predictor: {
                         "direction": choice.direction.tolist(),
                         "roll": choice.roll,
-                        "quality": _float(choice.quality),
+                        "quality": _jsonable(choice.quality),
                         "T_cw": choice.T_cw.tolist(),
                     }
-                    for name_, choice in view.best.items()
+                    for predictor, choice in view.best.items()
                 },
             }
         )
@@ -130,7 +208,7 @@ def demo(
         "suns": rows,
     }
     if as_json:
-        typer.echo(json.dumps(document, indent=2))
+        _echo_json(document)
         return
     _print_demo(document)
 
@@ -151,14 +229,9 @@ def _print_demo(doc: dict) -> None:
         r = row["ring"]
         ratio = r["lidia_mean"] / r["fif_mean"] if r["lidia_mean"] is not None and r["fif_mean"] else float("nan")
         ring.add_row(
-            row["sun"],
-            _fmt(r["lidia_mean"]),
-            _fmt(r["fif_mean"]),
-            f"{ratio:.2f}",
-            f"{r['n_fov_mean']:.0f}",
-            f"{r['n_geo_mean']:.0f}",
-            f"{r['n_lidia_mean']:.0f}",
-        )
+            row["sun"], _fmt(r["lidia_mean"]), _fmt(r["fif_mean"]), f"{ratio:.2f}",
+            f"{r['n_fov_mean']:.0f}", f"{r['n_geo_mean']:.0f}", f"{r['n_lidia_mean']:.0f}",
+        )  # fmt: skip
     console.print(ring)
     pos = ", ".join(f"{x:.1f}" for x in doc["best_view_position"])
     views = Table(title=f"Best of {doc['n_directions']} view directions at ({pos})")
@@ -167,12 +240,9 @@ def _print_demo(doc: dict) -> None:
     for row in doc["suns"]:
         b = row["best_view"]
         views.add_row(
-            row["sun"],
-            _vec(b["lidia"]["direction"]),
-            _fmt(b["lidia"]["quality"]),
-            _vec(b["fif"]["direction"]),
-            _fmt(b["fif"]["quality"]),
-        )
+            row["sun"], _vec(b["lidia"]["direction"]), _fmt(b["lidia"]["quality"]),
+            _vec(b["fif"]["direction"]), _fmt(b["fif"]["quality"]),
+        )  # fmt: skip
     console.print(views)
 
 
@@ -182,6 +252,309 @@ def _fmt(value: float | None) -> str:
 
 def _vec(v) -> str:
     return "(" + ", ".join(f"{x:+.2f}" for x in v) + ")"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# ingest
+# ----------------------------------------------------------------------------------------------------------------
+def _parse_transform(value: str | None):
+    """A 4 × 4 from a JSON file (nested lists) or 16 comma-separated numbers, row-major."""
+    if value is None:
+        return None
+    path = Path(value)
+    if path.is_file():
+        try:
+            matrix = json.loads(path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, ValueError) as exc:
+            raise InvalidInput(str(path), f"transform file is not JSON ({exc})") from None
+    else:
+        try:
+            numbers = [float(x) for x in value.split(",")]
+        except ValueError:
+            raise InvalidInput("--transform", "expected a JSON file or 16 comma-separated numbers") from None
+        if len(numbers) != 16:
+            raise InvalidInput("--transform", f"expected 16 numbers (a 4 × 4, row-major), got {len(numbers)}")
+        matrix = np.array(numbers).reshape(4, 4)
+    from lidia_core.ingest import check_similarity
+
+    return check_similarity(matrix)
+
+
+def _options(scale, transform, sigma, min_track_length=0, max_reprojection_error=None, delta=None, store=None):
+    from lidia_core.ingest import IngestOptions
+    from lidia_service.settings import Settings
+
+    return IngestOptions(
+        scale=scale,
+        transform=_parse_transform(transform),
+        sigma=sigma,
+        min_track_length=min_track_length,
+        max_reprojection_error=float("inf") if max_reprojection_error is None else max_reprojection_error,
+        consistency_delta=delta,
+        max_file_bytes=Settings().max_upload_bytes,
+    )
+
+
+def _report_ingest(name: str, manifest: dict, as_json: bool) -> None:
+    if as_json:
+        _echo_json(manifest)
+        return
+    c = manifest["counts"]
+    line = f"ingested {name!r}: {c['landmarks']} landmarks"
+    if manifest["has_mesh"]:
+        cons = manifest["consistency"]
+        line += (f", mesh of {c['mesh_faces']} faces; {100 * cons['share_within_delta']:.1f}% of landmarks within "
+                 f"{cons['delta_m']:.3g} m of the mesh")  # fmt: skip
+    else:
+        line += ", no mesh (no occlusion or shadows)"
+    typer.echo(line)
+
+
+NameOption = Annotated[str, typer.Option("--name", help="Map name: [a-z0-9][a-z0-9_-]{0,63}.")]
+MeshOption = Annotated[Path | None, typer.Option("--mesh", help="Scene mesh: PLY, OBJ, STL, GLB/glTF or OFF.")]
+ScaleOption = Annotated[float, typer.Option("--scale", help="Multiply landmarks and mesh by this (model units → m).")]
+TransformOption = Annotated[str | None, typer.Option("--transform", help="4 × 4 similarity taking the mesh into the map frame: a JSON file or 16 comma-separated numbers.")]  # fmt: skip
+SigmaOption = Annotated[float, typer.Option("--sigma", help="Bearing noise σ, radians.")]
+DeltaOption = Annotated[float | None, typer.Option("--delta", help="δ of the map/mesh consistency check, m (default 1% of the mesh diagonal).")]  # fmt: skip
+ReplaceOption = Annotated[bool, typer.Option("--replace", help="Overwrite a map of the same name.")]
+
+
+@ingest_app.command("colmap")
+@translate_errors
+def ingest_colmap_cmd(
+    model_dir: Annotated[Path, typer.Argument(help="COLMAP sparse model folder (text or binary).")],
+    name: NameOption,
+    mesh: MeshOption = None,
+    camera_id: Annotated[
+        int | None, typer.Option("--camera-id", help="Which COLMAP camera gives the intrinsics.")
+    ] = None,
+    camera: Annotated[Path | None, typer.Option("--camera", help="Camera JSON instead of a COLMAP camera.")] = None,
+    scale: ScaleOption = 1.0,
+    transform: TransformOption = None,
+    sigma: SigmaOption = 1.0,
+    min_track_length: Annotated[
+        int, typer.Option("--min-track-length", min=0, help="Drop points seen in fewer images.")
+    ] = 0,
+    max_reprojection_error: Annotated[
+        float | None, typer.Option("--max-reprojection-error", help="Drop points with a larger mean error, px.")
+    ] = None,  # fmt: skip
+    delta: DeltaOption = None,
+    replace: ReplaceOption = False,
+    store: StoreOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Ingest a COLMAP model (points3D as landmarks, a COLMAP camera or a camera JSON)."""
+    from lidia_core.ingest import ingest_colmap, read_camera_json
+    from lidia_core.store import check_name
+
+    check_name(name)
+    target = _store(store)
+    if target.exists(name) and not replace:
+        raise MapExists(f"a map named {name!r} already exists (use --replace to overwrite it)")
+    options = _options(scale, transform, sigma, min_track_length, max_reprojection_error, delta)
+    cam = read_camera_json(camera) if camera is not None else None
+    bundle = ingest_colmap(model_dir, mesh_path=mesh, camera=cam, camera_id=camera_id, options=options)
+    _report_ingest(name, target.save(name, bundle, replace=replace), as_json)
+
+
+@ingest_app.command("points")
+@translate_errors
+def ingest_points_cmd(
+    points: Annotated[Path, typer.Argument(help="Landmarks: PLY point cloud, .npy (L, 3) or CSV x,y,z[,id].")],
+    camera: Annotated[Path, typer.Option("--camera", help="Camera JSON: fx, fy, cx, cy, width, height (or K).")],
+    name: NameOption,
+    mesh: MeshOption = None,
+    scale: ScaleOption = 1.0,
+    transform: TransformOption = None,
+    sigma: SigmaOption = 1.0,
+    delta: DeltaOption = None,
+    replace: ReplaceOption = False,
+    store: StoreOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Ingest a point file and a camera, with an optional mesh."""
+    from lidia_core.ingest import ingest_points, read_camera_json
+    from lidia_core.store import check_name
+
+    check_name(name)
+    target = _store(store)
+    if target.exists(name) and not replace:
+        raise MapExists(f"a map named {name!r} already exists (use --replace to overwrite it)")
+    options = _options(scale, transform, sigma, delta=delta)
+    bundle = ingest_points(points, camera=read_camera_json(camera), mesh_path=mesh, options=options)
+    _report_ingest(name, target.save(name, bundle, replace=replace), as_json)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# maps
+# ----------------------------------------------------------------------------------------------------------------
+@maps_app.command("list")
+@translate_errors
+def maps_list(store: StoreOption = None, as_json: JsonOption = False) -> None:
+    """List stored maps; a corrupted entry is listed with its error."""
+    entries = _store(store).list()
+    if as_json:
+        _echo_json([
+            {"name": e.name, "ok": e.error is None, "error": e.error,
+             "counts": e.manifest["counts"] if e.manifest else None,
+             "has_mesh": e.manifest["has_mesh"] if e.manifest else None,
+             "created_at": e.manifest.get("created_at") if e.manifest else None}
+            for e in entries
+        ])  # fmt: skip
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="Stored maps (plus the built-in 'demo')")
+    for col in ("name", "landmarks", "mesh faces", "created", "status"):
+        table.add_column(col)
+    for e in entries:
+        if e.manifest:
+            c = e.manifest["counts"]
+            table.add_row(e.name, str(c["landmarks"]), str(c["mesh_faces"]) if e.manifest["has_mesh"] else "-",
+                          e.manifest.get("created_at", ""), "ok")  # fmt: skip
+        else:
+            table.add_row(e.name, "", "", "", f"[red]corrupted[/red]: {e.error}")
+    Console().print(table)
+    for e in entries:
+        if e.error:
+            typer.echo(f"lidia: warning: {e.error}", err=True)
+
+
+@maps_app.command("show")
+@translate_errors
+def maps_show(name: str, store: StoreOption = None) -> None:
+    """Print a map's manifest as JSON."""
+    if name == "demo":
+        _echo_json(open_map("demo", store).manifest)
+        return
+    _echo_json(_store(store).manifest(name))
+
+
+@maps_app.command("rm")
+@translate_errors
+def maps_rm(name: str, store: StoreOption = None) -> None:
+    """Remove a stored map."""
+    _store(store).delete(name)
+    typer.echo(f"removed {name!r}", err=True)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# score and best-view
+# ----------------------------------------------------------------------------------------------------------------
+def _read_json_file(path: Path):
+    from lidia_core.ingest import check_file
+    from lidia_service.settings import Settings
+
+    path = check_file(path, Settings().max_upload_bytes, "JSON")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise InvalidInput(str(path), f"not valid JSON ({exc})") from None
+
+
+@app.command("score")
+@translate_errors
+def score_cmd(
+    name: Annotated[str, typer.Argument(help="Map name (or 'demo').")],
+    poses: Annotated[Path, typer.Option("--poses", help="Poses: the wire JSON, CSV or NPZ.")],
+    lights: Annotated[
+        Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}); default: the poses file\'s.')
+    ] = None,  # fmt: skip
+    metric: Annotated[str | None, typer.Option(help="trace, logdet or min_eig.")] = None,
+    perturbation: Annotated[str | None, typer.Option(help="world (the paper's) or camera.")] = None,
+    camera_frame: Annotated[
+        str | None, typer.Option("--camera-frame", help="optical or body (CSV / NPZ poses).")
+    ] = None,
+    include_landmark_ids: Annotated[bool, typer.Option("--include-landmark-ids", help="Report P_LIDIA's ids.")] = False,
+    out: Annotated[Path | None, typer.Option("--out", help="Write results to FILE (.json, .csv or .npz).")] = None,
+    store: StoreOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Score a batch of poses on a map; a summary table on stderr, results to --out or stdout."""
+    from lidia_cli.files import read_lights_file, read_poses_file, write_results
+    from lidia_service.handlers import score_request
+    from lidia_service.schemas import QualityRequest
+
+    request_doc = read_poses_file(poses, camera_frame)
+    if lights is not None:
+        request_doc["lights"] = read_lights_file(lights)
+    for key, value in (("metric", metric), ("perturbation", perturbation)):
+        if value is not None:
+            request_doc[key] = value
+    if include_landmark_ids:
+        request_doc["include_landmark_ids"] = True
+    from lidia_service.schemas import parse_model
+
+    request = parse_model(QualityRequest, request_doc, str(poses))
+    stored = open_map(name, store)
+    response = score_request(stored, request)
+    _summary(response)
+    if out is not None:
+        _write_atomic(out, lambda tmp: write_results(response, tmp, out.suffix.lower()))
+        typer.echo(f"wrote {len(response.results)} results to {out}", err=True)
+    if as_json or out is None:
+        typer.echo(response.model_dump_json(indent=2))
+
+
+def _summary(response) -> None:
+    from rich.table import Table
+
+    values = {k: np.array([getattr(r, k) if getattr(r, k) is not None else -np.inf for r in response.results], float)
+              for k in ("lidia", "fif", "n_fov", "n_geo", "n_lidia")}  # fmt: skip
+    table = Table(title=f"{len(response.results)} poses on {response.map_id!r} ({response.options.metric})")
+    for col in ("", "min", "median", "max"):
+        table.add_column(col, justify="right")
+    for key, arr in values.items():
+        if arr.size:
+            table.add_row(key, f"{arr.min():.4g}", f"{np.median(arr):.4g}", f"{arr.max():.4g}")
+    console = _stderr_console()
+    console.print(table)
+    if not response.occlusion_modelled:
+        console.print("note: this map has no mesh: occlusion and cast shadows are not modelled")
+
+
+@app.command("best-view")
+@translate_errors
+def best_view_cmd(
+    name: Annotated[str, typer.Argument(help="Map name (or 'demo').")],
+    position: Annotated[str, typer.Option("--position", help="Camera position X,Y,Z in the map frame, metres.")],
+    lights: Annotated[Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}).')] = None,
+    directions: Annotated[int, typer.Option("--directions", min=1, max=1_000_000, help="Fibonacci directions.")] = 1000,
+    metric: Annotated[str, typer.Option(help="trace, logdet or min_eig.")] = "trace",
+    perturbation: Annotated[str, typer.Option(help="world or camera.")] = "world",
+    store: StoreOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """The best viewing direction from a position, under LIDIA and under FIF."""
+    from lidia_cli.files import read_lights_file
+    from lidia_service.handlers import best_view_request
+    from lidia_service.schemas import BestViewRequest, parse_model
+
+    try:
+        xyz = [float(v) for v in position.split(",")]
+    except ValueError:
+        raise InvalidInput("--position", f"expected X,Y,Z, got {position!r}") from None
+    if len(xyz) != 3:
+        raise InvalidInput("--position", f"expected three numbers X,Y,Z, got {len(xyz)}")
+    doc = {"position": dict(zip("xyz", xyz)), "lights": read_lights_file(lights) if lights else [],
+           "n_directions": directions, "metric": metric, "perturbation": perturbation}  # fmt: skip
+    request = parse_model(BestViewRequest, doc, "best-view")
+    response = best_view_request(open_map(name, store), request)
+    if as_json:
+        typer.echo(response.model_dump_json(indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"Best of {response.n_orientations} orientations at ({position}) on {response.map_id!r}")
+    for col in ("predictor", "quality", "looking along", "roll °", "ROS orientation (x, y, z, w)"):
+        table.add_column(col)
+    for predictor, choice in response.best.items():
+        o = choice.pose["orientation"]
+        table.add_row(predictor, _fmt(choice.quality), _vec(choice.direction), f"{choice.roll_deg:.0f}",
+                      _vec([o["x"], o["y"], o["z"], o["w"]]))  # fmt: skip
+    Console().print(table)
 
 
 def main() -> None:

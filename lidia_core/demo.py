@@ -87,3 +87,36 @@ def demo_ring(n_poses: int = 24, radius: float = 14.0, height: float = 4.0) -> n
 
 def demo_suns() -> dict[str, Sun]:
     return {name: Sun(direction) for name, direction in DEMO_SUNS.items()}
+
+
+def demo_map():
+    """The built-in demo as a :class:`~lidia_core.store.StoredMap` named ``demo`` (with per-landmark normals)."""
+    import trimesh
+
+    from lidia_core.ingest import consistency
+    from lidia_core.store import StoredMap
+
+    demo = demo_scene()
+    clean = trimesh.Trimesh(demo.scene.vertices, demo.scene.faces, process=False)
+    figures, normals = consistency(demo.landmarks.points, clean, 1e-6 * demo.scene.diameter + 1e-9)
+    manifest = {
+        "format": "lidia.map",
+        "name": "demo",
+        "builtin": True,
+        "units": {"length": "metre", "angle": "radian"},
+        "sigma": demo.landmarks.sigma,
+        "camera": demo.camera.to_dict(),
+        "has_mesh": True,
+        "has_normals": True,
+        "counts": {
+            "landmarks": len(demo.landmarks),
+            "mesh_vertices": len(demo.scene.vertices),
+            "mesh_faces": demo.scene.n_faces,
+        },
+        "map_checksum": demo.landmarks.checksum,
+        "mesh_checksum": demo.scene.checksum,
+        "sources": {"kind": "builtin", "seed": DEMO_SEED},
+        "consistency": figures,
+        "notes": [],
+    }
+    return StoredMap("demo", demo.landmarks, demo.camera, demo.scene, normals, manifest)

@@ -1,0 +1,166 @@
+"""Pose, light and result files of the CLI, turned into (and out of) the service's wire format.
+
+Poses files, by extension:
+
+- ``.json``: a request object with at least ``poses`` (and optionally ``camera_frame``, ``lights``, options);
+- ``.csv``: a header and one pose per row, either ROS ``x,y,z,qx,qy,qz,qw`` (T_wc) or COLMAP
+  ``qw,qx,qy,qz,tx,ty,tz`` (T_cw); other columns are refused;
+- ``.npz``: exactly one of ``T_cw`` (B, 4, 4), ``T_wc`` (B, 4, 4), or ``q_cw`` (B, 4: w, x, y, z) with ``t_cw`` (B, 3).
+
+Results, by extension of ``--out``: ``.json`` (the response document), ``.csv`` (a row per pose), ``.npz``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from lidia_core import InvalidInput
+from lidia_core.geometry import invert_pose
+from lidia_core.ingest import check_file
+from lidia_service.settings import Settings
+
+ROS_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+COLMAP_COLUMNS = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
+
+
+def _check(path: Path) -> Path:
+    return check_file(path, Settings().max_upload_bytes, "input")
+
+
+def _json(path: Path):
+    try:
+        return json.loads(_check(path).read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise InvalidInput(str(path), f"not valid JSON ({exc})") from None
+
+
+def read_poses_file(path: Path, camera_frame: str | None = None) -> dict:
+    """A request document (a dict in the wire format) holding the poses of ``path``."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".json":
+        doc = _json(path)
+        if not isinstance(doc, dict) or "poses" not in doc:
+            raise InvalidInput(str(path), 'a poses file is a JSON object with "poses"')
+        if camera_frame is not None:
+            if "camera_frame" in doc and doc["camera_frame"] != camera_frame:
+                raise InvalidInput(
+                    str(path), f"camera_frame {doc['camera_frame']!r} conflicts with --camera-frame {camera_frame}"
+                )
+            doc["camera_frame"] = camera_frame
+        return doc
+    if suffix == ".csv":
+        poses = _poses_from_csv(path)
+    elif suffix == ".npz":
+        poses = _poses_from_npz(path)
+    else:
+        raise InvalidInput(str(path), f"unsupported poses file type {suffix!r} (use .json, .csv or .npz)")
+    return {"poses": poses, "camera_frame": camera_frame or "optical"}
+
+
+def _poses_from_csv(path: Path) -> list[dict]:
+    try:
+        text = _check(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise InvalidInput(str(path), "not a text file") from None
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows:
+        raise InvalidInput(str(path), "empty")
+    header = tuple(c.strip() for c in rows[0])
+    if set(header) == set(ROS_COLUMNS) and len(header) == 7:
+        kind = "ros"
+    elif set(header) == set(COLMAP_COLUMNS) and len(header) == 7:
+        kind = "colmap"
+    else:
+        raise InvalidInput(
+            f"{path}:1",
+            f"header must name {','.join(ROS_COLUMNS)} (ROS T_wc) or {','.join(COLMAP_COLUMNS)} (COLMAP T_cw)",
+        )
+    poses = []
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or not any(c.strip() for c in row):
+            continue
+        if len(row) != 7:
+            raise InvalidInput(f"{path}:{lineno}", f"expected 7 columns, got {len(row)}")
+        try:
+            v = dict(zip(header, (float(c) for c in row)))
+        except ValueError:
+            raise InvalidInput(f"{path}:{lineno}", "not a number") from None
+        if kind == "ros":
+            poses.append({"position": {"x": v["x"], "y": v["y"], "z": v["z"]},
+                          "orientation": {"x": v["qx"], "y": v["qy"], "z": v["qz"], "w": v["qw"]}})  # fmt: skip
+        else:
+            poses.append({"q_cw": [v["qw"], v["qx"], v["qy"], v["qz"]], "t_cw": [v["tx"], v["ty"], v["tz"]]})
+    return poses
+
+
+def _poses_from_npz(path: Path) -> list[dict]:
+    try:
+        with np.load(_check(path), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (ValueError, OSError, EOFError) as exc:
+        raise InvalidInput(str(path), f"not a readable .npz file ({exc})") from None
+    forms = [k for k in ("T_cw", "T_wc", "q_cw") if k in arrays]
+    extra = sorted(set(arrays) - {"T_cw", "T_wc", "q_cw", "t_cw"})
+    if len(forms) != 1 or extra or (("t_cw" in arrays) != (forms == ["q_cw"])):
+        raise InvalidInput(str(path), f"expected exactly one of T_cw, T_wc or q_cw + t_cw; found {sorted(arrays)}")
+    form = forms[0]
+    if form == "q_cw":
+        q, t = np.asarray(arrays["q_cw"], float), np.asarray(arrays["t_cw"], float)
+        if q.ndim != 2 or q.shape[1] != 4 or t.shape != (q.shape[0], 3):
+            raise InvalidInput(f"{path}: q_cw", f"expected q_cw (B, 4) and t_cw (B, 3), got {q.shape} and {t.shape}")
+        return [{"q_cw": qi.tolist(), "t_cw": ti.tolist()} for qi, ti in zip(q, t)]
+    T = np.asarray(arrays[form], float)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise InvalidInput(f"{path}: {form}", f"expected (B, 4, 4), got {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise InvalidInput(f"{path}: {form}", "contains non-finite values")
+    if form == "T_wc":
+        if np.any(np.abs(T[:, 3] - (0.0, 0.0, 0.0, 1.0)) > 0):
+            raise InvalidInput(f"{path}: T_wc", "the last row of each pose must be [0, 0, 0, 1]")
+        T = invert_pose(T)
+    return [{"T_cw": Ti.tolist()} for Ti in T]
+
+
+def read_lights_file(path: Path) -> list:
+    """The ``lights`` list of a lights file (a JSON object with ``lights``, or a bare list)."""
+    doc = _json(Path(path))
+    if isinstance(doc, dict) and "lights" in doc:
+        return doc["lights"]
+    if isinstance(doc, list):
+        return doc
+    raise InvalidInput(str(path), 'a lights file is a JSON object with "lights"')
+
+
+def write_results(response, path: Path, suffix: str) -> None:
+    """Write a QualityResponse as JSON, CSV or NPZ (by ``suffix``) to ``path``."""
+    results = response.results
+    if suffix == ".json":
+        Path(path).write_text(response.model_dump_json(indent=2), encoding="utf-8")
+    elif suffix == ".csv":
+        with open(path, "w", newline="", encoding="utf-8") as fh:
+            writer = csv.writer(fh)
+            ids = response.options.include_landmark_ids
+            writer.writerow(["index", "lidia", "fif", "n_fov", "n_geo", "n_lidia"] + (["landmark_ids"] if ids else []))
+            for i, r in enumerate(results):
+                row = [i, _num(r.lidia), _num(r.fif), r.n_fov, r.n_geo, r.n_lidia]
+                writer.writerow(row + ([" ".join(map(str, r.landmark_ids or []))] if ids else []))
+    elif suffix == ".npz":
+        arrays = {
+            "lidia": np.array([_num(r.lidia) for r in results], float),
+            "fif": np.array([_num(r.fif) for r in results], float),
+            **{k: np.array([getattr(r, k) for r in results], np.int64) for k in ("n_fov", "n_geo", "n_lidia")},
+        }
+        with open(path, "wb") as fh:
+            np.savez(fh, **arrays)
+    else:
+        raise InvalidInput("--out", f"unsupported result file type {suffix!r} (use .json, .csv or .npz)")
+
+
+def _num(value: float | None) -> float:
+    return -np.inf if value is None else value

@@ -1,0 +1,489 @@
+"""Reading maps from the outside world: COLMAP models, point files, meshes, camera files.
+
+Frames and units: everything returned is in the *map* frame after ``scale`` (so metres when the scale is right).
+The optional ``transform`` (4 × 4, a similarity) takes mesh coordinates into the map's coordinates, in the map's
+own units; then ``scale`` multiplies landmarks and mesh alike.
+
+Every failure raises :class:`~lidia_core.errors.InvalidInput` (or :class:`~lidia_core.errors.TooLarge`) whose
+field names the file, and where it can, the field or line inside it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lidia_core.errors import InvalidInput, TooLarge
+from lidia_core.geometry import Camera, as_finite_array
+from lidia_core.landmarks import LandmarkMap
+from lidia_core.raycast import Scene
+from lidia_core.store import MapBundle
+
+#: Default limit on the size of one input file.
+MAX_FILE_BYTES = 2 << 30
+
+#: Below this share of landmarks within δ of the mesh, ingest warns that map and mesh look misaligned.
+LOW_CONSISTENCY_SHARE = 0.5
+
+#: Default δ of the consistency check, relative to the mesh's bounding-box diagonal.
+CONSISTENCY_DELTA_REL = 0.01
+
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".glb", ".gltf", ".off")
+POINT_SUFFIXES = (".ply", ".npy", ".csv")
+
+
+class IngestWarning(UserWarning):
+    """Something the user should know about a map that is still ingested (distortion ignored, low consistency)."""
+
+
+@dataclass(frozen=True)
+class IngestOptions:
+    """Options of every ingest.
+
+    scale                  : multiplies landmarks and mesh (model units → metres), > 0
+    transform              : (4, 4) similarity taking the mesh into the map's frame, or None
+    sigma                  : bearing noise of the map, radians
+    min_track_length       : COLMAP only: drop points seen in fewer images
+    max_reprojection_error : COLMAP only: drop points with a larger mean reprojection error, pixels
+    consistency_delta      : δ of the map/mesh consistency check, metres; None = 1 % of the mesh's diagonal
+    max_file_bytes         : refuse larger input files
+    """
+
+    scale: float = 1.0
+    transform: np.ndarray | None = None
+    sigma: float = 1.0
+    min_track_length: int = 0
+    max_reprojection_error: float = math.inf
+    consistency_delta: float | None = None
+    max_file_bytes: int = MAX_FILE_BYTES
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.scale, (int, float)) and math.isfinite(self.scale) and self.scale > 0):
+            raise InvalidInput("scale", f"must be a positive number, got {self.scale!r}")
+        if self.transform is not None:
+            object.__setattr__(self, "transform", check_similarity(self.transform))
+        if not (isinstance(self.min_track_length, int) and self.min_track_length >= 0):
+            raise InvalidInput("min_track_length", f"must be a non-negative integer, got {self.min_track_length!r}")
+        if not (isinstance(self.max_reprojection_error, (int, float)) and self.max_reprojection_error > 0):
+            raise InvalidInput("max_reprojection_error", f"must be positive, got {self.max_reprojection_error!r}")
+        if self.consistency_delta is not None and not (
+            isinstance(self.consistency_delta, (int, float)) and self.consistency_delta > 0
+        ):
+            raise InvalidInput(
+                "consistency_delta", f"must be a positive number of metres, got {self.consistency_delta!r}"
+            )
+
+
+def check_similarity(transform) -> np.ndarray:
+    """A 4 × 4 similarity (rotation × positive uniform scale, translation, last row 0 0 0 1), ``(4, 4) float64``."""
+    T = as_finite_array(transform, "transform", (4, 4))
+    if np.any(T[3] != (0.0, 0.0, 0.0, 1.0)):
+        raise InvalidInput("transform", "the last row must be [0, 0, 0, 1]")
+    A = T[:3, :3]
+    s2 = np.trace(A.T @ A) / 3.0
+    if not (s2 > 0 and np.allclose(A.T @ A, s2 * np.eye(3), rtol=1e-6, atol=1e-9 * s2) and np.linalg.det(A) > 0):
+        raise InvalidInput("transform", "must be a rotation times a positive uniform scale (a similarity)")
+    return T
+
+
+def check_file(path: str | os.PathLike, max_bytes: int, what: str) -> Path:
+    """An existing regular file no larger than ``max_bytes``, else InvalidInput / TooLarge naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise InvalidInput(str(path), f"{what} file does not exist")
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise TooLarge(f"{path}: {what} file is {size} bytes, over the limit of {max_bytes}")
+    if size == 0:
+        raise InvalidInput(str(path), f"{what} file is empty")
+    return path
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Cameras
+# ----------------------------------------------------------------------------------------------------------------
+def _prefixed(path: Path, exc: InvalidInput) -> InvalidInput:
+    return InvalidInput(f"{path}: {exc.field}", str(exc).split(": ", 1)[-1])
+
+
+def camera_from_dict(spec: dict, source: str = "camera") -> Camera:
+    """A Camera from ``{"fx","fy","cx","cy","width","height"}`` or ``{"K": 3 × 3, "width", "height"}``."""
+    if not isinstance(spec, dict):
+        raise InvalidInput(source, "a camera is a JSON object")
+    known = {"fx", "fy", "cx", "cy", "width", "height", "K", "model"}
+    unknown = sorted(set(spec) - known)
+    if unknown:
+        raise InvalidInput(f"{source}.{unknown[0]}", "unknown camera field")
+    for key in ("width", "height"):
+        if key not in spec:
+            raise InvalidInput(f"{source}.{key}", "missing")
+    if "K" in spec:
+        if any(k in spec for k in ("fx", "fy", "cx", "cy")):
+            raise InvalidInput(source, "give either K or fx, fy, cx, cy, not both")
+        return Camera.from_K(spec["K"], spec["width"], spec["height"])
+    for key in ("fx", "fy", "cx", "cy"):
+        if key not in spec:
+            raise InvalidInput(f"{source}.{key}", "missing")
+    return Camera(spec["fx"], spec["fy"], spec["cx"], spec["cy"], spec["width"], spec["height"])
+
+
+def read_camera_json(path: str | os.PathLike, max_bytes: int = 1 << 20) -> Camera:
+    """A Camera from a JSON file (see :func:`camera_from_dict`)."""
+    path = check_file(path, max_bytes, "camera")
+    try:
+        spec = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise InvalidInput(str(path), f"not valid JSON ({exc})") from None
+    try:
+        return camera_from_dict(spec)
+    except InvalidInput as exc:
+        raise _prefixed(path, exc) from None
+
+
+def camera_from_colmap(cam) -> tuple[Camera, list[str]]:
+    """A pinhole Camera from a pycolmap camera, with warnings for models whose distortion is dropped."""
+    notes = []
+    model = cam.model.name
+    if model not in ("PINHOLE", "SIMPLE_PINHOLE"):
+        notes.append(
+            f"COLMAP camera {cam.camera_id} is {model}: its distortion is ignored (pinhole fx, fy, cx, cy used)"
+        )
+    camera = Camera(
+        float(cam.focal_length_x), float(cam.focal_length_y), float(cam.principal_point_x),
+        float(cam.principal_point_y), int(cam.width), int(cam.height),
+    )  # fmt: skip
+    return camera, notes
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# COLMAP models
+# ----------------------------------------------------------------------------------------------------------------
+#: (file, smallest record in bytes) of COLMAP's binary model, for a sanity check of the counts in the headers.
+_BINARY_MIN_RECORD = {"cameras.bin": 24, "images.bin": 64, "points3D.bin": 51}
+
+
+def _check_binary_headers(model_dir: Path) -> None:
+    """Refuse binary files whose record count cannot fit in the file (truncated or garbage), before pycolmap
+    would try to allocate for it."""
+    for name, record in _BINARY_MIN_RECORD.items():
+        path = model_dir / name
+        size = path.stat().st_size
+        if size < 8:
+            raise InvalidInput(str(path), "truncated: shorter than its header")
+        with open(path, "rb") as fh:
+            (count,) = struct.unpack("<Q", fh.read(8))
+        if count * record > size - 8:
+            raise InvalidInput(str(path), f"truncated or not a COLMAP file: header says {count} records")
+
+
+@dataclass(frozen=True, eq=False)
+class ColmapModel:
+    """Landmarks and cameras read from a COLMAP sparse model.
+
+    points : (L, 3) float64, model frame and units; ids : (L,) int64 point3D ids
+    track_lengths : (L,) int64; errors : (L,) float64 mean reprojection errors, pixels
+    """
+
+    points: np.ndarray
+    ids: np.ndarray
+    track_lengths: np.ndarray
+    errors: np.ndarray
+    cameras: dict
+    n_images: int
+    n_points_total: int
+    notes: list[str] = field(default_factory=list)
+
+
+def read_colmap(model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -> ColmapModel:
+    """Read a COLMAP sparse model folder, text or binary, with pycolmap."""
+    model_dir = Path(model_dir)
+    if not model_dir.is_dir():
+        raise InvalidInput(str(model_dir), "COLMAP model folder does not exist")
+    kinds = [
+        k for k in ("bin", "txt") if all((model_dir / f"{f}.{k}").is_file() for f in ("cameras", "images", "points3D"))
+    ]
+    if not kinds:
+        missing = [
+            f"{f}.bin|txt"
+            for f in ("cameras", "images", "points3D")
+            if not any((model_dir / f"{f}.{k}").is_file() for k in ("bin", "txt"))
+        ]
+        raise InvalidInput(
+            str(model_dir / (missing[0] if missing else "cameras.bin")),
+            "missing from the COLMAP model (need cameras, images and points3D, all .bin or all .txt)",
+        )
+    kind = kinds[0]
+    for f in ("cameras", "images", "points3D"):
+        check_file(model_dir / f"{f}.{kind}", max_file_bytes, "COLMAP")
+    if kind == "bin":
+        _check_binary_headers(model_dir)
+    try:
+        import pycolmap
+    except ImportError as exc:  # pragma: no cover - a declared dependency
+        raise InvalidInput("pycolmap", "pycolmap is needed to read COLMAP models") from exc
+    try:
+        recon = pycolmap.Reconstruction(str(model_dir))
+    except Exception as exc:  # pycolmap raises ValueError, IndexError, RuntimeError on malformed files
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InvalidInput(str(model_dir), f"malformed COLMAP {kind} model: {message}") from None
+    items = list(recon.points3D.items())
+    if not items:
+        raise InvalidInput(str(model_dir / f"points3D.{kind}"), "the model has no 3D points")
+    ids = np.array([pid for pid, _ in items], dtype=np.int64)
+    points = np.array([p.xyz for _, p in items], dtype=np.float64)
+    errors = np.array([p.error for _, p in items], dtype=np.float64)
+    tracks = np.array([p.track.length() for _, p in items], dtype=np.int64)
+    if not np.all(np.isfinite(points)):
+        raise InvalidInput(str(model_dir / f"points3D.{kind}"), "contains non-finite coordinates")
+    return ColmapModel(points, ids, tracks, errors, dict(recon.cameras), recon.num_images(), len(items))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Point files and meshes
+# ----------------------------------------------------------------------------------------------------------------
+def read_points(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -> tuple[np.ndarray, np.ndarray | None]:
+    """Landmarks from a PLY point cloud, a ``.npy`` (L, 3) array or a CSV ``x,y,z[,id]`` (optional header).
+
+    returns : points (L, 3) float64, ids (L,) int64 or None
+    """
+    path = check_file(path, max_file_bytes, "points")
+    suffix = path.suffix.lower()
+    ids = None
+    if suffix == ".npy":
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise InvalidInput(str(path), f"not a readable .npy array ({exc})") from None
+        if arr.ndim != 2 or arr.shape[1] != 3:
+            raise InvalidInput(str(path), f"expected an (L, 3) array, got shape {arr.shape}")
+        if not np.issubdtype(arr.dtype, np.number):
+            raise InvalidInput(str(path), f"expected numbers, got dtype {arr.dtype}")
+        points = arr.astype(np.float64)
+    elif suffix == ".csv":
+        points, ids = _read_csv(path)
+    elif suffix == ".ply":
+        points = _load_trimesh(path, "points").vertices
+        points = np.asarray(points, dtype=np.float64)
+    else:
+        raise InvalidInput(str(path), f"unsupported point file type {suffix!r} (use {', '.join(POINT_SUFFIXES)})")
+    if points.shape[0] == 0:
+        raise InvalidInput(str(path), "no points")
+    bad = np.flatnonzero(~np.all(np.isfinite(points), axis=1))
+    if bad.size:
+        raise InvalidInput(str(path), f"point {bad[0]} has a non-finite coordinate")
+    return points, ids
+
+
+def _read_csv(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError:
+        raise InvalidInput(str(path), "not a text file") from None
+    rows, ncols, start = [], None, 0
+    if lines and any(c.isalpha() for c in lines[0].replace("nan", "").replace("inf", "")):
+        start = 1  # a header line
+    for lineno, line in enumerate(lines[start:], start=start + 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if len(cells) not in (3, 4):
+            raise InvalidInput(f"{path}:{lineno}", f"expected 3 or 4 columns (x,y,z[,id]), got {len(cells)}")
+        if ncols is None:
+            ncols = len(cells)
+        elif len(cells) != ncols:
+            raise InvalidInput(f"{path}:{lineno}", f"expected {ncols} columns like the first row, got {len(cells)}")
+        try:
+            values = [float(c) for c in cells]
+        except ValueError:
+            raise InvalidInput(f"{path}:{lineno}", f"not a number in {line.strip()!r}") from None
+        if not all(math.isfinite(v) for v in values):
+            raise InvalidInput(f"{path}:{lineno}", "non-finite coordinate")
+        rows.append(values)
+    if not rows:
+        raise InvalidInput(str(path), "no points")
+    table = np.array(rows)
+    ids = None
+    if table.shape[1] == 4:
+        if np.any(table[:, 3] != np.round(table[:, 3])):
+            raise InvalidInput(str(path), "the id column must hold integers")
+        ids = table[:, 3].astype(np.int64)
+    return table[:, :3], ids
+
+
+def _load_trimesh(path: Path, what: str):
+    import trimesh
+
+    try:
+        loaded = trimesh.load(str(path), file_type=path.suffix.lower().lstrip("."), process=False)
+    except Exception as exc:  # trimesh raises many kinds on malformed files
+        raise InvalidInput(str(path), f"not a readable {what} file ({type(exc).__name__}: {exc})") from None
+    return loaded
+
+
+def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES):
+    """A triangle mesh from any format trimesh reads; multi-part scenes are flattened with their transforms.
+
+    returns : ``trimesh.Trimesh`` (not yet cleaned of degenerate faces: :class:`Scene` does that)
+    """
+    import trimesh
+
+    path = check_file(path, max_file_bytes, "mesh")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InvalidInput(str(path), f"unsupported mesh type {path.suffix!r} (use {', '.join(MESH_SUFFIXES)})")
+    loaded = _load_trimesh(path, "mesh")
+    if isinstance(loaded, trimesh.Scene):
+        meshes = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+        loaded = trimesh.util.concatenate(meshes) if meshes else None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise InvalidInput(str(path), "contains no triangles")
+    if not np.all(np.isfinite(loaded.vertices)):
+        raise InvalidInput(str(path), "has non-finite vertex coordinates")
+    return loaded
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Putting a map together
+# ----------------------------------------------------------------------------------------------------------------
+def consistency(points: np.ndarray, mesh, delta: float) -> tuple[dict, np.ndarray]:
+    """How well the landmarks sit on the mesh, and the nearest face's normal at each landmark.
+
+    points  : (L, 3) float64; mesh : trimesh.Trimesh (map frame, metres); delta : metres
+    returns : figures {delta_m, share_within_delta, median_distance_m, ...}, normals (L, 3) float64 unit
+    """
+    import trimesh
+
+    _, distance, triangle = trimesh.proximity.closest_point(mesh, points)
+    normals = np.asarray(mesh.face_normals)[triangle]
+    figures = {
+        "delta_m": float(delta),
+        "share_within_delta": float(np.mean(distance <= delta)),
+        "median_distance_m": float(np.median(distance)),
+        "p90_distance_m": float(np.quantile(distance, 0.9)),
+        "landmarks_bbox": np.stack([points.min(axis=0), points.max(axis=0)]).tolist(),
+        "mesh_bbox": np.asarray(mesh.bounds).tolist(),
+    }
+    return figures, normals
+
+
+def build_bundle(
+    points: np.ndarray,
+    ids: np.ndarray | None,
+    camera: Camera,
+    mesh,
+    options: IngestOptions,
+    sources: dict,
+    notes: list[str] | None = None,
+) -> MapBundle:
+    """Apply transform and scale, check map/mesh consistency, and assemble what the store keeps.
+
+    points : (L, 3) float64 in the map's units; mesh : trimesh.Trimesh in the mesh's own frame, or None
+    """
+    import trimesh
+
+    notes = list(notes or [])
+    points = np.asarray(points, dtype=np.float64) * options.scale
+    landmarks = LandmarkMap(points, ids, options.sigma)
+    scene = normals = None
+    figures: dict = {"landmarks_bbox": np.stack([points.min(axis=0), points.max(axis=0)]).tolist()}
+    if mesh is not None:
+        vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        if options.transform is not None:
+            vertices = vertices @ options.transform[:3, :3].T + options.transform[:3, 3]
+        vertices = vertices * options.scale
+        scene = Scene(vertices, np.asarray(mesh.faces))
+        if scene.n_degenerate_dropped:
+            notes.append(f"dropped {scene.n_degenerate_dropped} degenerate mesh faces")
+        clean = trimesh.Trimesh(scene.vertices, scene.faces, process=False)
+        delta = options.consistency_delta or CONSISTENCY_DELTA_REL * scene.diameter
+        figures, normals = consistency(landmarks.points, clean, delta)
+        if figures["share_within_delta"] < LOW_CONSISTENCY_SHARE:
+            notes.append(
+                f"only {100 * figures['share_within_delta']:.1f}% of landmarks lie within {delta:.3g} m of the mesh: "
+                "map and mesh look misaligned (check --scale and --transform)"
+            )
+    else:
+        notes.append("no mesh: occlusion and cast shadows cannot be modelled for this map")
+    for note in notes:
+        warnings.warn(note, IngestWarning, stacklevel=2)
+    info = {
+        "sources": sources,
+        "options": {
+            "scale": options.scale,
+            "transform": options.transform.tolist() if options.transform is not None else None,
+            "min_track_length": options.min_track_length,
+            "max_reprojection_error": None
+            if math.isinf(options.max_reprojection_error)
+            else options.max_reprojection_error,
+        },
+        "consistency": figures,
+        "notes": notes,
+    }
+    return MapBundle(landmarks=landmarks, camera=camera, scene=scene, normals=normals, info=info)
+
+
+def _source(path: Path) -> dict:
+    from lidia_core.store import _sha256
+
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.is_file())
+        return {"path": str(path), "files": {p.name: _sha256(p) for p in files}}
+    return {"path": str(path), "sha256": _sha256(path)}
+
+
+def ingest_colmap(
+    model_dir: str | os.PathLike,
+    *,
+    mesh_path: str | os.PathLike | None = None,
+    camera: Camera | None = None,
+    camera_id: int | None = None,
+    options: IngestOptions = IngestOptions(),
+) -> MapBundle:
+    """A map from a COLMAP model: its points3D (filtered) and one of its cameras, or ``camera``."""
+    model = read_colmap(model_dir, options.max_file_bytes)
+    notes = []
+    keep = (model.track_lengths >= options.min_track_length) & (model.errors <= options.max_reprojection_error)
+    if not keep.any():
+        raise InvalidInput(
+            "filters", f"no point of {model.n_points_total} passes --min-track-length / --max-reprojection-error"
+        )
+    if not keep.all():
+        notes.append(
+            f"kept {int(keep.sum())} of {model.n_points_total} points after the track-length and error filters"
+        )
+    if camera is None:
+        if camera_id is None:
+            if len(model.cameras) != 1:
+                raise InvalidInput("camera_id", f"the model has {len(model.cameras)} cameras: choose one with its id")
+            camera_id = next(iter(model.cameras))
+        if camera_id not in model.cameras:
+            raise InvalidInput("camera_id", f"no camera {camera_id} in the model (have {sorted(model.cameras)})")
+        camera, cam_notes = camera_from_colmap(model.cameras[camera_id])
+        notes += cam_notes
+    elif camera_id is not None:
+        raise InvalidInput("camera", "give either a camera id or a camera file, not both")
+    mesh = read_mesh(mesh_path, options.max_file_bytes) if mesh_path is not None else None
+    sources = {"kind": "colmap", "landmarks": _source(Path(model_dir)), "camera_id": camera_id,
+               "mesh": _source(Path(mesh_path)) if mesh_path is not None else None}  # fmt: skip
+    return build_bundle(model.points[keep], model.ids[keep], camera, mesh, options, sources, notes)
+
+
+def ingest_points(
+    points_path: str | os.PathLike,
+    *,
+    camera: Camera,
+    mesh_path: str | os.PathLike | None = None,
+    options: IngestOptions = IngestOptions(),
+) -> MapBundle:
+    """A map from a point file (PLY, NPY, CSV) and a camera."""
+    points, ids = read_points(points_path, options.max_file_bytes)
+    mesh = read_mesh(mesh_path, options.max_file_bytes) if mesh_path is not None else None
+    sources = {"kind": "points", "landmarks": _source(Path(points_path)),
+               "mesh": _source(Path(mesh_path)) if mesh_path is not None else None}  # fmt: skip
+    return build_bundle(points, ids, camera, mesh, options, sources)

@@ -1,0 +1,290 @@
+"""The durable map store: one directory per map, a JSON manifest and compact binary arrays.
+
+Layout under the store root::
+
+    maps/<name>/manifest.json         format version, sources, counts, units, checksums, consistency, camera
+    maps/<name>/landmarks.npy         (L, 3) <f8  world frame, metres
+    maps/<name>/landmark_ids.npy      (L,)   <i8
+    maps/<name>/mesh_vertices.npy     (V, 3) <f8  (only with a mesh)
+    maps/<name>/mesh_faces.npy        (F, 3) <i4 or <i8
+    maps/<name>/landmark_normals.npy  (L, 3) <f8  (only with a mesh)
+    .staging/                         maps being written; .trash/: maps being replaced or removed
+
+A map is written completely under ``.staging`` (files fsynced), then renamed into ``maps/`` in one step, so no
+reader ever sees half a map. Names are slugs ``[a-z0-9][a-z0-9_-]{0,63}``; anything else is refused before it
+reaches the filesystem. ``demo`` is reserved for the built-in demo map.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import threading
+import uuid
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from lidia_core.errors import InvalidInput, MapCorrupt, MapExists, MapNotFound
+from lidia_core.geometry import Camera
+from lidia_core.landmarks import LandmarkMap
+from lidia_core.raycast import Scene
+
+FORMAT = "lidia.map"
+FORMAT_VERSION = 1
+SLUG = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}\Z")
+RESERVED_NAMES = frozenset({"demo"})
+
+_ARRAY_FILES = ("landmarks.npy", "landmark_ids.npy", "mesh_vertices.npy", "mesh_faces.npy", "landmark_normals.npy")
+
+
+def check_name(name: str) -> str:
+    """Return ``name`` if it is a valid map name (a slug), else raise InvalidInput."""
+    if not isinstance(name, str) or not SLUG.match(name):
+        raise InvalidInput("name", f"map names match [a-z0-9][a-z0-9_-]{{0,63}}; got {name!r}")
+    return name
+
+
+@dataclass(frozen=True, eq=False)
+class MapBundle:
+    """Everything a map holds, ready to be stored: what ingest produces.
+
+    normals : (L, 3) float64 unit surface normals at the landmarks (nearest mesh face), or None without a mesh
+    info    : manifest entries describing where it came from (sources, options, consistency figures)
+    """
+
+    landmarks: LandmarkMap
+    camera: Camera
+    scene: Scene | None
+    normals: np.ndarray | None
+    info: dict
+
+
+@dataclass(frozen=True, eq=False)
+class StoredMap:
+    """A map read back from the store."""
+
+    name: str
+    landmarks: LandmarkMap
+    camera: Camera
+    scene: Scene | None
+    normals: np.ndarray | None
+    manifest: dict
+
+    @property
+    def checksum(self) -> str:
+        return self.manifest["map_checksum"]
+
+
+@dataclass(frozen=True)
+class MapEntry:
+    """One line of a store listing: a readable manifest, or the reason it cannot be read."""
+
+    name: str
+    manifest: dict | None
+    error: str | None
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_array(directory: Path, filename: str, array: np.ndarray) -> None:
+    path = directory / filename
+    with open(path, "wb") as fh:
+        np.save(fh, np.ascontiguousarray(array), allow_pickle=False)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+class MapStore:
+    """Maps on disk under ``root``. Thread-safe; writes are atomic renames."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        self._lock = threading.Lock()
+
+    @property
+    def maps_dir(self) -> Path:
+        return self.root / "maps"
+
+    def _path(self, name: str) -> Path:
+        return self.maps_dir / check_name(name)
+
+    def readable(self) -> bool:
+        """Whether the store root exists (or can be created) and can be listed."""
+        try:
+            self.maps_dir.mkdir(parents=True, exist_ok=True)
+            os.listdir(self.maps_dir)
+            return True
+        except OSError:
+            return False
+
+    # ------------------------------------------------------------------------------------------------------------
+    def save(self, name: str, bundle: MapBundle, *, replace: bool = False) -> dict:
+        """Write a map atomically; refuse an existing name unless ``replace``. Returns the manifest."""
+        check_name(name)
+        if name in RESERVED_NAMES:
+            raise InvalidInput("name", f"{name!r} is reserved for the built-in demo map")
+        for sub in ("maps", ".staging", ".trash"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+        target = self._path(name)
+        if target.exists() and not replace:
+            raise MapExists(f"a map named {name!r} already exists (use replace to overwrite it)")
+        staging = self.root / ".staging" / f"{name}-{uuid.uuid4().hex}"
+        staging.mkdir()
+        try:
+            manifest = self._write(staging, name, bundle)
+            with self._lock:
+                if target.exists():
+                    if not replace:
+                        raise MapExists(f"a map named {name!r} already exists (use replace to overwrite it)")
+                    trash = self.root / ".trash" / f"{name}-{uuid.uuid4().hex}"
+                    os.rename(target, trash)
+                    os.rename(staging, target)
+                    shutil.rmtree(trash, ignore_errors=True)
+                else:
+                    try:
+                        os.rename(staging, target)
+                    except OSError as exc:  # another process won the race for this name
+                        raise MapExists(f"a map named {name!r} already exists") from exc
+                _fsync_dir(self.maps_dir)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        return manifest
+
+    def _write(self, directory: Path, name: str, bundle: MapBundle) -> dict:
+        lm = bundle.landmarks
+        _write_array(directory, "landmarks.npy", lm.points.astype("<f8"))
+        _write_array(directory, "landmark_ids.npy", lm.ids.astype("<i8"))
+        counts = {"landmarks": len(lm), "mesh_vertices": 0, "mesh_faces": 0}
+        if bundle.scene is not None:
+            faces = bundle.scene.faces
+            dtype = "<i4" if bundle.scene.vertices.shape[0] < 2**31 else "<i8"
+            _write_array(directory, "mesh_vertices.npy", bundle.scene.vertices.astype("<f8"))
+            _write_array(directory, "mesh_faces.npy", faces.astype(dtype))
+            counts.update(mesh_vertices=int(bundle.scene.vertices.shape[0]), mesh_faces=int(faces.shape[0]))
+        if bundle.normals is not None:
+            _write_array(directory, "landmark_normals.npy", np.asarray(bundle.normals, dtype="<f8"))
+        checksums = {f: _sha256(directory / f) for f in _ARRAY_FILES if (directory / f).exists()}
+        from lidia_core import __version__
+
+        manifest = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "name": name,
+            "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "lidia_version": __version__,
+            "units": {"length": "metre", "angle": "radian"},
+            "sigma": lm.sigma,
+            "camera": bundle.camera.to_dict(),
+            "has_mesh": bundle.scene is not None,
+            "has_normals": bundle.normals is not None,
+            "surface_epsilon": bundle.scene.surface_epsilon if bundle.scene is not None else None,
+            "counts": counts,
+            "checksums": checksums,
+            "map_checksum": lm.checksum,
+            "mesh_checksum": bundle.scene.checksum if bundle.scene is not None else None,
+            **bundle.info,
+        }
+        path = directory / "manifest.json"
+        with open(path, "w", encoding="utf-8") as fh:
+            json.dump(manifest, fh, indent=2, sort_keys=True)
+            fh.flush()
+            os.fsync(fh.fileno())
+        _fsync_dir(directory)
+        return manifest
+
+    # ------------------------------------------------------------------------------------------------------------
+    def manifest(self, name: str) -> dict:
+        """The manifest of a stored map (MapNotFound, MapCorrupt)."""
+        path = self._path(name)
+        if not path.is_dir():
+            raise MapNotFound(f"no map named {name!r}")
+        try:
+            with open(path / "manifest.json", encoding="utf-8") as fh:
+                manifest = json.load(fh)
+        except FileNotFoundError:
+            raise MapCorrupt(f"map {name!r}: manifest.json is missing") from None
+        except (OSError, ValueError) as exc:
+            raise MapCorrupt(f"map {name!r}: manifest.json is unreadable ({exc})") from None
+        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+            raise MapCorrupt(f"map {name!r}: manifest.json is not a LIDIA map manifest")
+        if manifest.get("format_version") != FORMAT_VERSION:
+            raise MapCorrupt(f"map {name!r}: format version {manifest.get('format_version')!r} is not supported")
+        return manifest
+
+    def load(self, name: str) -> StoredMap:
+        """Read a map back, verifying every file's checksum (MapNotFound, MapCorrupt)."""
+        manifest = self.manifest(name)
+        path = self._path(name)
+
+        def array(filename: str) -> np.ndarray:
+            file = path / filename
+            try:
+                if _sha256(file) != manifest["checksums"][filename]:
+                    raise MapCorrupt(f"map {name!r}: {filename} does not match its checksum")
+                return np.load(file, allow_pickle=False)
+            except MapCorrupt:
+                raise
+            except (OSError, KeyError, ValueError, EOFError) as exc:
+                raise MapCorrupt(f"map {name!r}: {filename} is unreadable ({exc})") from None
+
+        try:
+            landmarks = LandmarkMap(array("landmarks.npy"), array("landmark_ids.npy"), manifest["sigma"])
+            camera = Camera(**manifest["camera"])
+            scene = None
+            if manifest["has_mesh"]:
+                scene = Scene(array("mesh_vertices.npy"), array("mesh_faces.npy"), manifest["surface_epsilon"])
+            normals = array("landmark_normals.npy") if manifest.get("has_normals") else None
+        except (InvalidInput, KeyError, TypeError) as exc:
+            raise MapCorrupt(f"map {name!r}: stored content is invalid ({exc})") from None
+        if landmarks.checksum != manifest["map_checksum"]:
+            raise MapCorrupt(f"map {name!r}: landmarks do not match the manifest's map checksum")
+        return StoredMap(name, landmarks, camera, scene, normals, manifest)
+
+    def list(self) -> list[MapEntry]:
+        """Every map directory, sorted by name; an unreadable one is listed with its error, not hidden."""
+        if not self.maps_dir.is_dir():
+            return []
+        entries = []
+        for path in sorted(self.maps_dir.iterdir()):
+            if not path.is_dir() or not SLUG.match(path.name):
+                continue
+            try:
+                entries.append(MapEntry(path.name, self.manifest(path.name), None))
+            except MapCorrupt as exc:
+                entries.append(MapEntry(path.name, None, str(exc)))
+        return entries
+
+    def delete(self, name: str) -> None:
+        """Remove a map (MapNotFound if there is none)."""
+        path = self._path(name)
+        (self.root / ".trash").mkdir(parents=True, exist_ok=True)
+        trash = self.root / ".trash" / f"{name}-{uuid.uuid4().hex}"
+        with self._lock:
+            try:
+                os.rename(path, trash)
+            except FileNotFoundError:
+                raise MapNotFound(f"no map named {name!r}") from None
+        shutil.rmtree(trash, ignore_errors=True)
+
+    def exists(self, name: str) -> bool:
+        return self._path(name).is_dir()

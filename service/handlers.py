@@ -1,0 +1,97 @@
+"""One handler per operation, called by the REST routes, the zenoh queryables and the CLI alike.
+
+A handler takes a loaded map and a validated request model, calls the core and returns the response model, so
+the transports cannot drift apart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from lidia_core import best_view, score
+from lidia_core.store import StoredMap
+from lidia_service.schemas import (
+    BestViewRequest,
+    BestViewResponse,
+    Options,
+    PoseQuality,
+    QualityRequest,
+    QualityResponse,
+    T_cw_to_wire,
+    ViewChoiceOut,
+    lights_from_specs,
+    poses_to_T_cw,
+)
+
+MaskProvider = Callable | None
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskProvider = None) -> QualityResponse:
+    """Score the request's poses on a map."""
+    T_cw = poses_to_T_cw(request.poses, request.camera_frame)
+    lights = lights_from_specs(request.lights)
+    result = score(
+        stored.landmarks, stored.scene, stored.camera, T_cw, lights,
+        metric=request.metric, perturbation=request.perturbation,
+        include_landmark_ids=request.include_landmark_ids, light_masks=light_masks,
+    )  # fmt: skip
+    ids = result.lidia_ids if request.include_landmark_ids else [None] * len(result)
+    results = [
+        PoseQuality(
+            lidia=_finite_or_none(result.lidia[i]),
+            fif=_finite_or_none(result.fif[i]),
+            n_fov=int(result.n_fov[i]),
+            n_geo=int(result.n_geo[i]),
+            n_lidia=int(result.n_lidia[i]),
+            landmark_ids=ids[i].tolist() if ids[i] is not None else None,
+        )
+        for i in range(len(result))
+    ]
+    return QualityResponse(
+        map_id=stored.name,
+        map_checksum=stored.checksum,
+        occlusion_modelled=result.occlusion_modelled,
+        options=Options(
+            metric=request.metric, perturbation=request.perturbation, include_landmark_ids=request.include_landmark_ids
+        ),  # fmt: skip
+        camera_frame=request.camera_frame,
+        results=results,
+    )
+
+
+def best_view_request(
+    stored: StoredMap, request: BestViewRequest, light_masks: MaskProvider = None
+) -> BestViewResponse:
+    """The best orientation at the request's position under each predictor."""
+    p = request.position
+    rolls = np.deg2rad(request.rolls_deg) if request.rolls_deg is not None else None
+    view = best_view(
+        stored.landmarks, stored.scene, stored.camera, [p.x, p.y, p.z], lights_from_specs(request.lights),
+        n_directions=request.n_directions, rolls=rolls, metric=request.metric,
+        perturbation=request.perturbation, light_masks=light_masks,
+    )  # fmt: skip
+    best = {
+        name: ViewChoiceOut(
+            quality=_finite_or_none(choice.quality),
+            direction=[float(v) for v in choice.direction],
+            roll_deg=float(np.rad2deg(choice.roll)),
+            **T_cw_to_wire(choice.T_cw),
+        )
+        for name, choice in view.best.items()
+    }
+    return BestViewResponse(
+        map_id=stored.name,
+        map_checksum=stored.checksum,
+        occlusion_modelled=stored.scene is not None,
+        metric=request.metric,
+        perturbation=request.perturbation,
+        n_directions=int(view.directions.shape[0]),
+        n_orientations=int(view.lidia.size),
+        best=best,
+    )

@@ -1,0 +1,286 @@
+"""The wire format: JSON requests and responses of the service, also read by the CLI from files.
+
+Poses
+-----
+A pose is exactly one of
+
+- ``{"position": {"x", "y", "z"}, "orientation": {"x", "y", "z", "w"}}``: ROS ``geometry_msgs/Pose``, the
+  camera's pose in the map frame (T_wc);
+- ``{"q_cw": [w, x, y, z], "t_cw": [x, y, z]}``: COLMAP's world-to-camera rotation and translation;
+- ``{"T_cw": [[...], [...], [...], [...]]}``: the 4 × 4 world-to-camera matrix, row-major.
+
+``camera_frame`` says which camera frame the poses describe: ``"optical"`` (default; z forward, x right, y down)
+or ``"body"`` (ROS ``camera_link``: x forward, y left, z up). Quaternions whose norm is off 1 by more than 1e-3
+are refused, others normalised. Anything else (two forms at once, unknown keys, a 3 × 4 matrix) is refused.
+
+Lights
+------
+``{"type": "sun", "direction": [x, y, z]}`` (the way the light travels) or
+``{"type": "spot", "position": [...], "direction": [...], "half_angle_deg": θ}``, each with ``"frame": "world"``
+(default) or ``"camera"`` (mounted on the camera; position and direction in its optical frame) and an optional
+``"intensity"`` (default 1).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from lidia_core import InvalidInput, Spotlight, Sun
+from lidia_core.geometry import (
+    QUATERNION_NORM_TOLERANCE,
+    invert_pose,
+    matrix_to_quat_wxyz,
+    pose_matrix,
+    quat_wxyz_to_matrix,
+)
+
+#: Coordinates beyond this many metres are refused (they overflow norms long before they mean anything).
+MAX_COORDINATE = 1e9
+
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE, allow_inf_nan=False)]
+Unit = Annotated[float, Field(ge=-2.0, le=2.0, allow_inf_nan=False)]
+Vec3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+
+#: Rotation taking optical-frame vectors into the ROS camera_link (body) frame: optical z = body x, etc.
+R_BODY_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid")
+
+
+class Point(Strict):
+    x: Coordinate
+    y: Coordinate
+    z: Coordinate
+
+
+class Quaternion(Strict):
+    x: Unit
+    y: Unit
+    z: Unit
+    w: Unit
+
+
+class Pose(Strict):
+    """One camera pose, in exactly one of three forms (see the module docstring)."""
+
+    position: Point | None = None
+    orientation: Quaternion | None = None
+    q_cw: Annotated[list[Unit], Field(min_length=4, max_length=4)] | None = Field(
+        default=None, description="COLMAP world-to-camera rotation, [w, x, y, z]"
+    )
+    t_cw: Vec3 | None = Field(default=None, description="COLMAP world-to-camera translation, metres")
+    T_cw: (
+        Annotated[
+            list[Annotated[list[Coordinate], Field(min_length=4, max_length=4)]], Field(min_length=4, max_length=4)
+        ]
+        | None
+    ) = Field(default=None, description="4 × 4 world-to-camera matrix, row-major")
+
+    @model_validator(mode="after")
+    def _exactly_one_form(self) -> Pose:
+        forms = [
+            self.position is not None or self.orientation is not None,
+            self.q_cw is not None or self.t_cw is not None,
+            self.T_cw is not None,
+        ]
+        if sum(forms) != 1:
+            raise ValueError("give exactly one of {position, orientation}, {q_cw, t_cw} or {T_cw}")
+        if forms[0] and (self.position is None or self.orientation is None):
+            raise ValueError("a ROS pose needs both position and orientation")
+        if forms[1] and (self.q_cw is None or self.t_cw is None):
+            raise ValueError("a COLMAP pose needs both q_cw and t_cw")
+        return self
+
+
+class SunLight(Strict):
+    type: Literal["sun"]
+    direction: Vec3 = Field(description="the way the light travels")
+    frame: Literal["world", "camera"] = "world"
+    intensity: Annotated[float, Field(ge=0.0, le=1e12, allow_inf_nan=False)] = 1.0
+
+
+class SpotLight(Strict):
+    type: Literal["spot"]
+    position: Vec3
+    direction: Vec3 = Field(description="the cone's axis")
+    half_angle_deg: Annotated[float, Field(gt=0.0, le=180.0, allow_inf_nan=False)]
+    frame: Literal["world", "camera"] = "world"
+    intensity: Annotated[float, Field(ge=0.0, le=1e12, allow_inf_nan=False)] = 1.0
+
+
+LightSpec = Annotated[SunLight | SpotLight, Field(discriminator="type")]
+Metric = Literal["trace", "logdet", "min_eig"]
+Perturbation = Literal["world", "camera"]
+CameraFrame = Literal["optical", "body"]
+
+
+class Options(Strict):
+    metric: Metric = "trace"
+    perturbation: Perturbation = "world"
+    include_landmark_ids: bool = False
+
+
+class PosesFile(Strict):
+    """A file of poses: the ``poses`` of a request, with their ``camera_frame``."""
+
+    poses: list[Pose]
+    camera_frame: CameraFrame = "optical"
+
+
+class LightsFile(Strict):
+    lights: list[LightSpec]
+
+
+class QualityRequest(Strict):
+    """Score a batch of poses under the given lights."""
+
+    poses: list[Pose]
+    lights: list[LightSpec] = []
+    camera_frame: CameraFrame = "optical"
+    metric: Metric = "trace"
+    perturbation: Perturbation = "world"
+    include_landmark_ids: bool = False
+
+
+class PoseQuality(BaseModel):
+    lidia: float | None = Field(description="Q(P_LIDIA) (eq. 28); null for a rank-deficient log-det (−inf)")
+    fif: float | None = Field(description="Q(P_geo), the exact FIF baseline; null for −inf")
+    n_fov: int
+    n_geo: int
+    n_lidia: int
+    landmark_ids: list[int] | None = None
+
+
+class QualityResponse(BaseModel):
+    map_id: str
+    map_checksum: str
+    occlusion_modelled: bool = Field(description="False for a map without a mesh: no occlusion, no cast shadows")
+    options: Options
+    camera_frame: CameraFrame
+    results: list[PoseQuality]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Conversions to the core's types
+# ----------------------------------------------------------------------------------------------------------------
+def _unit_quaternion(q: np.ndarray, field: str) -> np.ndarray:
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        raise InvalidInput(field, f"quaternion norm {norm:.6g} is off 1 by more than {QUATERNION_NORM_TOLERANCE}")
+    return q / norm
+
+
+def poses_to_T_cw(poses: list[Pose], camera_frame: CameraFrame = "optical", field: str = "poses") -> np.ndarray:
+    """World-to-camera (optical) matrices of a batch of wire poses; ``(B, 4, 4) float64``."""
+    T = np.zeros((len(poses), 4, 4))
+    for i, pose in enumerate(poses):
+        where = f"{field}[{i}]"
+        if pose.T_cw is not None:
+            M = np.array(pose.T_cw, dtype=np.float64)
+            R = M[:3, :3]
+            if np.any(M[3] != (0.0, 0.0, 0.0, 1.0)):
+                raise InvalidInput(f"{where}.T_cw", "the last row must be [0, 0, 0, 1]")
+            if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+                raise InvalidInput(f"{where}.T_cw", "the rotation block is not a rotation")
+            T[i] = M
+        elif pose.q_cw is not None:
+            q = _unit_quaternion(np.array(pose.q_cw), f"{where}.q_cw")
+            T[i] = pose_matrix(quat_wxyz_to_matrix(q), pose.t_cw)
+        else:
+            o = pose.orientation
+            q = _unit_quaternion(np.array([o.w, o.x, o.y, o.z]), f"{where}.orientation")
+            p = pose.position
+            T[i] = invert_pose(pose_matrix(quat_wxyz_to_matrix(q), [p.x, p.y, p.z]))
+    if camera_frame == "body":
+        # The pose given is the body's: T_cw(optical) = T_optical_body · T_body_world.
+        T_optical_from_body = pose_matrix(R_BODY_FROM_OPTICAL.T, np.zeros(3))
+        T = T_optical_from_body @ T
+    return T
+
+
+def T_cw_to_wire(T_cw: np.ndarray) -> dict:
+    """One world-to-camera matrix in every wire form: ``pose`` (ROS T_wc), ``q_cw``/``t_cw`` and ``T_cw``."""
+    T_wc = invert_pose(T_cw)
+    q_wc = matrix_to_quat_wxyz(T_wc[:3, :3])
+    return {
+        "pose": {
+            "position": dict(zip("xyz", map(float, T_wc[:3, 3]))),
+            "orientation": {"x": float(q_wc[1]), "y": float(q_wc[2]), "z": float(q_wc[3]), "w": float(q_wc[0])},
+        },
+        "q_cw": [float(v) for v in matrix_to_quat_wxyz(T_cw[:3, :3])],
+        "t_cw": [float(v) for v in T_cw[:3, 3]],
+        "T_cw": [[float(v) for v in row] for row in T_cw],
+    }
+
+
+def light_from_spec(spec: SunLight | SpotLight, field: str = "lights") -> Sun | Spotlight:
+    try:
+        if isinstance(spec, SunLight):
+            return Sun(spec.direction, frame=spec.frame, intensity=spec.intensity)
+        return Spotlight.from_degrees(spec.position, spec.direction, spec.half_angle_deg, spec.frame, spec.intensity)
+    except InvalidInput as exc:
+        raise InvalidInput(f"{field}.{exc.field.removeprefix('light.')}", str(exc).split(": ", 1)[-1]) from None
+
+
+def lights_from_specs(specs: list, field: str = "lights") -> list[Sun | Spotlight]:
+    return [light_from_spec(s, f"{field}[{i}]") for i, s in enumerate(specs)]
+
+
+def validation_message(exc: ValidationError) -> tuple[str, str]:
+    """The first error of a pydantic ValidationError as (field path, message), for one-line reports."""
+    err = exc.errors()[0]
+    loc = ""
+    for part in err.get("loc", ()):
+        loc += f"[{part}]" if isinstance(part, int) else (f".{part}" if loc else str(part))
+    return loc or "body", err.get("msg", "invalid")
+
+
+def parse_model(model: type[BaseModel], document, source: str):
+    """Validate ``document`` (already parsed JSON) against ``model``; InvalidInput naming the source and field."""
+    try:
+        return model.model_validate(document)
+    except ValidationError as exc:
+        loc, msg = validation_message(exc)
+        raise InvalidInput(f"{source}: {loc}", msg) from None
+
+
+class BestViewRequest(Strict):
+    """Pick the best viewing direction from one camera position."""
+
+    position: Point = Field(description="camera position in the map frame, metres")
+    lights: list[LightSpec] = []
+    n_directions: Annotated[int, Field(ge=1, le=200_000)] = 1000
+    rolls_deg: (
+        Annotated[
+            list[Annotated[float, Field(ge=-360.0, le=360.0, allow_inf_nan=False)]], Field(min_length=1, max_length=36)
+        ]
+        | None
+    ) = Field(default=None, description="rolls tried per direction; default 0 (square image) or 0, 45, 90, 135")
+    metric: Metric = "trace"
+    perturbation: Perturbation = "world"
+
+
+class ViewChoiceOut(BaseModel):
+    quality: float | None = Field(description="the predictor's quality of this view; null for −inf")
+    direction: list[float] = Field(description="unit viewing direction (camera +z) in the map frame")
+    roll_deg: float
+    pose: dict = Field(description="ROS geometry_msgs/Pose of the optical frame in the map frame (T_wc)")
+    q_cw: list[float] = Field(description="COLMAP world-to-camera rotation [w, x, y, z]")
+    t_cw: list[float]
+    T_cw: list[list[float]]
+
+
+class BestViewResponse(BaseModel):
+    map_id: str
+    map_checksum: str
+    occlusion_modelled: bool
+    metric: Metric
+    perturbation: Perturbation
+    n_directions: int
+    n_orientations: int
+    best: dict[str, ViewChoiceOut]
