@@ -106,6 +106,20 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two directories (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    AT_FDCWD, RENAME_EXCHANGE = -100, 2
+    result = renameat2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE)
+    return result == 0
+
+
 def _write_array(directory: Path, filename: str, array: np.ndarray) -> None:
     path = directory / filename
     with open(path, "wb") as fh:
@@ -156,10 +170,13 @@ class MapStore:
                 if target.exists():
                     if not replace:
                         raise MapExists(f"a map named {name!r} already exists (use replace to overwrite it)")
-                    trash = self.root / ".trash" / f"{name}-{uuid.uuid4().hex}"
-                    os.rename(target, trash)
-                    os.rename(staging, target)
-                    shutil.rmtree(trash, ignore_errors=True)
+                    # Swap in one step where the kernel can; otherwise two renames (a reader in between sees
+                    # no map, never half of one).
+                    if not _exchange(staging, target):
+                        trash = self.root / ".trash" / f"{name}-{uuid.uuid4().hex}"
+                        os.rename(target, trash)
+                        os.rename(staging, target)
+                        shutil.rmtree(trash, ignore_errors=True)
                 else:
                     try:
                         os.rename(staging, target)
@@ -232,9 +249,29 @@ class MapStore:
         return manifest
 
     def load(self, name: str) -> StoredMap:
-        """Read a map back, verifying every file's checksum (MapNotFound, MapCorrupt)."""
-        manifest = self.manifest(name)
+        """Read a map back, verifying every file's checksum (MapNotFound, MapCorrupt).
+
+        A map replaced while it is being read is read again (its directory changed under the reader).
+        """
         path = self._path(name)
+        for attempt in range(3):
+            try:
+                inode = path.stat().st_ino
+            except FileNotFoundError:
+                raise MapNotFound(f"no map named {name!r}") from None
+            try:
+                return self._load_once(name, path)
+            except (MapCorrupt, MapNotFound):
+                try:
+                    replaced = path.stat().st_ino != inode
+                except FileNotFoundError:
+                    replaced = False
+                if attempt == 2 or not replaced:
+                    raise
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _load_once(self, name: str, path: Path) -> StoredMap:
+        manifest = self.manifest(name)
 
         def array(filename: str) -> np.ndarray:
             file = path / filename
