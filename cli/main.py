@@ -488,13 +488,34 @@ def score_cmd(
 
     request = parse_model(QualityRequest, request_doc, str(poses))
     stored = open_map(name, store)
-    response = score_request(stored, request)
+    response = _score_with_progress(stored, request, score_request)
     _summary(response)
     if out is not None:
         _write_atomic(out, lambda tmp: write_results(response, tmp, out.suffix.lower()))
         typer.echo(f"wrote {len(response.results)} results to {out}", err=True)
     if as_json or out is None:
         typer.echo(response.model_dump_json(indent=2))
+
+
+PROGRESS_CHUNK = 2000
+
+
+def _score_with_progress(stored, request, handler):
+    """Score in chunks of poses with a progress bar on stderr (shown only on a terminal)."""
+    from rich.progress import Progress
+
+    n = len(request.poses)
+    if n <= PROGRESS_CHUNK:
+        return handler(stored, request)
+    console = _stderr_console()
+    parts = []
+    with Progress(console=console, transient=True, disable=not console.is_terminal) as progress:
+        task = progress.add_task(f"scoring {n} poses", total=n)
+        for a in range(0, n, PROGRESS_CHUNK):
+            chunk = request.model_copy(update={"poses": request.poses[a : a + PROGRESS_CHUNK]})
+            parts.append(handler(stored, chunk))
+            progress.advance(task, len(chunk.poses))
+    return parts[0].model_copy(update={"results": [r for p in parts for r in p.results]})
 
 
 def _summary(response) -> None:

@@ -41,7 +41,7 @@ from lidia_core.raycast import Scene, thread_pool, worker_count
 MaskProvider = Callable[[Light], np.ndarray]
 
 #: Default bound on (pose, landmark) pairs held at once per chunk.
-CHUNK_PAIRS = 1 << 20
+CHUNK_PAIRS = 1 << 18
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,6 +134,7 @@ class _Job:
     sigma: float
     scene: Scene | None
     camera: Camera
+    points32: np.ndarray | None
     lit_world: np.ndarray
     mounted: tuple[Light, ...]
     shadow_len: float
@@ -147,48 +148,55 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, threads: int | None) -> dict:
     points = job.points
     pose_idx, lm_idx = np.nonzero(fov_mask(points, T_cw, job.camera))
     centers = camera_centers(T_cw)
-    X = points[lm_idx]
-    C = centers[pose_idx]
-    away = np.einsum("ij,ij->i", X - C, X - C) > 0  # a landmark at the optical centre has no bearing
-    if not np.all(away):
-        pose_idx, lm_idx, X, C = pose_idx[away], lm_idx[away], X[away], C[away]
     n_rays = 0
     if job.scene is not None:
-        occluded = job.scene.occluded_segments(X, C, threads=threads)
-        n_rays += X.shape[0]
-        geo = ~occluded
+        occluded = job.scene.occluded_pairs(
+            job.points32, job.scene.normalized(centers), lm_idx, pose_idx, threads=threads
+        )
+        n_rays += int(lm_idx.size)
+        geo_idx = np.flatnonzero(~occluded)
     else:
-        geo = np.ones(X.shape[0], dtype=bool)
-    geo_idx = np.flatnonzero(geo)
-    lit = job.lit_world[lm_idx[geo_idx]].copy()
+        geo_idx = np.arange(lm_idx.size)
+    X = np.take(points, np.take(lm_idx, geo_idx), axis=0)
+    C = np.take(centers, np.take(pose_idx, geo_idx), axis=0)
+    # A landmark at the optical centre has no bearing: neither in view nor informative.
+    at_center = np.flatnonzero(np.all(X == C, axis=1))
+    if at_center.size:
+        keep = np.ones(lm_idx.size, dtype=bool)
+        keep[geo_idx[at_center]] = False
+        lm_idx, pose_idx = lm_idx[keep], pose_idx[keep]
+        geo_keep = np.delete(geo_idx, at_center)
+        geo_idx = np.cumsum(keep)[geo_keep] - 1
+        X, C = np.delete(X, at_center, axis=0), np.delete(C, at_center, axis=0)
+    geo_pose = np.take(pose_idx, geo_idx)
+    lit = np.take(job.lit_world, np.take(lm_idx, geo_idx))
     for light in job.mounted:
         pending = np.flatnonzero(~lit)
         if pending.size == 0:
             break
-        todo = geo_idx[pending]
-        R_wc = np.swapaxes(T_cw[pose_idx[todo], :3, :3], 1, 2)
+        R_wc = np.swapaxes(T_cw[geo_pose[pending], :3, :3], 1, 2)
         got, cast = lit_by_mounted_light(
-            X[todo], light, R_wc, C[todo], job.scene, job.shadow_len, viewing_segment_free=True, threads=threads
+            X[pending], light, R_wc, C[pending], job.scene, job.shadow_len, viewing_segment_free=True, threads=threads
         )
         lit[pending[got]] = True
         n_rays += cast
-    lidia_idx = geo_idx[lit]
+    lidia_sel = np.flatnonzero(lit)
 
     n_fov = np.bincount(pose_idx, minlength=n)
-    n_geo = np.bincount(pose_idx[geo_idx], minlength=n)
-    n_lidia = np.bincount(pose_idx[lidia_idx], minlength=n)
+    n_geo = np.bincount(geo_pose, minlength=n)
+    n_lidia = np.bincount(geo_pose[lidia_sel], minlength=n)
     if job.metric == "trace":
-        info = pair_trace(X[geo_idx], C[geo_idx], job.sigma, job.perturbation)
-        fif = np.bincount(pose_idx[geo_idx], weights=info, minlength=n)
-        lidia = np.bincount(pose_idx[geo_idx], weights=np.where(lit, info, 0.0), minlength=n)
+        info = pair_trace(X, C, job.sigma, job.perturbation)
+        fif = np.bincount(geo_pose, weights=info, minlength=n)
+        lidia = np.bincount(geo_pose[lidia_sel], weights=info[lidia_sel], minlength=n)
     else:
-        fim_geo = summed_fim_by_pose(X[geo_idx], C[geo_idx], pose_idx[geo_idx], n, job.sigma, job.perturbation)
-        fim_lidia = summed_fim_by_pose(X[lidia_idx], C[lidia_idx], pose_idx[lidia_idx], n, job.sigma, job.perturbation)
+        fim_geo = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation)
+        fim_lidia = summed_fim_by_pose(X[lidia_sel], C[lidia_sel], geo_pose[lidia_sel], n, job.sigma, job.perturbation)
         fif = fim_metric(fim_geo, job.metric)
         lidia = fim_metric(fim_lidia, job.metric)
     ids = None
     if job.include_ids:
-        ids = np.split(job.ids[lm_idx[lidia_idx]], np.cumsum(n_lidia)[:-1])
+        ids = np.split(job.ids[lm_idx[geo_idx[lidia_sel]]], np.cumsum(n_lidia)[:-1])
     return {
         "lidia": lidia,
         "fif": fif,
@@ -251,6 +259,7 @@ def score(
         sigma=landmarks.sigma,
         scene=scene,
         camera=camera,
+        points32=scene.normalized(landmarks.points) if scene is not None else None,
         lit_world=world_light_union(landmarks, scene, lights, light_masks),
         mounted=tuple(light for light in lights if light.frame == "camera"),
         shadow_len=shadow_length(landmarks.points, scene),

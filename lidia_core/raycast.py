@@ -197,6 +197,39 @@ class Scene:
         ]
         return np.concatenate([f.result() for f in futures]) != -1
 
+    def normalized(self, points: np.ndarray) -> np.ndarray:
+        """World points in the ray caster's frame: ``(P, 3) float64`` → ``(P, 3) float32``."""
+        return np.ascontiguousarray(
+            (np.asarray(points, dtype=np.float64) - self.center) / self.diameter, dtype=np.float32
+        )
+
+    def occluded_pairs(
+        self,
+        starts32: np.ndarray,
+        ends32: np.ndarray,
+        start_idx: np.ndarray,
+        end_idx: np.ndarray,
+        threads: int | None = None,
+    ) -> np.ndarray:
+        """Segment tests for index pairs into two point sets already in the normalised frame.
+
+        The fast path of scoring: ``starts32[start_idx[k]] → ends32[end_idx[k]]`` for each k, built in float32
+        near the landmark (where precision matters) without float64 temporaries.
+
+        starts32 : (L, 3) float32 (from :meth:`normalized`), the landmarks
+        ends32   : (B, 3) float32, the cameras or lights
+        returns  : (P,) bool, True where the segment hits the mesh
+        """
+        origins = np.take(starts32, start_idx, axis=0)
+        directions = np.take(ends32, end_idx, axis=0)
+        directions -= origins
+        length = np.sqrt(np.einsum("ij,ij->i", directions, directions))
+        eps = np.float32(self.surface_epsilon / self.diameter)
+        skip = eps / np.maximum(length, np.float32(1e-30))
+        origins += directions * skip[:, None]
+        tfar = np.maximum(np.float32(1.0) - skip, np.float32(0.0))
+        return self.run_normalized(origins, directions, tfar, threads=threads)
+
     def segment_rays(self, starts: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Normalised float32 rays for segments from ``starts`` to ``ends``, skipping the first epsilon.
 

@@ -275,3 +275,12 @@ def test_bad_map_raises_invalid_input_naming_the_field(make, field):
     with pytest.raises(InvalidInput) as err:
         make()
     assert err.value.field == field
+
+
+def test_score_landmark_at_the_optical_centre_is_dropped_with_a_mesh(wall_scene, square_camera):
+    T = look_at_T_cw([[-5.0, 0.0, 0.0]], [1.0, 0.0, 0.0])
+    points = np.array([[-5.0, 0.0, 0.0], [-1.0, 0.2, 0.0], [-1.0, -0.2, 0.1]])
+    result = score(lm(points), wall_scene, square_camera, T, [Sun((1.0, 0.0, 0.0))], include_landmark_ids=True)
+    assert (result.n_fov[0], result.n_geo[0], result.n_lidia[0]) == (2, 2, 2)
+    assert result.lidia_ids[0].tolist() == [1, 2]
+    assert np.isfinite(result.fif[0])
