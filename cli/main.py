@@ -578,6 +578,54 @@ def best_view_cmd(
     Console().print(table)
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# serve
+# ----------------------------------------------------------------------------------------------------------------
+@app.command()
+@translate_errors
+def serve(
+    host: Annotated[str | None, typer.Option(help="Listen address (LIDIA_HOST, default 127.0.0.1).")] = None,
+    port: Annotated[int | None, typer.Option(min=0, max=65535, help="HTTP port (LIDIA_PORT, default 8000).")] = None,
+    store: StoreOption = None,
+    zenoh_config: Annotated[Path | None, typer.Option("--zenoh-config", help="zenoh JSON5 config file.")] = None,
+    zenoh_listen: Annotated[
+        list[str] | None, typer.Option("--zenoh-listen", help="zenoh endpoint to listen on (repeatable).")
+    ] = None,  # fmt: skip
+    zenoh_connect: Annotated[
+        list[str] | None, typer.Option("--zenoh-connect", help="zenoh endpoint to connect to (repeatable).")
+    ] = None,  # fmt: skip
+    zenoh_mode: Annotated[str | None, typer.Option("--zenoh-mode", help="peer, client or router.")] = None,
+    no_zenoh: Annotated[bool, typer.Option("--no-zenoh", help="Serve REST only.")] = False,
+    demo_map_: Annotated[bool, typer.Option("--demo", help="Serve the built-in demo map as 'demo'.")] = False,
+) -> None:
+    """Run the REST API (uvicorn) and the zenoh queryables in one process over one engine."""
+    import uvicorn
+    from pydantic import ValidationError
+
+    from lidia_service.app import create_app
+    from lidia_service.settings import Settings
+
+    given = sum(x is not None and x != [] for x in (zenoh_config, zenoh_listen, zenoh_connect))
+    if zenoh_config is not None and given > 1:
+        raise InvalidInput("--zenoh-config", "give either a zenoh config file or --zenoh-listen / --zenoh-connect")
+    overrides = {k: v for k, v in {
+        "host": host, "port": port, "store": store, "zenoh_config": zenoh_config, "zenoh_listen": zenoh_listen or None,
+        "zenoh_connect": zenoh_connect or None, "zenoh_mode": zenoh_mode,
+        "zenoh": False if no_zenoh else None, "demo": True if demo_map_ else None}.items() if v is not None}  # fmt: skip
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        from lidia_service.schemas import validation_message
+
+        loc, msg = validation_message(exc)
+        raise InvalidInput(loc, msg) from None
+    if settings.zenoh_config is not None and not settings.zenoh_config.is_file():
+        raise InvalidInput(str(settings.zenoh_config), "zenoh config file does not exist")
+    typer.echo(f"lidia: serving on http://{settings.host}:{settings.port} (zenoh {'on' if settings.zenoh else 'off'}, "
+               f"store {settings.store})", err=True)  # fmt: skip
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+
+
 def main() -> None:
     """Console entry point."""
     app()

@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from lidia_core import best_view, score
+from lidia_core import ScoreResult, best_view, score
 from lidia_core.store import StoredMap
 from lidia_service.schemas import (
     BestViewRequest,
@@ -29,26 +29,31 @@ MaskProvider = Callable | None
 
 
 def _finite_or_none(value: float) -> float | None:
-    return float(value) if np.isfinite(value) else None
+    return float(value) if value == value and abs(value) != float("inf") else None
 
 
-def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskProvider = None) -> QualityResponse:
-    """Score the request's poses on a map."""
-    T_cw = poses_to_T_cw(request.poses, request.camera_frame)
-    lights = lights_from_specs(request.lights)
-    result = score(
-        stored.landmarks, stored.scene, stored.camera, T_cw, lights,
-        metric=request.metric, perturbation=request.perturbation,
-        include_landmark_ids=request.include_landmark_ids, light_masks=light_masks,
+def score_arrays(
+    stored: StoredMap, T_cw: np.ndarray, light_specs: list, options: Options, light_masks: MaskProvider = None
+) -> ScoreResult:
+    """The core's scores of world-to-camera poses ``(B, 4, 4)`` under wire light specs."""
+    return score(
+        stored.landmarks, stored.scene, stored.camera, T_cw, lights_from_specs(light_specs),
+        metric=options.metric, perturbation=options.perturbation,
+        include_landmark_ids=options.include_landmark_ids, light_masks=light_masks,
     )  # fmt: skip
-    ids = result.lidia_ids if request.include_landmark_ids else [None] * len(result)
+
+
+def quality_response(stored: StoredMap, result: ScoreResult, options: Options, camera_frame: str) -> QualityResponse:
+    ids = result.lidia_ids if options.include_landmark_ids else [None] * len(result)
+    lidia, fif = result.lidia.tolist(), result.fif.tolist()
+    n_fov, n_geo, n_lidia = result.n_fov.tolist(), result.n_geo.tolist(), result.n_lidia.tolist()
     results = [
         PoseQuality(
-            lidia=_finite_or_none(result.lidia[i]),
-            fif=_finite_or_none(result.fif[i]),
-            n_fov=int(result.n_fov[i]),
-            n_geo=int(result.n_geo[i]),
-            n_lidia=int(result.n_lidia[i]),
+            lidia=_finite_or_none(lidia[i]),
+            fif=_finite_or_none(fif[i]),
+            n_fov=n_fov[i],
+            n_geo=n_geo[i],
+            n_lidia=n_lidia[i],
             landmark_ids=ids[i].tolist() if ids[i] is not None else None,
         )
         for i in range(len(result))
@@ -57,12 +62,23 @@ def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskP
         map_id=stored.name,
         map_checksum=stored.checksum,
         occlusion_modelled=result.occlusion_modelled,
-        options=Options(
-            metric=request.metric, perturbation=request.perturbation, include_landmark_ids=request.include_landmark_ids
-        ),  # fmt: skip
-        camera_frame=request.camera_frame,
+        options=options,
+        camera_frame=camera_frame,
         results=results,
     )
+
+
+def request_options(request) -> Options:
+    return Options(metric=request.metric, perturbation=request.perturbation,
+                   include_landmark_ids=request.include_landmark_ids)  # fmt: skip
+
+
+def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskProvider = None) -> QualityResponse:
+    """Score the request's poses on a map."""
+    options = request_options(request)
+    T_cw = poses_to_T_cw(request.poses, request.camera_frame)
+    result = score_arrays(stored, T_cw, request.lights, options, light_masks)
+    return quality_response(stored, result, options, request.camera_frame)
 
 
 def best_view_request(

@@ -168,38 +168,76 @@ class QualityResponse(BaseModel):
 # ----------------------------------------------------------------------------------------------------------------
 # Conversions to the core's types
 # ----------------------------------------------------------------------------------------------------------------
-def _unit_quaternion(q: np.ndarray, field: str) -> np.ndarray:
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-        raise InvalidInput(field, f"quaternion norm {norm:.6g} is off 1 by more than {QUATERNION_NORM_TOLERANCE}")
-    return q / norm
+POSE_LAYOUTS = {"T_cw": 16, "q_cw_t_cw": 7, "ros": 7}
+
+
+def _unit_quaternions(q: np.ndarray, field: str, index: np.ndarray) -> np.ndarray:
+    norms = np.linalg.norm(q, axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1.0) > QUATERNION_NORM_TOLERANCE)
+    if bad.size:
+        raise InvalidInput(
+            f"poses[{index[bad[0]]}].{field}",
+            f"quaternion norm {norms[bad[0]]:.6g} is off 1 by more than {QUATERNION_NORM_TOLERANCE}",
+        )
+    return q / norms[:, None]
+
+
+def T_cw_from_layout(layout: str, values: np.ndarray, camera_frame: CameraFrame = "optical", index=None) -> np.ndarray:
+    """World-to-camera (optical) matrices from rows of numbers; ``(B, k) float64`` → ``(B, 4, 4) float64``.
+
+    layout ``"T_cw"``: 16 numbers, the matrix row-major; ``"q_cw_t_cw"``: qw qx qy qz tx ty tz (COLMAP);
+    ``"ros"``: x y z qx qy qz qw (geometry_msgs/Pose of the camera in the map, T_wc).
+    index : (B,) the poses' positions in the request, for error messages
+    """
+    values = np.asarray(values, dtype=np.float64).reshape(-1, POSE_LAYOUTS[layout])
+    index = np.arange(values.shape[0]) if index is None else np.asarray(index)
+    if not np.all(np.isfinite(values)):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(values), axis=1))[0])
+        raise InvalidInput(f"poses[{index[bad]}]", "non-finite number")
+    if np.any(np.abs(values) > MAX_COORDINATE):
+        bad = int(np.flatnonzero(np.any(np.abs(values) > MAX_COORDINATE, axis=1))[0])
+        raise InvalidInput(f"poses[{index[bad]}]", f"a number beyond ±{MAX_COORDINATE:g}")
+    if layout == "T_cw":
+        T = values.reshape(-1, 4, 4).copy()
+        R = T[:, :3, :3]
+        bad_row = np.any(T[:, 3] != np.array([0.0, 0.0, 0.0, 1.0]), axis=1)
+        err = np.abs(np.einsum("bij,bkj->bik", R, R) - np.eye(3)).max(axis=(1, 2)) if len(T) else np.zeros(0)
+        bad_rot = (err > 1e-6) | (np.linalg.det(R) < 0) if len(T) else np.zeros(0, bool)
+        for mask, message in (
+            (bad_row, "the last row must be [0, 0, 0, 1]"),
+            (bad_rot, "the rotation block is not a rotation"),
+        ):
+            if np.any(mask):
+                raise InvalidInput(f"poses[{index[np.flatnonzero(mask)[0]]}].T_cw", message)
+    elif layout == "q_cw_t_cw":
+        q = _unit_quaternions(values[:, :4], "q_cw", index)
+        T = pose_matrix(quat_wxyz_to_matrix(q), values[:, 4:])
+    else:
+        q = _unit_quaternions(values[:, [6, 3, 4, 5]], "orientation", index)
+        T = invert_pose(pose_matrix(quat_wxyz_to_matrix(q), values[:, :3]))
+    if camera_frame == "body":
+        # The pose given is the body's: T_cw(optical) = T_optical_body · T_body_world.
+        T = pose_matrix(R_BODY_FROM_OPTICAL.T, np.zeros(3)) @ T
+    return T
 
 
 def poses_to_T_cw(poses: list[Pose], camera_frame: CameraFrame = "optical", field: str = "poses") -> np.ndarray:
     """World-to-camera (optical) matrices of a batch of wire poses; ``(B, 4, 4) float64``."""
     T = np.zeros((len(poses), 4, 4))
+    groups: dict[str, tuple[list[int], list[list[float]]]] = {k: ([], []) for k in POSE_LAYOUTS}
     for i, pose in enumerate(poses):
-        where = f"{field}[{i}]"
         if pose.T_cw is not None:
-            M = np.array(pose.T_cw, dtype=np.float64)
-            R = M[:3, :3]
-            if np.any(M[3] != (0.0, 0.0, 0.0, 1.0)):
-                raise InvalidInput(f"{where}.T_cw", "the last row must be [0, 0, 0, 1]")
-            if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
-                raise InvalidInput(f"{where}.T_cw", "the rotation block is not a rotation")
-            T[i] = M
+            layout, row = "T_cw", [v for r in pose.T_cw for v in r]
         elif pose.q_cw is not None:
-            q = _unit_quaternion(np.array(pose.q_cw), f"{where}.q_cw")
-            T[i] = pose_matrix(quat_wxyz_to_matrix(q), pose.t_cw)
+            layout, row = "q_cw_t_cw", [*pose.q_cw, *pose.t_cw]
         else:
-            o = pose.orientation
-            q = _unit_quaternion(np.array([o.w, o.x, o.y, o.z]), f"{where}.orientation")
-            p = pose.position
-            T[i] = invert_pose(pose_matrix(quat_wxyz_to_matrix(q), [p.x, p.y, p.z]))
-    if camera_frame == "body":
-        # The pose given is the body's: T_cw(optical) = T_optical_body · T_body_world.
-        T_optical_from_body = pose_matrix(R_BODY_FROM_OPTICAL.T, np.zeros(3))
-        T = T_optical_from_body @ T
+            p, o = pose.position, pose.orientation
+            layout, row = "ros", [p.x, p.y, p.z, o.x, o.y, o.z, o.w]
+        groups[layout][0].append(i)
+        groups[layout][1].append(row)
+    for layout, (index, rows) in groups.items():
+        if index:
+            T[index] = T_cw_from_layout(layout, np.array(rows), camera_frame, np.array(index))
     return T
 
 
@@ -284,3 +322,14 @@ class BestViewResponse(BaseModel):
     n_directions: int
     n_orientations: int
     best: dict[str, ViewChoiceOut]
+
+
+class MapListEntry(BaseModel):
+    name: str
+    ok: bool = Field(description="False when the stored map cannot be read; see error")
+    error: str | None = None
+    builtin: bool = False
+    counts: dict | None = None
+    has_mesh: bool | None = None
+    map_checksum: str | None = None
+    created_at: str | None = None

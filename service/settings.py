@@ -1,17 +1,41 @@
-"""Settings of the service and the CLI, from ``LIDIA_*`` environment variables (or passed in by tests)."""
+"""Settings of the service and the CLI, from ``LIDIA_*`` environment variables (or passed in by tests).
+
+=========================  ===========================  ==========================================================
+setting                    environment                  meaning (default)
+=========================  ===========================  ==========================================================
+``store``                  ``LIDIA_STORE``              map store root (the user data directory)
+``host`` / ``port``        ``LIDIA_HOST`` / ``_PORT``   where the HTTP server listens (127.0.0.1 / 8000)
+``demo``                   ``LIDIA_DEMO``               serve the built-in demo map as ``demo`` (false)
+``max_poses``              ``LIDIA_MAX_POSES``          poses per request (10,000)
+``max_upload_bytes``       ``LIDIA_MAX_UPLOAD_BYTES``   request body or input file bytes (512 MiB)
+``max_body_bytes``         ``LIDIA_MAX_BODY_BYTES``     JSON request bodies (64 MiB)
+``cache_bytes``            ``LIDIA_CACHE_BYTES``        memory budget of the map and mask cache (1 GiB)
+``api_token``              ``LIDIA_API_TOKEN``          bearer token required to create or delete maps (none)
+``cors_origins``           ``LIDIA_CORS_ORIGINS``       allowed CORS origins, JSON list (none: CORS off)
+``zenoh``                  ``LIDIA_ZENOH``              run the zenoh side (true)
+``zenoh_config``           ``LIDIA_ZENOH_CONFIG``       zenoh JSON5 config file (none)
+``zenoh_listen``           ``LIDIA_ZENOH_LISTEN``       zenoh endpoints to listen on, JSON list
+``zenoh_connect``          ``LIDIA_ZENOH_CONNECT``      zenoh endpoints to connect to, JSON list
+``zenoh_mode``             ``LIDIA_ZENOH_MODE``         peer, client or router (peer)
+``instance``               ``LIDIA_INSTANCE``           name in the liveliness token ``lidia/v1/alive/{instance}``
+``zenoh_workers``          ``LIDIA_ZENOH_WORKERS``      threads answering zenoh queries (4)
+=========================  ===========================  ==========================================================
+"""
 
 from __future__ import annotations
 
+import os
+import re
+import socket
 from pathlib import Path
+from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
 def default_store_root() -> Path:
     """``$LIDIA_STORE`` if set, else the user's data directory (``~/.local/share/lidia/store`` on Linux)."""
-    import os
-
     env = os.environ.get("LIDIA_STORE")
     if env:
         return Path(env)
@@ -20,10 +44,40 @@ def default_store_root() -> Path:
     return Path(user_data_dir("lidia", appauthor=False)) / "store"
 
 
+def default_instance() -> str:
+    """``host-pid`` as a zenoh key chunk (never starting with a digit)."""
+    name = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname()) or "host"
+    return f"i-{name}-{os.getpid()}"
+
+
 class Settings(BaseSettings):
     """Every setting, with its ``LIDIA_`` environment variable (``store`` ↔ ``LIDIA_STORE``, …)."""
 
     model_config = SettingsConfigDict(env_prefix="LIDIA_", extra="ignore")
 
     store: Path = Field(default_factory=default_store_root, description="map store root")
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    demo: bool = False
+    max_poses: int = Field(default=10_000, gt=0)
     max_upload_bytes: int = Field(default=512 << 20, gt=0, description="largest accepted upload or input file")
+    max_body_bytes: int = Field(default=64 << 20, gt=0, description="largest accepted JSON request body")
+    cache_bytes: int = Field(default=1 << 30, gt=0)
+    api_token: str | None = None
+    cors_origins: list[str] = []
+    zenoh: bool = True
+    zenoh_config: Path | None = None
+    zenoh_listen: list[str] = []
+    zenoh_connect: list[str] = []
+    zenoh_mode: Literal["peer", "client", "router"] = "peer"
+    instance: str = Field(default_factory=default_instance)
+    zenoh_workers: int = Field(default=4, gt=0, le=256)
+
+    @field_validator("instance")
+    @classmethod
+    def _key_chunk(cls, value: str) -> str:
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_-]{0,127}", value):
+            raise ValueError(
+                "instance must be a zenoh key chunk: letters, digits, '_' or '-', not starting with a digit"
+            )
+        return value

@@ -1,0 +1,133 @@
+"""The FastAPI application: ``create_app(settings)`` with a lifespan that owns the engine and the zenoh side."""
+
+from __future__ import annotations
+
+import json
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from lidia_core import __version__
+from lidia_core.errors import LidiaError, TooLarge
+from lidia_service.engine import Engine
+from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for
+from lidia_service.rest import POSE_CONVENTIONS, router
+from lidia_service.settings import Settings
+
+log = logging.getLogger("lidia.service")
+
+
+def _problem_response(body: dict, headers: dict | None = None) -> JSONResponse:
+    return JSONResponse(body, status_code=body["status"], media_type=PROBLEM_JSON, headers=headers)
+
+
+class BodyLimit:
+    """Outermost ASGI middleware: refuse bodies over their limit with a problem+json 413, declared or streamed.
+
+    Uploads (``POST /v1/maps``) may carry ``max_upload_bytes``; every other body ``max_body_bytes``.
+    """
+
+    def __init__(self, app, settings: Settings):
+        self.app = app
+        self.settings = settings
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        upload = scope["method"] == "POST" and scope["path"].rstrip("/") == "/v1/maps"
+        limit = self.settings.max_upload_bytes if upload else self.settings.max_body_bytes
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None:
+            try:
+                too_big = int(declared) > limit
+            except ValueError:
+                too_big = False
+            if too_big:
+                body = problem_body(413, "too-large", "Request over its size limit",
+                                    f"the body of {int(declared)} bytes is over the limit of {limit}", scope["path"])  # fmt: skip
+                return await _problem_response(body)(scope, receive, send)
+        received = 0
+
+        async def counting_receive():
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > limit:
+                    raise TooLarge(f"the body is over the limit of {limit} bytes")
+            return message
+
+        return await self.app(scope, counting_receive, send)
+
+
+def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
+    """The service. ``settings`` default to ``LIDIA_*`` environment variables; tests pass their own."""
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        eng = engine or Engine(settings)
+        app.state.engine = eng
+        zenoh_side = None
+        if settings.zenoh:
+            from lidia_service.zenoh_api import ZenohService
+
+            zenoh_side = ZenohService(eng, settings)
+            zenoh_side.start()
+            eng.zenoh_up = zenoh_side.is_up
+        app.state.zenoh = zenoh_side
+        try:
+            yield
+        finally:
+            if zenoh_side is not None:
+                zenoh_side.close()
+
+    app = FastAPI(
+        title="LIDIA",
+        version=__version__,
+        summary="Illumination-aware prediction of visual-localization quality for candidate camera poses.",
+        description=POSE_CONVENTIONS + " Errors are RFC 9457 application/problem+json bodies with a stable type.",
+        lifespan=lifespan,
+    )
+    app.include_router(router)
+    app.add_middleware(BodyLimit, settings=settings)
+    if settings.cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST", "DELETE"],
+                           allow_headers=["Authorization", "Content-Type"])  # fmt: skip
+
+    @app.exception_handler(LidiaError)
+    async def lidia_error(request: Request, exc: LidiaError):
+        problem = problem_class(exc)
+        if problem.status >= 500:
+            log.exception("internal error on %s", request.url.path, exc_info=exc)
+        headers = {"WWW-Authenticate": "Bearer"} if problem.status == 401 else None
+        return _problem_response(problem_for(exc, request.url.path), headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError):
+        errors = exc.errors()
+        first = errors[0] if errors else {}
+        loc = ".".join(str(p) for p in first.get("loc", ()) if p != "body") or "body"
+        detail = f"{loc}: {first.get('msg', 'invalid request')}"
+        issues = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg", ""))} for e in errors[:20]]
+        body = problem_body(422, "invalid-input", "Invalid input", detail, request.url.path, field=loc, errors=issues)
+        return _problem_response(json.loads(json.dumps(body, default=str)))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException):
+        code = {404: "not-found", 405: "method-not-allowed"}.get(exc.status_code, f"http-{exc.status_code}")
+        body = problem_body(exc.status_code, code, str(exc.detail), str(exc.detail), request.url.path)
+        return _problem_response(body, getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception):
+        log.exception("unexpected error on %s", request.url.path, exc_info=exc)
+        return _problem_response(problem_for(exc, request.url.path))
+
+    return app

@@ -1,0 +1,225 @@
+"""The engine shared by REST and zenoh: the store, a bounded LRU cache of maps (with their ray-casting scenes)
+and of per-light illumination masks, limits, metrics, and one method per operation.
+
+Thread-safe: every method may be called from many threads at once. CPU work happens on the calling thread and
+the core's pool, never on the event loop (REST routes are plain ``def``) nor on a zenoh callback thread (the
+zenoh layer hands queries to its own pool).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
+
+from lidia_core import illumination_cache_key, illumination_mask
+from lidia_core.demo import demo_map
+from lidia_core.errors import MapNotFound, TooLarge
+from lidia_core.lights import Light
+from lidia_core.store import MapStore, StoredMap, check_name
+from lidia_service import handlers
+from lidia_service.schemas import BestViewRequest, BestViewResponse, QualityRequest, QualityResponse
+from lidia_service.settings import Settings
+
+disable_created_metrics()  # *_created series only clutter this service's metrics
+
+
+@dataclass
+class _Entry:
+    value: object
+    nbytes: int
+    kind: str
+
+
+class LRUCache:
+    """A byte-bounded least-recently-used cache; ``get_or_create`` builds a missing value outside the lock."""
+
+    def __init__(self, max_bytes: int, on_event: Callable[[str, str], None] | None = None):
+        self.max_bytes = int(max_bytes)
+        self._entries: OrderedDict[str, _Entry] = OrderedDict()
+        self._lock = threading.Lock()
+        self._building: dict[str, threading.Event] = {}
+        self._bytes = 0
+        self._on_event = on_event or (lambda kind, event: None)
+
+    @property
+    def nbytes(self) -> int:
+        return self._bytes
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def keys(self) -> list[str]:
+        with self._lock:
+            return list(self._entries)
+
+    def get_or_create(self, key: str, kind: str, build: Callable[[], tuple[object, int]]):
+        """The cached value of ``key``, or ``build()`` → (value, nbytes) stored under it. One builder per key."""
+        while True:
+            with self._lock:
+                entry = self._entries.get(key)
+                if entry is not None:
+                    self._entries.move_to_end(key)
+                    self._on_event(kind, "hit")
+                    return entry.value
+                waiting = self._building.get(key)
+                if waiting is None:
+                    self._building[key] = threading.Event()
+                    break
+            waiting.wait()  # another thread is building it: use its result
+        try:
+            self._on_event(kind, "miss")
+            value, nbytes = build()
+            with self._lock:
+                self._entries[key] = _Entry(value, int(nbytes), kind)
+                self._bytes += int(nbytes)
+                self._evict_locked(keep=key)
+            return value
+        finally:
+            with self._lock:
+                self._building.pop(key).set()
+
+    def _evict_locked(self, keep: str) -> None:
+        while self._bytes > self.max_bytes and len(self._entries) > 1:
+            oldest = next(iter(self._entries))
+            if oldest == keep:
+                self._entries.move_to_end(keep)
+                oldest = next(iter(self._entries))
+            entry = self._entries.pop(oldest)
+            self._bytes -= entry.nbytes
+            self._on_event(entry.kind, "eviction")
+
+    def discard_prefix(self, prefix: str) -> None:
+        with self._lock:
+            for key in [k for k in self._entries if k.startswith(prefix)]:
+                self._bytes -= self._entries.pop(key).nbytes
+
+
+def _map_nbytes(stored: StoredMap) -> int:
+    n = stored.landmarks.points.nbytes * 2 + stored.landmarks.ids.nbytes
+    if stored.scene is not None:
+        n += stored.scene.nbytes
+    if stored.normals is not None:
+        n += stored.normals.nbytes
+    return n
+
+
+class Engine:
+    """One per process: what REST routes and zenoh queryables call."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.store = MapStore(settings.store)
+        self.registry = CollectorRegistry()
+        self.cache_events = Counter("lidia_cache_events_total", "Cache hits, misses and evictions",
+                                    ["kind", "event"], registry=self.registry)  # fmt: skip
+        self.cache_bytes = Gauge("lidia_cache_bytes", "Bytes held by the cache", registry=self.registry)
+        self.latency = Histogram(
+            "lidia_request_seconds", "Request latency by operation and transport", ["operation", "transport"],
+            buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0),
+            registry=self.registry,
+        )  # fmt: skip
+        self.requests = Counter("lidia_requests_total", "Requests by operation, transport and outcome",
+                                ["operation", "transport", "outcome"], registry=self.registry)  # fmt: skip
+        self.poses = Counter("lidia_poses_scored_total", "Poses scored", registry=self.registry)
+        self.cache = LRUCache(settings.cache_bytes, lambda kind, event: self.cache_events.labels(kind, event).inc())
+        self._demo: StoredMap | None = None
+        self._demo_lock = threading.Lock()
+        self.zenoh_up: Callable[[], bool] | None = None
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _demo_map(self) -> StoredMap:
+        with self._demo_lock:
+            if self._demo is None:
+                self._demo = demo_map()
+            return self._demo
+
+    def get_map(self, map_id: str) -> StoredMap:
+        """A map by name, from the cache when its directory has not changed on disk."""
+        if map_id == "demo" and self.settings.demo:
+            return self._demo_map()
+        check_name(map_id)
+        path = self.store.maps_dir / map_id
+        try:
+            st = os.stat(path)
+        except FileNotFoundError:
+            raise MapNotFound(f"no map named {map_id!r}") from None
+        key = f"map:{map_id}:{st.st_ino}:{st.st_mtime_ns}"
+
+        def build():
+            stored = self.store.load(map_id)
+            if stored.scene is not None:
+                stored.scene.warm()
+            return stored, _map_nbytes(stored)
+
+        stored = self.cache.get_or_create(key, "map", build)
+        self.cache_bytes.set(self.cache.nbytes)
+        return stored
+
+    def light_masks(self, stored: StoredMap) -> Callable[[Light], np.ndarray]:
+        """A mask provider for the core: illumination masks of world-fixed lights, cached per (map, light)."""
+
+        def provide(light: Light) -> np.ndarray:
+            key = "mask:" + illumination_cache_key(stored.landmarks, stored.scene, light)
+
+            def build():
+                mask = illumination_mask(stored.landmarks, stored.scene, light)
+                return mask, mask.nbytes + 256
+
+            mask = self.cache.get_or_create(key, "mask", build)
+            self.cache_bytes.set(self.cache.nbytes)
+            return mask
+
+        return provide
+
+    def list_maps(self) -> list[dict]:
+        entries = []
+        if self.settings.demo:
+            m = self._demo_map().manifest
+            entries.append({"name": "demo", "ok": True, "error": None, "builtin": True, "counts": m["counts"],
+                            "has_mesh": True, "map_checksum": m["map_checksum"], "created_at": None})  # fmt: skip
+        for e in self.store.list():
+            m = e.manifest or {}
+            entries.append({"name": e.name, "ok": e.error is None, "error": e.error, "builtin": False,
+                            "counts": m.get("counts"), "has_mesh": m.get("has_mesh"),
+                            "map_checksum": m.get("map_checksum"), "created_at": m.get("created_at")})  # fmt: skip
+        return entries
+
+    def manifest(self, map_id: str) -> dict:
+        if map_id == "demo" and self.settings.demo:
+            return self._demo_map().manifest
+        return self.store.manifest(map_id)
+
+    # ------------------------------------------------------------------------------------------------------------
+    def score(self, map_id: str, request: QualityRequest) -> QualityResponse:
+        if len(request.poses) > self.settings.max_poses:
+            raise TooLarge(f"{len(request.poses)} poses in one request; the limit is {self.settings.max_poses}")
+        stored = self.get_map(map_id)
+        response = handlers.score_request(stored, request, self.light_masks(stored))
+        self.poses.inc(len(request.poses))
+        return response
+
+    def best_view(self, map_id: str, request: BestViewRequest) -> BestViewResponse:
+        stored = self.get_map(map_id)
+        return handlers.best_view_request(stored, request, self.light_masks(stored))
+
+    def save_map(self, name: str, bundle, replace: bool = False) -> dict:
+        if name == "demo":
+            from lidia_core import InvalidInput
+
+            raise InvalidInput("name", "'demo' is reserved for the built-in demo map")
+        return self.store.save(name, bundle, replace=replace)
+
+    def delete_map(self, name: str) -> None:
+        self.store.delete(name)
+        self.cache.discard_prefix(f"map:{name}:")
+        self.cache_bytes.set(self.cache.nbytes)
+
+    def observe(self, operation: str, transport: str, seconds: float, outcome: str) -> None:
+        self.latency.labels(operation, transport).observe(seconds)
+        self.requests.labels(operation, transport, outcome).inc()

@@ -1,0 +1,234 @@
+"""REST routes under ``/v1``: thin wrappers over the engine. Every CPU-bound route is a plain ``def`` so it runs
+in the threadpool, never on the event loop."""
+
+from __future__ import annotations
+
+import hmac
+import shutil
+import tempfile
+import time
+import zipfile
+from pathlib import Path, PurePosixPath
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, File, Form, Request, Response, UploadFile
+from fastapi.responses import PlainTextResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from lidia_core import InvalidInput
+from lidia_core.errors import MapExists, TooLarge
+from lidia_core.ingest import MESH_SUFFIXES, POINT_SUFFIXES, IngestOptions, ingest_colmap, ingest_points
+from lidia_core.ingest import camera_from_dict as _camera_from_dict
+from lidia_core.store import check_name
+from lidia_service.engine import Engine
+from lidia_service.errors import ServiceUnavailable, Unauthorized
+from lidia_service.schemas import (
+    BestViewRequest,
+    BestViewResponse,
+    MapListEntry,
+    QualityRequest,
+    QualityResponse,
+)
+
+POSE_CONVENTIONS = (
+    "Poses are exactly one of: a ROS geometry_msgs/Pose {position, orientation (x, y, z, w)} giving the camera's "
+    "pose in the map frame (T_wc); COLMAP's world-to-camera {q_cw: [w, x, y, z], t_cw}; or {T_cw: 4 × 4 "
+    "row-major}. camera_frame 'optical' (default: z forward, x right, y down) or 'body' (ROS camera_link: x "
+    "forward, y left, z up). Metres, radians; half_angle_deg in degrees. A sun's direction is the way its light "
+    "travels; lights with frame 'camera' are mounted on the camera."
+)
+
+router = APIRouter()
+
+
+def get_engine(request: Request) -> Engine:
+    return request.app.state.engine
+
+
+EngineDep = Annotated[Engine, Depends(get_engine)]
+
+
+def require_token(request: Request, engine: EngineDep) -> None:
+    """Creating and deleting maps needs ``Authorization: Bearer <LIDIA_API_TOKEN>`` when a token is set."""
+    token = engine.settings.api_token
+    if not token:
+        return
+    header = request.headers.get("authorization", "")
+    scheme, _, given = header.partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.encode()):
+        raise Unauthorized("this operation needs a valid bearer token")
+
+
+def _timed(engine: Engine, operation: str, work):
+    start, outcome = time.perf_counter(), "error"
+    try:
+        result = work()
+        outcome = "ok"
+        return result
+    finally:
+        engine.observe(operation, "rest", time.perf_counter() - start, outcome)
+
+
+@router.get("/healthz", operation_id="healthz", tags=["health"], summary="The process is up")
+def healthz() -> dict:
+    return {"status": "ok"}
+
+
+@router.get(
+    "/readyz",
+    operation_id="readyz",
+    tags=["health"],
+    summary="Ready: the store is readable and the zenoh session (if enabled) is up; 503 otherwise",
+    responses={503: {"description": "not ready", "content": {"application/problem+json": {}}}},
+)
+def readyz(engine: EngineDep) -> dict:
+    store_ok = engine.store.readable()
+    zenoh_ok = engine.zenoh_up() if engine.zenoh_up is not None else None
+    if not store_ok or zenoh_ok is False:
+        raise ServiceUnavailable(f"store readable: {store_ok}; zenoh session up: {zenoh_ok}")
+    return {"status": "ready", "store": store_ok, "zenoh": "disabled" if zenoh_ok is None else zenoh_ok}
+
+
+@router.get("/metrics", operation_id="metrics", tags=["health"], response_class=PlainTextResponse,
+            summary="Prometheus metrics: cache hits, misses, evictions; request latencies")  # fmt: skip
+def metrics(engine: EngineDep) -> Response:
+    return Response(generate_latest(engine.registry), media_type=CONTENT_TYPE_LATEST)
+
+
+@router.get("/v1/maps", operation_id="list_maps", tags=["maps"], response_model=list[MapListEntry],
+            summary="Every map: stored ones (a corrupted one is listed with its error) and the demo if served")  # fmt: skip
+def list_maps(engine: EngineDep) -> list[dict]:
+    return _timed(engine, "list_maps", engine.list_maps)
+
+
+@router.get("/v1/maps/{map_id}", operation_id="get_map", tags=["maps"], response_model=dict,
+            summary="A map's manifest: sources, counts, checksums, consistency figures")  # fmt: skip
+def get_map(map_id: str, engine: EngineDep) -> dict:
+    return _timed(engine, "get_map", lambda: engine.manifest(map_id))
+
+
+@router.delete("/v1/maps/{map_id}", operation_id="delete_map", tags=["maps"], status_code=204,
+               dependencies=[Depends(require_token)], summary="Remove a map (bearer token when one is set)")  # fmt: skip
+def delete_map(map_id: str, engine: EngineDep) -> Response:
+    _timed(engine, "delete_map", lambda: engine.delete_map(map_id))
+    return Response(status_code=204)
+
+
+def _save_upload(upload: UploadFile, directory: Path, stem: str, allowed: tuple[str, ...], limit: int) -> Path:
+    """Copy an upload to ``directory/stem.<suffix>``: the client's file name only lends its suffix."""
+    suffix = PurePosixPath(upload.filename or "").suffix.lower()
+    if suffix not in allowed:
+        raise InvalidInput(stem, f"file type {suffix or '(none)'!r} is not accepted (use {', '.join(allowed)})")
+    target = directory / f"{stem}{suffix}"
+    written = 0
+    with open(target, "wb") as out:
+        while chunk := upload.file.read(1 << 20):
+            written += len(chunk)
+            if written > limit:
+                raise TooLarge(f"{stem} upload is over the limit of {limit} bytes")
+            out.write(chunk)
+    return target
+
+
+def _extract_colmap_zip(archive: Path, directory: Path, limit: int) -> Path:
+    """Extract a zipped COLMAP model safely: only cameras/images/points3D .bin/.txt, no paths, bounded size."""
+    wanted = {f"{n}.{k}" for n in ("cameras", "images", "points3D") for k in ("bin", "txt")}
+    try:
+        with zipfile.ZipFile(archive) as zf:
+            members = [m for m in zf.infolist() if not m.is_dir() and PurePosixPath(m.filename).name in wanted]
+            if not members:
+                raise InvalidInput("landmarks", "the zip holds no cameras/images/points3D .bin or .txt files")
+            if sum(m.file_size for m in members) > limit:
+                raise TooLarge(f"the COLMAP model unzips to more than {limit} bytes")
+            names = [PurePosixPath(m.filename).name for m in members]
+            if len(set(names)) != len(names):
+                raise InvalidInput("landmarks", "the zip holds more than one COLMAP model")
+            model = directory / "model"
+            model.mkdir()
+            for m in members:
+                with zf.open(m) as src, open(model / PurePosixPath(m.filename).name, "wb") as dst:
+                    shutil.copyfileobj(src, dst)
+            return model
+    except zipfile.BadZipFile:
+        raise InvalidInput("landmarks", "not a valid zip archive") from None
+
+
+@router.post(
+    "/v1/maps",
+    operation_id="create_map",
+    tags=["maps"],
+    status_code=201,
+    dependencies=[Depends(require_token)],
+    response_model=dict,
+    summary="Ingest a map from an upload: a landmark file (PLY, NPY, CSV) or a zipped COLMAP model, an "
+    "optional mesh and a camera JSON (bearer token when one is set); returns the manifest",
+)
+def create_map(
+    engine: EngineDep,
+    name: Annotated[str, Form(description="map name, [a-z0-9][a-z0-9_-]{0,63}")],
+    landmarks: Annotated[UploadFile, File(description="landmarks: .ply/.npy/.csv, or .zip of a COLMAP model")],
+    mesh: Annotated[UploadFile | None, File(description="scene mesh: PLY, OBJ, STL, GLB/glTF, OFF")] = None,
+    camera: Annotated[str | None, Form(description="camera JSON: fx, fy, cx, cy, width, height (or K)")] = None,
+    camera_id: Annotated[int | None, Form(description="COLMAP camera id giving the intrinsics")] = None,
+    scale: Annotated[float, Form(gt=0, le=1e6)] = 1.0,
+    sigma: Annotated[float, Form(gt=0, le=10)] = 1.0,
+    min_track_length: Annotated[int, Form(ge=0, le=100000)] = 0,
+    replace: Annotated[bool, Form()] = False,
+) -> dict:
+    check_name(name)
+    if name == "demo":
+        raise InvalidInput("name", "'demo' is reserved for the built-in demo map")
+    if engine.store.exists(name) and not replace:
+        raise MapExists(f"a map named {name!r} already exists (set replace to overwrite it)")
+    limit = engine.settings.max_upload_bytes
+
+    def work():
+        import json
+
+        options = IngestOptions(scale=scale, sigma=sigma, min_track_length=min_track_length, max_file_bytes=limit)
+        cam = None
+        if camera is not None:
+            try:
+                cam = _camera_from_dict(json.loads(camera))
+            except ValueError as exc:
+                if isinstance(exc, InvalidInput):
+                    raise
+                raise InvalidInput("camera", f"not valid JSON ({exc})") from None
+        with tempfile.TemporaryDirectory(prefix="lidia-upload-") as tmp:
+            directory = Path(tmp)
+            source = _save_upload(landmarks, directory, "landmarks", POINT_SUFFIXES + (".zip",), limit)
+            mesh_path = _save_upload(mesh, directory, "mesh", MESH_SUFFIXES, limit) if mesh is not None else None
+            if source.suffix == ".zip":
+                model = _extract_colmap_zip(source, directory, limit)
+                bundle = ingest_colmap(model, mesh_path=mesh_path, camera=cam, camera_id=camera_id, options=options)
+            else:
+                if cam is None:
+                    raise InvalidInput("camera", "a point file needs a camera JSON")
+                bundle = ingest_points(source, camera=cam, mesh_path=mesh_path, options=options)
+            return engine.save_map(name, bundle, replace=replace)
+
+    return _timed(engine, "create_map", work)
+
+
+@router.post(
+    "/v1/maps/{map_id}/quality",
+    operation_id="score_poses",
+    tags=["quality"],
+    response_model=QualityResponse,
+    summary="Predict the localization quality of a batch of poses (LIDIA and FIF)",
+    description=POSE_CONVENTIONS,
+)
+def score_poses(map_id: str, request: QualityRequest, engine: EngineDep) -> QualityResponse:
+    return _timed(engine, "quality", lambda: engine.score(map_id, request))
+
+
+@router.post(
+    "/v1/maps/{map_id}/best-view",
+    operation_id="best_view",
+    tags=["quality"],
+    response_model=BestViewResponse,
+    summary="The best viewing direction from a position under LIDIA and under FIF",
+    description=POSE_CONVENTIONS,
+)
+def best_view(map_id: str, request: BestViewRequest, engine: EngineDep) -> BestViewResponse:
+    return _timed(engine, "best_view", lambda: engine.best_view(map_id, request))

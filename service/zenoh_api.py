@@ -1,0 +1,171 @@
+"""The zenoh side: queryables over the same engine as REST, and a liveliness token.
+
+Key expressions
+---------------
+- ``lidia/v1/maps``: the map list (JSON);
+- ``lidia/v1/maps/{map_id}/quality``: the body of ``POST /v1/maps/{map_id}/quality`` as JSON, or a binary
+  ``lidia.PoseBatch`` (see :mod:`lidia_service.binary`), answered in the same form;
+- ``lidia/v1/maps/{map_id}/best-view``: the body of ``POST /v1/maps/{map_id}/best-view``;
+- ``lidia/v1/alive/{instance}``: a liveliness token, so robots can discover the service.
+
+Errors are ``reply_err`` with the same RFC 9457 problem body as REST (``application/problem+json``). Every query
+is finished, with a reply or an error, so no querier waits out its timeout. Callbacks only hand the query to a
+pool of worker threads: no CPU work runs on zenoh's own threads.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+from pydantic import ValidationError
+
+from lidia_core import InvalidInput
+from lidia_service import handlers
+from lidia_service.binary import (
+    POSE_BATCH_ENCODING,
+    QUALITY_BATCH_ENCODING,
+    decode_pose_batch,
+    encode_quality_batch,
+)
+from lidia_service.engine import Engine
+from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for
+from lidia_service.schemas import BestViewRequest, Options, QualityRequest, T_cw_from_layout, validation_message
+from lidia_service.settings import Settings
+
+log = logging.getLogger("lidia.zenoh")
+
+JSON = "application/json"
+PREFIX = "lidia/v1"
+
+
+def zenoh_config(settings: Settings):
+    """A zenoh Config from the settings: a config file if given, then mode and endpoints on top."""
+    import zenoh
+
+    config = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config else zenoh.Config()
+    if settings.zenoh_config is None or settings.zenoh_mode != "peer":
+        config.insert_json5("mode", json.dumps(settings.zenoh_mode))
+    if settings.zenoh_listen:
+        config.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
+    if settings.zenoh_connect:
+        config.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
+    return config
+
+
+class ZenohService:
+    """Owns a zenoh session with the queryables and the liveliness token of one engine."""
+
+    def __init__(self, engine: Engine, settings: Settings, session=None):
+        self.engine = engine
+        self.settings = settings
+        self.session = session
+        self._own_session = session is None
+        self._declared = []
+        self._pool = ThreadPoolExecutor(max_workers=settings.zenoh_workers, thread_name_prefix="lidia-zenoh")
+        self._closed = False
+
+    def start(self) -> None:
+        import zenoh
+
+        if self.session is None:
+            self.session = zenoh.open(zenoh_config(self.settings))
+        s = self.session
+        self._declared = [
+            s.declare_queryable(f"{PREFIX}/maps", self._dispatch(self._list)),
+            s.declare_queryable(f"{PREFIX}/maps/*/quality", self._dispatch(self._quality)),
+            s.declare_queryable(f"{PREFIX}/maps/*/best-view", self._dispatch(self._best_view)),
+            s.liveliness().declare_token(f"{PREFIX}/alive/{self.settings.instance}"),
+        ]
+
+    def is_up(self) -> bool:
+        return self.session is not None and not self._closed and not self.session.is_closed()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for d in self._declared:
+            try:
+                d.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self._pool.shutdown(wait=True, cancel_futures=False)
+        if self._own_session and self.session is not None:
+            self.session.close()
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _dispatch(self, work):
+        """A zenoh callback that only hands the query to the pool."""
+
+        def callback(query):
+            try:
+                self._pool.submit(self._answer, work, query)
+            except RuntimeError:  # shutting down: still finish the query
+                self._reply_problem(query, problem_body(503, "unavailable", "Service not ready", "shutting down"))
+
+        return callback
+
+    def _answer(self, work, query) -> None:
+        start, outcome, operation = time.perf_counter(), "error", work.__name__.strip("_")
+        try:
+            with query:
+                try:
+                    payload, encoding = work(query)
+                    query.reply(query.key_expr, payload, encoding=encoding)
+                    outcome = "ok"
+                except ValidationError as exc:
+                    loc, msg = validation_message(exc)
+                    self._reply_problem(query, problem_body(422, "invalid-input", "Invalid input", f"{loc}: {msg}",
+                                                            str(query.key_expr), field=loc))  # fmt: skip
+                except Exception as exc:
+                    if problem_class(exc).status >= 500:
+                        log.exception("zenoh query on %s failed", query.key_expr)
+                    self._reply_problem(query, problem_for(exc, str(query.key_expr)))
+        finally:
+            self.engine.observe(operation, "zenoh", time.perf_counter() - start, outcome)
+
+    @staticmethod
+    def _reply_problem(query, body: dict) -> None:
+        query.reply_err(json.dumps(body).encode(), encoding=PROBLEM_JSON)
+
+    @staticmethod
+    def _map_id(query) -> str:
+        return str(query.key_expr).split("/")[3]
+
+    @staticmethod
+    def _json(query, model):
+        raw = query.payload.to_bytes() if query.payload is not None else b"{}"
+        try:
+            document = json.loads(raw.decode("utf-8")) if raw else {}
+        except (UnicodeDecodeError, ValueError) as exc:
+            raise InvalidInput("payload", f"not JSON ({exc})") from None
+        return model.model_validate(document)
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _list(self, query):
+        return json.dumps(self.engine.list_maps()).encode(), JSON
+
+    def _quality(self, query):
+        map_id = self._map_id(query)
+        encoding = str(query.encoding) if query.encoding is not None else ""
+        if encoding.startswith("application/octet-stream") and "lidia.PoseBatch" in encoding:
+            if encoding != POSE_BATCH_ENCODING:
+                raise InvalidInput("encoding", f"unsupported binary format {encoding!r}; use {POSE_BATCH_ENCODING!r}")
+            header, values = decode_pose_batch(query.payload.to_bytes(), self.engine.settings.max_poses)
+            stored = self.engine.get_map(map_id)
+            options = Options(metric=header.metric, perturbation=header.perturbation)
+            T_cw = T_cw_from_layout(header.layout, values, header.camera_frame)
+            result = handlers.score_arrays(stored, T_cw, header.lights, options, self.engine.light_masks(stored))
+            self.engine.poses.inc(len(result))
+            return encode_quality_batch(
+                stored.name, stored.checksum, result, options, header.camera_frame
+            ), QUALITY_BATCH_ENCODING
+        request = self._json(query, QualityRequest)
+        return self.engine.score(map_id, request).model_dump_json().encode(), JSON
+
+    def _best_view(self, query):
+        request = self._json(query, BestViewRequest)
+        return self.engine.best_view(self._map_id(query), request).model_dump_json().encode(), JSON
