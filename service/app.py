@@ -51,17 +51,32 @@ class BodyLimit:
                                     f"the body of {int(declared)} bytes is over the limit of {limit}", scope["path"])  # fmt: skip
                 return await _problem_response(body)(scope, receive, send)
         received = 0
+        exceeded = False
+        replaced = False
 
         async def counting_receive():
-            nonlocal received
+            nonlocal received, exceeded
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > limit:
+                    exceeded = True
                     raise TooLarge(f"the body is over the limit of {limit} bytes")
             return message
 
-        return await self.app(scope, counting_receive, send)
+        async def guarded_send(message):
+            # The framework answers a failed body read with its own 400: answer the 413 problem instead.
+            nonlocal replaced
+            if replaced:
+                return
+            if exceeded and message["type"] == "http.response.start":
+                replaced = True
+                body = problem_body(413, "too-large", "Request over its size limit",
+                                    f"the body is over the limit of {limit} bytes", scope["path"])  # fmt: skip
+                return await _problem_response(body)(scope, receive, send)
+            await send(message)
+
+        return await self.app(scope, counting_receive, guarded_send)
 
 
 def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
@@ -121,9 +136,18 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException):
+        if exc.status_code == 400:  # a body that cannot be parsed at all (not UTF-8, not JSON): invalid input
+            body = problem_body(422, "invalid-input", "Invalid input", f"body: {exc.detail}", request.url.path,
+                                field="body")  # fmt: skip
+            return _problem_response(body)
         code = {404: "not-found", 405: "method-not-allowed"}.get(exc.status_code, f"http-{exc.status_code}")
         body = problem_body(exc.status_code, code, str(exc.detail), str(exc.detail), request.url.path)
-        return _problem_response(body, getattr(exc, "headers", None))
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:
+            # Starlette lists only the first matching route's methods; a path may have several routes.
+            methods = {m for r in router.routes if r.path_regex.match(request.url.path) for m in r.methods}
+            headers["Allow"] = ", ".join(sorted(methods - {"HEAD"}))
+        return _problem_response(body, headers or None)
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception):

@@ -12,6 +12,7 @@ from pathlib import Path, PurePosixPath
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, File, Form, Request, Response, UploadFile
+from fastapi import Path as PathParam
 from fastapi.responses import PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
@@ -26,6 +27,7 @@ from lidia_service.schemas import (
     BestViewRequest,
     BestViewResponse,
     MapListEntry,
+    Problem,
     QualityRequest,
     QualityResponse,
 )
@@ -38,7 +40,28 @@ POSE_CONVENTIONS = (
     "travels; lights with frame 'camera' are mounted on the camera."
 )
 
-router = APIRouter()
+
+def _problem(description: str) -> dict:
+    return {
+        "description": description,
+        "content": {"application/problem+json": {"schema": Problem.model_json_schema()}},
+    }
+
+
+PROBLEMS = {
+    404: _problem("unknown map (urn:lidia:problem:map-not-found) or route"),
+    413: _problem("body or batch over its limit (urn:lidia:problem:too-large)"),
+    422: _problem("invalid input (urn:lidia:problem:invalid-input); field names the culprit"),
+    500: _problem("internal error or a corrupted stored map (urn:lidia:problem:map-corrupt)"),
+}
+WRITE_PROBLEMS = {
+    401: _problem("missing or wrong bearer token (urn:lidia:problem:unauthorized)"),
+    409: _problem("map name taken (urn:lidia:problem:map-exists)"),
+}
+
+router = APIRouter(responses=PROBLEMS)
+
+MapId = Annotated[str, PathParam(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$", description="map name (a slug), or 'demo'")]
 
 
 def get_engine(request: Request) -> Engine:
@@ -79,7 +102,7 @@ def healthz() -> dict:
     operation_id="readyz",
     tags=["health"],
     summary="Ready: the store is readable and the zenoh session (if enabled) is up; 503 otherwise",
-    responses={503: {"description": "not ready", "content": {"application/problem+json": {}}}},
+    responses={503: _problem("not ready (urn:lidia:problem:unavailable)")},
 )
 def readyz(engine: EngineDep) -> dict:
     store_ok = engine.store.readable()
@@ -103,13 +126,13 @@ def list_maps(engine: EngineDep) -> list[dict]:
 
 @router.get("/v1/maps/{map_id}", operation_id="get_map", tags=["maps"], response_model=dict,
             summary="A map's manifest: sources, counts, checksums, consistency figures")  # fmt: skip
-def get_map(map_id: str, engine: EngineDep) -> dict:
+def get_map(map_id: MapId, engine: EngineDep) -> dict:
     return _timed(engine, "get_map", lambda: engine.manifest(map_id))
 
 
 @router.delete("/v1/maps/{map_id}", operation_id="delete_map", tags=["maps"], status_code=204,
-               dependencies=[Depends(require_token)], summary="Remove a map (bearer token when one is set)")  # fmt: skip
-def delete_map(map_id: str, engine: EngineDep) -> Response:
+               dependencies=[Depends(require_token)], responses=WRITE_PROBLEMS, summary="Remove a map (bearer token when one is set)")  # fmt: skip
+def delete_map(map_id: MapId, engine: EngineDep) -> Response:
     _timed(engine, "delete_map", lambda: engine.delete_map(map_id))
     return Response(status_code=204)
 
@@ -159,13 +182,14 @@ def _extract_colmap_zip(archive: Path, directory: Path, limit: int) -> Path:
     tags=["maps"],
     status_code=201,
     dependencies=[Depends(require_token)],
+    responses=WRITE_PROBLEMS,
     response_model=dict,
     summary="Ingest a map from an upload: a landmark file (PLY, NPY, CSV) or a zipped COLMAP model, an "
     "optional mesh and a camera JSON (bearer token when one is set); returns the manifest",
 )
 def create_map(
     engine: EngineDep,
-    name: Annotated[str, Form(description="map name, [a-z0-9][a-z0-9_-]{0,63}")],
+    name: Annotated[str, Form(description="map name, [a-z0-9][a-z0-9_-]{0,63}", pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")],
     landmarks: Annotated[UploadFile, File(description="landmarks: .ply/.npy/.csv, or .zip of a COLMAP model")],
     mesh: Annotated[UploadFile | None, File(description="scene mesh: PLY, OBJ, STL, GLB/glTF, OFF")] = None,
     camera: Annotated[str | None, Form(description="camera JSON: fx, fy, cx, cy, width, height (or K)")] = None,
@@ -218,7 +242,7 @@ def create_map(
     summary="Predict the localization quality of a batch of poses (LIDIA and FIF)",
     description=POSE_CONVENTIONS,
 )
-def score_poses(map_id: str, request: QualityRequest, engine: EngineDep) -> QualityResponse:
+def score_poses(map_id: MapId, request: QualityRequest, engine: EngineDep) -> QualityResponse:
     return _timed(engine, "quality", lambda: engine.score(map_id, request))
 
 
@@ -230,5 +254,5 @@ def score_poses(map_id: str, request: QualityRequest, engine: EngineDep) -> Qual
     summary="The best viewing direction from a position under LIDIA and under FIF",
     description=POSE_CONVENTIONS,
 )
-def best_view(map_id: str, request: BestViewRequest, engine: EngineDep) -> BestViewResponse:
+def best_view(map_id: MapId, request: BestViewRequest, engine: EngineDep) -> BestViewResponse:
     return _timed(engine, "best_view", lambda: engine.best_view(map_id, request))

@@ -333,3 +333,15 @@ class MapListEntry(BaseModel):
     has_mesh: bool | None = None
     map_checksum: str | None = None
     created_at: str | None = None
+
+
+class Problem(BaseModel):
+    """An RFC 9457 problem detail (``application/problem+json``)."""
+
+    type: str = Field(description="stable URI of the error class, e.g. urn:lidia:problem:map-not-found")
+    title: str
+    status: int
+    detail: str
+    instance: str | None = None
+    field: str | None = Field(default=None, description="the offending field, for invalid input")
+    errors: list[dict] | None = None

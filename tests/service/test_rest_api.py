@@ -1,0 +1,237 @@
+"""REST over a real uvicorn server on 127.0.0.1: answers equal the core's, errors are RFC 9457 problems."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import httpx
+import numpy as np
+import pytest
+
+from lidia_core import Sun, best_view, look_at_T_cw, score
+from lidia_core.demo import demo_map, demo_scene
+from lidia_service.schemas import T_cw_to_wire
+from tests.scenes import SHARED_DATA
+from tests.service.conftest import running
+
+SUN = {"type": "sun", "direction": [-1.0, 0.3, -0.2]}
+
+
+def ring_request(n: int = 6, **extra) -> tuple[dict, np.ndarray]:
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    T = look_at_T_cw(np.stack([13 * np.cos(angles), 13 * np.sin(angles), np.full(n, 3.0)], axis=1), [0.0, 0.0, 0.0])
+    return {"poses": [{"T_cw": t.tolist()} for t in T], "lights": [SUN], **extra}, T
+
+
+def assert_problem(response: httpx.Response, status: int, code: str) -> dict:
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"].startswith("application/problem+json")
+    body = response.json()
+    assert body["type"] == f"urn:lidia:problem:{code}" and body["status"] == status and body["title"] and body["detail"]
+    return body
+
+
+def test_rest_health_ready_and_list(http):
+    assert http.get("/healthz").json() == {"status": "ok"}
+    assert http.get("/readyz").json() == {"status": "ready", "store": True, "zenoh": True}
+    maps = http.get("/v1/maps").json()
+    assert [m["name"] for m in maps] == ["demo"] and maps[0]["builtin"]
+    assert http.get("/v1/maps/demo").json()["counts"]["landmarks"] == 3000
+
+
+def test_rest_quality_equals_the_core(http):
+    request, T = ring_request(include_landmark_ids=True, metric="logdet")
+    body = http.post("/v1/maps/demo/quality", json=request).json()
+    demo = demo_scene()
+    expected = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])], metric="logdet",
+                     include_landmark_ids=True)  # fmt: skip
+    assert body["map_checksum"] == demo.landmarks.checksum and body["occlusion_modelled"] is True
+    assert body["options"] == {"metric": "logdet", "perturbation": "world", "include_landmark_ids": True}
+    np.testing.assert_allclose([r["lidia"] for r in body["results"]], expected.lidia, rtol=1e-12)
+    np.testing.assert_allclose([r["fif"] for r in body["results"]], expected.fif, rtol=1e-12)
+    assert [r["n_lidia"] for r in body["results"]] == expected.n_lidia.tolist()
+    assert [r["landmark_ids"] for r in body["results"]] == [ids.tolist() for ids in expected.lidia_ids]
+
+
+def test_rest_best_view_equals_the_core(http):
+    body = http.post("/v1/maps/demo/best-view", json={"position": {"x": 12.0, "y": -4.0, "z": 3.0}, "lights": [SUN],
+                                                     "n_directions": 200}).json()  # fmt: skip
+    demo = demo_scene()
+    view = best_view(
+        demo.landmarks, demo.scene, demo.camera, [12.0, -4.0, 3.0], [Sun(SUN["direction"])], n_directions=200
+    )
+    for name in ("lidia", "fif"):
+        assert body["best"][name]["quality"] == pytest.approx(view.best[name].quality, rel=1e-12)
+        np.testing.assert_allclose(body["best"][name]["T_cw"], view.best[name].T_cw, atol=1e-12)
+    assert body["n_orientations"] == 800
+
+
+def test_rest_errors_are_problems_and_the_service_keeps_serving(http):
+    request, _ = ring_request(2)
+    assert_problem(http.post("/v1/maps/nope/quality", json=request), 404, "map-not-found")
+    body = assert_problem(
+        http.post("/v1/maps/demo/quality", json={"poses": [{"q_cw": [1, 0, 0, 0]}]}), 422, "invalid-input"
+    )
+    assert body["field"].startswith("poses")
+    body = assert_problem(http.post("/v1/maps/demo/quality", json={"poses": [{"q_cw": [1.1, 0, 0, 0], "t_cw": [0, 0, 0]}]}),
+                          422, "invalid-input")  # fmt: skip
+    assert body["field"] == "poses[0].q_cw"
+    assert_problem(http.post("/v1/maps/demo/quality", content=b"{not json", headers={"content-type": "application/json"}),
+                   422, "invalid-input")  # fmt: skip
+    assert_problem(http.post("/v1/maps/Bad..Name/quality", json=request), 422, "invalid-input")
+    r = http.put("/v1/maps/demo/quality", json=request)
+    assert_problem(r, 405, "method-not-allowed")
+    assert r.headers["allow"] == "POST"
+    assert http.patch("/v1/maps").headers["allow"] == "GET, POST"
+    assert_problem(http.get("/v2/nothing"), 404, "not-found")
+    assert http.post("/v1/maps/demo/quality", json=request).status_code == 200
+
+
+def test_rest_limits_answer_413_problems(http, server):
+    too_many = {"poses": [{"q_cw": [1, 0, 0, 0], "t_cw": [0, 0, 14]}] * (server.settings.max_poses + 1)}
+    assert_problem(http.post("/v1/maps/demo/quality", json=too_many), 413, "too-large")
+    big = b"{" + b" " * (server.settings.max_body_bytes + 10) + b"}"
+    assert_problem(http.post("/v1/maps/demo/quality", content=big, headers={"content-type": "application/json"}),
+                   413, "too-large")  # fmt: skip
+
+    def chunks():  # no content-length: the limit is enforced while streaming
+        for _ in range(server.settings.max_body_bytes // (1 << 20) + 2):
+            yield b" " * (1 << 20)
+
+    assert_problem(http.post("/v1/maps/demo/quality", content=chunks(), headers={"content-type": "application/json"}),
+                   413, "too-large")  # fmt: skip
+    assert http.get("/healthz").status_code == 200
+
+
+def _upload_files(tmp_path):
+    demo = demo_scene(n_landmarks=600, seed=11)
+    buf = io.BytesIO()
+    np.save(buf, demo.landmarks.points)
+    mesh = demo.mesh.export(file_type="ply")
+    return demo, {"landmarks": ("any/../name.npy", buf.getvalue()), "mesh": ("craft.ply", mesh)}
+
+
+def test_rest_upload_score_conflict_replace_delete(http, tmp_path):
+    demo, files = _upload_files(tmp_path)
+    form = {"name": "craft", "camera": json.dumps(demo.camera.to_dict())}
+    r = http.post("/v1/maps", data=form, files=files)
+    assert r.status_code == 201, r.text
+    manifest = r.json()
+    assert manifest["counts"]["landmarks"] == 600 and manifest["consistency"]["share_within_delta"] == 1.0
+    assert_problem(http.post("/v1/maps", data=form, files=files), 409, "map-exists")
+    request, T = ring_request(4)
+    body = http.post("/v1/maps/craft/quality", json=request).json()
+    expected = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])])
+    np.testing.assert_allclose([x["lidia"] for x in body["results"]], expected.lidia, rtol=1e-12)
+    assert http.post("/v1/maps", data={**form, "replace": "true"}, files=files).status_code == 201
+    assert http.delete("/v1/maps/craft").status_code == 204
+    assert_problem(http.delete("/v1/maps/craft"), 404, "map-not-found")
+    assert_problem(http.post("/v1/maps/craft/quality", json=request), 404, "map-not-found")
+
+
+@pytest.mark.parametrize(
+    ("form", "files", "code"),
+    [
+        ({"name": "../up"}, {"landmarks": ("p.npy", b"x")}, "invalid-input"),
+        ({"name": "x"}, {"landmarks": ("p.exe", b"x")}, "invalid-input"),
+        ({"name": "x"}, {"landmarks": ("p.npy", b"\x93NUMPY junk")}, "invalid-input"),
+        ({"name": "x", "camera": "{bad"}, {"landmarks": ("p.csv", b"1,2,3\n")}, "invalid-input"),
+        ({"name": "x", "camera": json.dumps({"fx": -1, "fy": 1, "cx": 0, "cy": 0, "width": 4, "height": 4})},
+         {"landmarks": ("p.csv", b"1,2,3\n")}, "invalid-input"),
+        ({"name": "x"}, {"landmarks": ("m.zip", b"PK not a zip")}, "invalid-input"),
+        ({"name": "demo"}, {"landmarks": ("p.csv", b"1,2,3\n")}, "invalid-input"),
+    ],
+)  # fmt: skip
+def test_rest_bad_uploads_are_refused_and_leave_nothing(http, server, form, files, code):
+    assert_problem(http.post("/v1/maps", data=form, files=files), 422, code)
+    assert http.get("/v1/maps").json()[1:] == []
+    assert (
+        not any(p.name != "demo" for p in (server.settings.store / "maps").glob("*"))
+        if (server.settings.store / "maps").exists()
+        else True
+    )
+
+
+@pytest.mark.skipif(not SHARED_DATA.is_dir(), reason="../shared/data is absent in this checkout")
+def test_rest_zipped_colmap_upload_ignores_member_paths(http, server):
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for f in (SHARED_DATA / "colmap_maupertuis" / "reconstruction").iterdir():
+            zf.write(f, arcname=f"../../escape/{f.name}")
+    r = http.post("/v1/maps", data={"name": "maupertuis"}, files={"landmarks": ("model.zip", buf.getvalue())})
+    assert r.status_code == 201, r.text
+    assert r.json()["counts"]["landmarks"] == 1039 and r.json()["has_mesh"] is False
+    assert not (server.settings.store.parent / "escape").exists()
+    body = http.post("/v1/maps/maupertuis/quality", json={"poses": [{"q_cw": [1, 0, 0, 0], "t_cw": [0, 0, 0]}]}).json()
+    assert body["occlusion_modelled"] is False
+
+
+def test_rest_writes_need_the_token_when_one_is_set(service_settings, tmp_path):
+    settings = service_settings.model_copy(update={"api_token": "s3cret", "zenoh": False})
+    demo, files = _upload_files(tmp_path)
+    form = {"name": "craft", "camera": json.dumps(demo.camera.to_dict())}
+    with running(settings) as srv, httpx.Client(base_url=srv.url) as http:
+        r = http.post("/v1/maps", data=form, files=files)
+        assert_problem(r, 401, "unauthorized")
+        assert r.headers["www-authenticate"] == "Bearer"
+        assert_problem(
+            http.post("/v1/maps", data=form, files=files, headers={"Authorization": "Bearer nope"}), 401, "unauthorized"
+        )
+        assert (
+            http.post("/v1/maps", data=form, files=files, headers={"Authorization": "Bearer s3cret"}).status_code == 201
+        )
+        assert http.get("/v1/maps/craft").status_code == 200  # reads stay open
+        assert http.post("/v1/maps/craft/quality", json=ring_request(2)[0]).status_code == 200
+        assert_problem(http.delete("/v1/maps/craft"), 401, "unauthorized")
+        assert http.delete("/v1/maps/craft", headers={"Authorization": "Bearer s3cret"}).status_code == 204
+        assert http.get("/readyz").json()["zenoh"] == "disabled"
+
+
+def test_rest_cors_is_off_by_default(http):
+    r = http.get("/v1/maps", headers={"Origin": "https://example.org"})
+    assert "access-control-allow-origin" not in r.headers
+
+
+def test_rest_readyz_is_503_when_the_store_is_unreadable(service_settings, tmp_path):
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("x")
+    settings = service_settings.model_copy(update={"store": blocker / "store", "zenoh": False})
+    with running(settings) as srv, httpx.Client(base_url=srv.url) as http:
+        assert http.get("/healthz").status_code == 200
+        assert_problem(http.get("/readyz"), 503, "unavailable")
+
+
+def test_rest_restart_keeps_maps_and_scores(service_settings, tmp_path):
+    demo, files = _upload_files(tmp_path)
+    request, _ = ring_request(5)
+    settings = service_settings.model_copy(update={"zenoh": False})
+    with running(settings) as srv, httpx.Client(base_url=srv.url) as http:
+        assert http.post("/v1/maps", data={"name": "craft", "camera": json.dumps(demo.camera.to_dict())},
+                         files=files).status_code == 201  # fmt: skip
+        before = http.post("/v1/maps/craft/quality", json=request).json()
+    with running(settings) as srv, httpx.Client(base_url=srv.url) as http:
+        assert [m["name"] for m in http.get("/v1/maps").json()] == ["demo", "craft"]
+        assert http.post("/v1/maps/craft/quality", json=request).json() == before
+
+
+def test_rest_metrics_count_cache_hits_and_latencies(http):
+    request, _ = ring_request(3)
+    for _ in range(3):
+        http.post("/v1/maps/demo/quality", json=request)
+    text = http.get("/metrics").text
+    assert 'lidia_cache_events_total{event="miss",kind="mask"} 1.0' in text
+    assert 'lidia_cache_events_total{event="hit",kind="mask"} 2.0' in text
+    assert 'lidia_request_seconds_count{operation="quality",transport="rest"} 3.0' in text
+    assert "lidia_poses_scored_total 9.0" in text
+
+
+def test_wire_pose_from_best_view_scores_its_quality(http):
+    body = http.post("/v1/maps/demo/best-view", json={"position": {"x": 0.0, "y": 13.0, "z": 2.0}, "lights": [SUN],
+                                                     "n_directions": 100}).json()  # fmt: skip
+    best = body["best"]["lidia"]
+    again = http.post("/v1/maps/demo/quality", json={"poses": [best["pose"]], "lights": [SUN]}).json()
+    assert again["results"][0]["lidia"] == pytest.approx(best["quality"], rel=1e-9)
+    assert T_cw_to_wire(np.array(best["T_cw"]))["q_cw"] == pytest.approx(best["q_cw"])
+    assert demo_map().checksum == body["map_checksum"]
