@@ -1,0 +1,49 @@
+# LIDIA service image: the REST API and the zenoh queryables in one process (`lidia serve`).
+#
+# The build context is the repository root:
+#     docker build -f docker/Dockerfile -t lidia .
+# There is no .dockerignore; only the files named by COPY below enter the image.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# embreex, pycolmap and rtree are manylinux wheels that bundle their libraries, so no compilers are needed;
+# libgomp1 is the system OpenMP runtime, kept as a safety net for the native wheels.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libgomp1 \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /opt/lidia
+COPY pyproject.toml README.md ./
+COPY lidia_core/ lidia_core/
+COPY service/ service/
+COPY cli/ cli/
+RUN pip install --no-cache-dir . && rm -rf build lidia.egg-info
+
+# An unprivileged user owns the map store; the store directory is created (and chowned) before VOLUME so that a
+# fresh named volume starts out owned by that user.
+RUN groupadd --gid 10001 lidia \
+    && useradd --uid 10001 --gid 10001 --create-home --home-dir /home/lidia --shell /usr/sbin/nologin lidia \
+    && mkdir -p /data/store \
+    && chown -R 10001:10001 /data
+
+# Every setting is a LIDIA_* variable (service/settings.py). Inside a container the server listens on all interfaces.
+ENV LIDIA_STORE=/data/store \
+    LIDIA_HOST=0.0.0.0 \
+    LIDIA_PORT=8000
+VOLUME /data/store
+
+USER 10001:10001
+WORKDIR /home/lidia
+
+# 8000: HTTP (REST API); 7447: zenoh over TCP (when the service listens, e.g. LIDIA_ZENOH_LISTEN='["tcp/0.0.0.0:7447"]').
+EXPOSE 8000 7447
+
+# No curl in the slim image: probe GET /healthz with the standard library, on the port the server uses.
+HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('LIDIA_PORT', '8000') + '/healthz', timeout=3)"]
+
+ENTRYPOINT ["lidia"]
+CMD ["serve"]

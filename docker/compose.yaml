@@ -1,0 +1,37 @@
+# LIDIA with a zenoh router. From the repository root:
+#     docker compose -f docker/compose.yaml up --build
+# Robots reach the router at tcp/<docker-host>:7447 and the REST API at http://<docker-host>:8000.
+name: lidia
+
+services:
+  zenohd:
+    # The zenoh router, at the same version as the Python eclipse-zenoh pin (pyproject.toml).
+    image: eclipse/zenoh:1.10.2
+    restart: unless-stopped
+    ports:
+      - "7447:7447/tcp"
+
+  lidia:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    image: lidia:latest
+    depends_on:
+      - zenohd
+    # A zenoh client exits if the router is not up yet: restart until it is.
+    restart: on-failure
+    ports:
+      - "8000:8000"
+    environment:
+      LIDIA_HOST: "0.0.0.0"
+      LIDIA_PORT: "8000"
+      LIDIA_STORE: /data/store
+      LIDIA_DEMO: "true"
+      LIDIA_ZENOH_MODE: client
+      LIDIA_ZENOH_CONNECT: '["tcp/zenohd:7447"]'
+    volumes:
+      - lidia-store:/data/store
+    command: ["serve"]
+
+volumes:
+  lidia-store:
