@@ -295,6 +295,17 @@ def _options(scale, transform, sigma, min_track_length=0, max_reprojection_error
     )
 
 
+def _ingest_target(name: str, store: Path | None, replace: bool):
+    """The store to ingest into, refusing a bad or taken name before any file is read."""
+    from lidia_core.store import check_name
+
+    check_name(name)
+    target = _store(store)
+    if target.exists(name) and not replace:
+        raise MapExists(f"a map named {name!r} already exists (use --replace to overwrite it)")
+    return target
+
+
 def _report_ingest(name: str, manifest: dict, as_json: bool) -> None:
     if as_json:
         _echo_json(manifest)
@@ -345,12 +356,8 @@ def ingest_colmap_cmd(
 ) -> None:
     """Ingest a COLMAP model (points3D as landmarks, a COLMAP camera or a camera JSON)."""
     from lidia_core.ingest import ingest_colmap, read_camera_json
-    from lidia_core.store import check_name
 
-    check_name(name)
-    target = _store(store)
-    if target.exists(name) and not replace:
-        raise MapExists(f"a map named {name!r} already exists (use --replace to overwrite it)")
+    target = _ingest_target(name, store, replace)
     options = _options(scale, transform, sigma, min_track_length, max_reprojection_error, delta)
     cam = read_camera_json(camera) if camera is not None else None
     bundle = ingest_colmap(model_dir, mesh_path=mesh, camera=cam, camera_id=camera_id, options=options)
@@ -374,12 +381,8 @@ def ingest_points_cmd(
 ) -> None:
     """Ingest a point file and a camera, with an optional mesh."""
     from lidia_core.ingest import ingest_points, read_camera_json
-    from lidia_core.store import check_name
 
-    check_name(name)
-    target = _store(store)
-    if target.exists(name) and not replace:
-        raise MapExists(f"a map named {name!r} already exists (use --replace to overwrite it)")
+    target = _ingest_target(name, store, replace)
     options = _options(scale, transform, sigma, delta=delta)
     bundle = ingest_points(points, camera=read_camera_json(camera), mesh_path=mesh, options=options)
     _report_ingest(name, target.save(name, bundle, replace=replace), as_json)
