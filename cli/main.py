@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 import tempfile
 import warnings
 from collections.abc import Callable
@@ -627,6 +628,50 @@ def serve(
     typer.echo(f"lidia: serving on http://{settings.host}:{settings.port} (zenoh {'on' if settings.zenoh else 'off'}, "
                f"store {settings.store})", err=True)  # fmt: skip
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# eval
+# ----------------------------------------------------------------------------------------------------------------
+@app.command("eval")
+@translate_errors
+def eval_cmd(
+    scene: Annotated[str, typer.Option("--scene", help="'demo' or a mesh file (PLY, OBJ, STL, GLB, OFF).")] = "demo",
+    scale: Annotated[float, typer.Option("--scale", help="Multiply the mesh by this (model units → metres).")] = 1.0,
+    quick: Annotated[bool, typer.Option("--quick", help="A small run (under two minutes on two cores).")] = False,
+    out: Annotated[Path, typer.Option("--out", help="Output folder: results.json, table.md, PNGs, the map.")] = Path(
+        "eval-out"
+    ),
+    seed: Annotated[int, typer.Option("--seed", help="Seed of every random choice.")] = 0,
+) -> None:
+    """Reproduce the paper's study: render, build a map, localize, and measure LIDIA against FIF."""
+    from rich.progress import Progress
+
+    from lidia_core.demo import demo_camera, spacecraft_mesh
+    from lidia_core.evaluation.experiments import EvalConfig, make_scene, run
+    from lidia_core.ingest import IngestOptions, read_mesh
+
+    if scene == "demo":
+        mesh, name = spacecraft_mesh(), "demo"
+    else:
+        path = Path(scene)
+        IngestOptions(scale=scale)  # validates the scale
+        mesh = read_mesh(path)
+        mesh.apply_scale(scale)
+        name = re.sub(r"[^a-z0-9_-]", "-", path.stem.lower()) or "scene"
+    es = make_scene(name, mesh, demo_camera())
+    console = _stderr_console()
+    with Progress(console=console, transient=True, disable=not console.is_terminal) as progress:
+        tasks: dict[str, int] = {}
+
+        def report(stage: str, i: int, n: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = progress.add_task(stage, total=n)
+            progress.update(tasks[stage], completed=i, total=n)
+
+        results = run(es, EvalConfig.make(quick=quick, seed=seed), out, progress=report)
+    typer.echo((out / "table.md").read_text())
+    typer.echo(f"wrote {out / 'results.json'}, {out / 'table.md'} and the plots in {results['seconds']} s", err=True)
 
 
 def main() -> None:

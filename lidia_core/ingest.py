@@ -53,6 +53,10 @@ class IngestOptions:
     min_track_length       : COLMAP only: drop points seen in fewer images
     max_reprojection_error : COLMAP only: drop points with a larger mean reprojection error, pixels
     consistency_delta      : δ of the map/mesh consistency check, metres; None = 1 % of the mesh's diagonal
+    surface_epsilon        : metres a ray skips at its landmark end; None = chosen from the map: twice the 90th
+                             percentile of the landmarks' distances to the mesh, at least 1e-4 of its diagonal and
+                             at most δ (landmarks from SfM lie off the surface by their noise, and one below its
+                             own face must not count as hidden by it)
     max_file_bytes         : refuse larger input files
     """
 
@@ -62,6 +66,7 @@ class IngestOptions:
     min_track_length: int = 0
     max_reprojection_error: float = math.inf
     consistency_delta: float | None = None
+    surface_epsilon: float | None = None
     max_file_bytes: int = MAX_FILE_BYTES
 
     def __post_init__(self) -> None:
@@ -398,11 +403,18 @@ def build_bundle(
             vertices = vertices @ options.transform[:3, :3].T + options.transform[:3, 3]
         vertices = vertices * options.scale
         scene = Scene(vertices, np.asarray(mesh.faces))
-        if scene.n_degenerate_dropped:
-            notes.append(f"dropped {scene.n_degenerate_dropped} degenerate mesh faces")
+        n_dropped = scene.n_degenerate_dropped
+        if n_dropped:
+            notes.append(f"dropped {n_dropped} degenerate mesh faces")
         clean = trimesh.Trimesh(scene.vertices, scene.faces, process=False)
         delta = options.consistency_delta or CONSISTENCY_DELTA_REL * scene.diameter
         figures, normals = consistency(landmarks.points, clean, delta)
+        eps = options.surface_epsilon
+        if eps is None:
+            eps = min(delta, max(scene.surface_epsilon, 2.0 * figures["p90_distance_m"]))
+        scene = Scene(scene.vertices, scene.faces, eps)
+        figures["surface_epsilon_m"] = eps
+        figures["degenerate_faces_dropped"] = n_dropped
         if figures["share_within_delta"] < LOW_CONSISTENCY_SHARE:
             notes.append(
                 f"only {100 * figures['share_within_delta']:.1f}% of landmarks lie within {delta:.3g} m of the mesh: "

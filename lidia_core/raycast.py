@@ -197,6 +197,41 @@ class Scene:
         ]
         return np.concatenate([f.result() for f in futures]) != -1
 
+    @cached_property
+    def face_normals(self) -> np.ndarray:
+        """Unit normals of the faces (by their winding), ``(F, 3) float64``."""
+        tri = self.vertices[self.faces]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    def first_hits(self, origins, directions, threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The first surface each ray hits.
+
+        origins    : (N, 3) float64, world
+        directions : (N, 3) float64, world; any length: distances are in units of it (so a direction with unit
+                     z in a camera frame gives z-depths)
+        returns    : t (N,) float64, inf where nothing is hit; face (N,) int64, -1 where nothing is hit
+        """
+        origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        n = origins.shape[0]
+        o32 = self.normalized(origins)
+        d32 = np.ascontiguousarray(directions / self.diameter, dtype=np.float32)
+        embree = self._embree
+        workers = worker_count() if threads is None else max(1, threads)
+
+        def run(a: int, b: int):
+            out = embree.run(o32[a:b], d32[a:b], query="INTERSECT", output=1)
+            return out["tfar"], out["primID"]
+
+        bounds = np.linspace(0, n, (workers if n >= _PARALLEL_MIN_RAYS else 1) + 1).astype(int)
+        spans = list(zip(bounds[:-1], bounds[1:]))
+        parts = [run(*spans[0])] if len(spans) == 1 else list(thread_pool().map(lambda ab: run(*ab), spans))
+        face = np.concatenate([p[1] for p in parts]).astype(np.int64) if n else np.zeros(0, np.int64)
+        t = np.concatenate([p[0] for p in parts]).astype(np.float64) if n else np.zeros(0)
+        t[face < 0] = np.inf
+        return t, face
+
     def normalized(self, points: np.ndarray) -> np.ndarray:
         """World points in the ray caster's frame: ``(P, 3) float64`` → ``(P, 3) float32``."""
         return np.ascontiguousarray(

@@ -231,7 +231,7 @@ def test_hubble_mesh_many_bodies_degenerate_faces_and_scale():
     points, _ = trimesh.sample.sample_surface(mesh, 2000, seed=3)
     scale = 13.2 / np.ptp(mesh.vertices, axis=0).max()
     b = build_bundle(points, None, Camera(500, 500, 320, 240, 640, 480), mesh, IngestOptions(scale=scale), {})
-    assert b.scene.n_degenerate_dropped > 0  # hubble.obj has degenerate faces; Scene drops them
+    assert b.info["consistency"]["degenerate_faces_dropped"] == 16  # hubble.obj's degenerate faces, dropped
     assert np.ptp(b.scene.vertices, axis=0).max() == pytest.approx(13.2)
     assert np.ptp(b.landmarks.points, axis=0).max() == pytest.approx(13.2, rel=0.02)
     assert b.info["consistency"]["share_within_delta"] > 0.99

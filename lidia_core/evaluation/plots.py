@@ -1,0 +1,49 @@
+"""Figures of the evaluation, like the paper's Fig. 5–6: distributions of predicted − actual information for
+LIDIA and FIF against Q(P_det), Q(P_match), Q(P_inlier), and predicted against actual quality."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+COLORS = {"lidia": "#d95f02", "fif": "#1b9e77"}
+
+
+def fidelity_plots(results: dict, out: Path) -> list[Path]:
+    """One PNG per range: ``fidelity_database.png`` and ``fidelity_closer.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for range_name in ("database", "closer"):
+        rows = [f for f in results["fidelity"] if f["range"] == range_name]
+        fig, axes = plt.subplots(1, 4, figsize=(16, 3.8), constrained_layout=True)
+        for ax, ref in zip(axes[:3], ("det", "match", "inlier")):
+            data = [np.array([f[p] - f[f"q_{ref}"] for f in rows]) for p in ("lidia", "fif")]
+            if rows:
+                parts = ax.violinplot(data, showmedians=True)
+                for body, p in zip(parts["bodies"], ("lidia", "fif")):
+                    body.set_facecolor(COLORS[p])
+                    body.set_alpha(0.6)
+            ax.axhline(0.0, color="k", lw=0.8)
+            ax.set_xticks([1, 2], ["LIDIA", "FIF"])
+            ax.set_title(f"predicted − Q(P_{ref})")
+        ax = axes[3]
+        actual = np.array([f["q_inlier"] for f in rows])
+        for p in ("lidia", "fif"):
+            ax.scatter(actual, [f[p] for f in rows], s=14, alpha=0.75, color=COLORS[p], label=p.upper())
+        top = max([1.0] + [max(f["lidia"], f["fif"], f["q_inlier"]) for f in rows])
+        ax.plot([0, top], [0, top], "k--", lw=0.8)
+        ax.set_xlabel("actual Q(P*)")
+        ax.set_ylabel("predicted")
+        ax.legend()
+        ax.set_title("predicted vs actual")
+        fig.suptitle(f"{results['scene']}: {range_name} range ({len(rows)} poses)")
+        path = Path(out) / f"fidelity_{range_name}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written
