@@ -137,10 +137,10 @@ class Scene:
         h.update(np.float64(self.surface_epsilon).astype("<f8").tobytes())
         return h.hexdigest()
 
-    @property
+    @cached_property
     def bounds(self) -> np.ndarray:
         """Axis-aligned bounding box ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``, ``(2, 3) float64``."""
-        return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+        return frozen(np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)]))
 
     @property
     def nbytes(self) -> int:

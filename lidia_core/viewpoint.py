@@ -60,6 +60,30 @@ class BestViewResult:
     n_rays: int
 
 
+def _may_see(directions: np.ndarray, offsets32: np.ndarray, camera: Camera) -> np.ndarray:
+    """(N,) bool: False for directions whose field of view cannot contain any of the landmarks.
+
+    The landmarks' bearings lie in a cone (axis a, half-angle β); the image's corners lie within γ of the
+    optical axis. A direction further than β + γ from a sees none of them (a small margin absorbs rounding).
+    """
+    if offsets32.shape[0] == 0:
+        return np.zeros(directions.shape[0], dtype=bool)
+    bearings = offsets32.astype(np.float64)
+    bearings /= np.linalg.norm(bearings, axis=1, keepdims=True)
+    axis = bearings.sum(axis=0)
+    norm = np.linalg.norm(axis)
+    if norm < 1e-9:
+        return np.ones(directions.shape[0], dtype=bool)
+    axis /= norm
+    beta = float(np.arccos(np.clip(bearings @ axis, -1.0, 1.0)).max())
+    gamma = float(np.arctan(np.hypot(max(camera.cx, camera.width - camera.cx) / camera.fx,
+                                     max(camera.cy, camera.height - camera.cy) / camera.fy)))  # fmt: skip
+    limit = beta + gamma + 1e-6
+    if limit >= np.pi:
+        return np.ones(directions.shape[0], dtype=bool)
+    return directions @ axis >= np.cos(limit)
+
+
 def default_rolls(camera: Camera) -> np.ndarray:
     """Rolls tried per direction: 0 for a square image, else 0°, 45°, 90°, 135° (radians)."""
     if camera.width == camera.height:
@@ -126,11 +150,12 @@ def best_view(
         info = pair_fim(Xg, C, landmarks.sigma, perturbation).reshape(-1, 36)
     length = shadow_length(points, scene)
 
-    n_orient = dirs.shape[0] * roll_list.shape[0]
-    T_all = look_poses_T_cw(C, np.repeat(dirs, roll_list.shape[0], axis=0), np.tile(roll_list, dirs.shape[0]))
-    per_chunk = max(1, _ORIENTATION_CHUNK_PAIRS // max(1, g.size))
-
+    n_rolls = roll_list.shape[0]
+    n_orient = dirs.shape[0] * n_rolls
+    T_all = look_poses_T_cw(C, np.repeat(dirs, n_rolls, axis=0), np.tile(roll_list, dirs.shape[0]))
     offsets32 = np.ascontiguousarray(Xg - C, dtype=np.float32)
+    # Without camera-mounted lights one product gives both predictors: [info, info · lit] (G, 2k).
+    both = None if mounted else np.concatenate([info, info * lit_g[:, None]], axis=1)
 
     def lit_in_view(T: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, int]:
         """(M, G) bool: in view and lit by some light, given the FoV mask of poses T (M, 4, 4)."""
@@ -142,34 +167,35 @@ def best_view(
                 break
             R_wc = np.swapaxes(T[o_idx, :3, :3], 1, 2)
             got, k = lit_by_mounted_light(
-                Xg[l_idx],
-                light,
-                R_wc,
-                np.broadcast_to(C, (o_idx.size, 3)),
-                scene,
-                length,
-                viewing_segment_free=True,
-                threads=1,
-            )
+                Xg[l_idx], light, R_wc, np.broadcast_to(C, (o_idx.size, 3)), scene, length,
+                viewing_segment_free=True, threads=1,
+            )  # fmt: skip
             lit[o_idx[got], l_idx[got]] = True
             cast += k
         return lit, cast
 
-    def run(a: int, b: int):
-        T = T_all[a:b]
+    def run(idx: np.ndarray):
+        T = T_all[idx]
         mask = fov_mask_relative32(offsets32, T, camera)
+        if both is not None:
+            q = mask.astype(np.float64) @ both
+            return q[:, : info.shape[1]], q[:, info.shape[1] :], 0
         lit, cast = lit_in_view(T, mask)
         return mask.astype(np.float64) @ info, lit.astype(np.float64) @ info, cast
 
-    bounds = list(range(0, n_orient, per_chunk)) + [n_orient]
-    spans = list(zip(bounds[:-1], bounds[1:]))
+    # Orientations that cannot see a single unoccluded landmark are skipped: their set is empty.
+    candidates = np.flatnonzero(np.repeat(_may_see(dirs, offsets32, camera), n_rolls))
+    per_chunk = max(1, _ORIENTATION_CHUNK_PAIRS // max(1, g.size))
+    spans = [candidates[a : a + per_chunk] for a in range(0, candidates.size, per_chunk)]
     if len(spans) > 1 and worker_count() > 1:
-        parts = list(thread_pool().map(lambda ab: run(*ab), spans))
+        parts = list(thread_pool().map(run, spans))
     else:
-        parts = [run(a, b) for a, b in spans]
-    fif_raw = np.concatenate([p[0] for p in parts])
-    lidia_raw = np.concatenate([p[1] for p in parts])
-    n_rays += sum(p[2] for p in parts)
+        parts = [run(span) for span in spans]
+    fif_raw = np.zeros((n_orient, info.shape[1]))
+    lidia_raw = np.zeros((n_orient, info.shape[1]))
+    for span, (fif_part, lidia_part, cast) in zip(spans, parts):
+        fif_raw[span], lidia_raw[span] = fif_part, lidia_part
+        n_rays += cast
     if metric == "trace":
         fif_q, lidia_q = fif_raw[:, 0], lidia_raw[:, 0]
     else:
