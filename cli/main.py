@@ -98,6 +98,12 @@ StoreOption = Annotated[
 JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON document on stdout.")]
 
 
+def read_lights_file(path: Path) -> list:
+    from lidia_cli.files import read_lights_file as read
+
+    return read(path)
+
+
 def _store(path: Path | None):
     from lidia_core.store import MapStore
     from lidia_service.settings import default_store_root
@@ -476,7 +482,7 @@ def score_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """Score a batch of poses on a map; a summary table on stderr, results to --out or stdout."""
-    from lidia_cli.files import read_lights_file, read_poses_file, write_results
+    from lidia_cli.files import read_poses_file, write_results
     from lidia_service.handlers import score_request
     from lidia_service.schemas import QualityRequest
 
@@ -552,7 +558,6 @@ def best_view_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """The best viewing direction from a position, under LIDIA and under FIF."""
-    from lidia_cli.files import read_lights_file
     from lidia_service.handlers import best_view_request
     from lidia_service.schemas import BestViewRequest, parse_model
 
@@ -628,6 +633,131 @@ def serve(
     typer.echo(f"lidia: serving on http://{settings.host}:{settings.port} (zenoh {'on' if settings.zenoh else 'off'}, "
                f"store {settings.store})", err=True)  # fmt: skip
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# plan
+# ----------------------------------------------------------------------------------------------------------------
+def _xyz_option(value: str, name: str) -> dict:
+    try:
+        xyz = [float(v) for v in value.split(",")]
+    except ValueError:
+        raise InvalidInput(name, f"expected X,Y,Z, got {value!r}") from None
+    if len(xyz) != 3:
+        raise InvalidInput(name, f"expected three numbers X,Y,Z, got {len(xyz)}")
+    return dict(zip("xyz", xyz))
+
+
+#: The paper's planning experiment (§VI.C): start +y, goal -y, the sphere moved along +x, suns along ±x and ±z.
+PAPER_SUNS = {"sun from +x": (-1.0, 0.0, 0.0), "sun from -x": (1.0, 0.0, 0.0), "sun from +z": (0.0, 0.0, -1.0),
+              "sun from -z": (0.0, 0.0, 1.0)}  # fmt: skip
+
+
+@app.command("plan")
+@translate_errors
+def plan_cmd(
+    name: Annotated[str, typer.Argument(help="Map name (or 'demo').")],
+    start: Annotated[
+        str | None, typer.Option("--start", help="Start position X,Y,Z (default: centre + radius·e_y).")
+    ] = None,
+    goal: Annotated[
+        str | None, typer.Option("--goal", help="Goal position X,Y,Z (default: centre − radius·e_y).")
+    ] = None,
+    lights: Annotated[Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}).')] = None,
+    mode: Annotated[str, typer.Option(help="sphere (the paper's: poses look at the centre) or box.")] = "sphere",
+    center: Annotated[
+        str | None,
+        typer.Option("--center", help="Sphere centre X,Y,Z (default: the map's centre moved 1.5 m along +x)."),
+    ] = None,  # fmt: skip
+    radius: Annotated[
+        float | None, typer.Option("--radius", help="Sphere radius, m (default: 0.9 × the map's diagonal).")
+    ] = None,  # fmt: skip
+    box_min: Annotated[str | None, typer.Option("--box-min", help="Box mode: X,Y,Z.")] = None,
+    box_max: Annotated[str | None, typer.Option("--box-max", help="Box mode: X,Y,Z.")] = None,
+    robot_radius: Annotated[float, typer.Option("--robot-radius", help="Box mode: clearance from the mesh, m.")] = 0.0,
+    quality_floor: Annotated[
+        float | None, typer.Option("--quality-floor", help="Box mode: least quality of every pose.")
+    ] = None,  # fmt: skip
+    model: Annotated[str, typer.Option(help="lidia or fif.")] = "lidia",
+    iterations: Annotated[int, typer.Option(min=1, max=20000)] = 500,
+    seed: Annotated[int, typer.Option()] = 0,
+    plot: Annotated[
+        Path | None,
+        typer.Option(
+            "--plot",
+            help="Draw the LIDIA and FIF paths under each of the paper's four suns (or the given lights) into this PNG.",
+        ),
+    ] = None,  # fmt: skip
+    store: StoreOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Plan a path with RRT* that keeps the camera localizable (eq. 31)."""
+    from lidia_service.handlers import plan_request
+    from lidia_service.schemas import PlanRequest, parse_model
+
+    stored = open_map(name, store)
+    lo, hi = stored.landmarks.points.min(axis=0), stored.landmarks.points.max(axis=0)
+    mid = (lo + hi) / 2
+    diag = float(np.linalg.norm(hi - lo))
+    c = _xyz_option(center, "--center") if center else dict(zip("xyz", (mid + [1.5, 0.0, 0.0]).tolist()))
+    r = radius if radius is not None else 0.9 * diag
+    c_arr = np.array([c["x"], c["y"], c["z"]])
+    doc = {
+        "mode": mode, "model": model, "iterations": iterations, "seed": seed,
+        "lights": read_lights_file(lights) if lights else [],
+        "start": _xyz_option(start, "--start") if start else dict(zip("xyz", (c_arr + [0, r, 0]).tolist())),
+        "goal": _xyz_option(goal, "--goal") if goal else dict(zip("xyz", (c_arr - [0, r, 0]).tolist())),
+    }  # fmt: skip
+    if mode == "sphere":
+        doc["sphere"] = {"center": c, "radius": r}
+    else:
+        doc["box"] = {"min": _xyz_option(box_min or ",".join(map(str, lo - 0.5 * diag)), "--box-min"),
+                      "max": _xyz_option(box_max or ",".join(map(str, hi + 0.5 * diag)), "--box-max")}  # fmt: skip
+        doc["robot_radius"] = robot_radius
+        if quality_floor is not None:
+            doc["quality_floor"] = quality_floor
+    request = parse_model(PlanRequest, doc, "plan")
+    response = plan_request(stored, request)
+    if plot is not None:
+        _plan_plot(stored, request, plot, lights is not None)
+    if as_json:
+        typer.echo(response.model_dump_json(indent=2))
+        return
+    typer.echo(f"{'found' if response.found else 'no'} path on {name!r} under {model.upper()}: {len(response.nodes)} "
+               f"poses, cost {response.cost}, length {response.length_m} m, tree {response.tree_size} nodes, "
+               f"{response.iterations} iterations, {response.seconds:.2f} s")  # fmt: skip
+
+
+def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
+    from lidia_core import illumination_mask
+    from lidia_core.evaluation.plots import plan_figure
+    from lidia_service.handlers import plan_request
+    from lidia_service.schemas import lights_from_specs
+
+    cases = {"given lights": request.lights} if given_lights else {
+        k: [{"type": "sun", "direction": list(v)}] for k, v in PAPER_SUNS.items()}  # fmt: skip
+    panels = []
+    for title, specs in cases.items():
+        req = request.model_copy(update={"lights": parse_lights(specs)})
+        paths = {}
+        for model in ("fif", "lidia"):
+            res = plan_request(stored, req.model_copy(update={"model": model}))
+            paths[model.upper()] = np.array([[n.pose["position"][k] for k in "xyz"] for n in res.nodes]).reshape(-1, 3)
+        lit = np.zeros(len(stored.landmarks), dtype=bool)
+        for light in lights_from_specs(req.lights):
+            if light.frame == "world":
+                lit |= illumination_mask(stored.landmarks, stored.scene, light)
+        center = request.sphere.center if request.sphere else None
+        c = [center.x, center.y, center.z] if center else stored.landmarks.points.mean(axis=0)
+        panels.append({"title": title, "landmarks": stored.landmarks.points, "lit": lit, "paths": paths, "center": c})
+    plan_figure(panels, out, f"RRT* paths, {request.iterations} iterations, seed {request.seed}")
+    typer.echo(f"wrote {out}", err=True)
+
+
+def parse_lights(specs: list):
+    from lidia_service.schemas import LightsFile, parse_model
+
+    return parse_model(LightsFile, {"lights": specs}, "lights").lights
 
 
 # ----------------------------------------------------------------------------------------------------------------

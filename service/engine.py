@@ -208,6 +208,9 @@ class Engine:
         stored = self.get_map(map_id)
         return handlers.best_view_request(stored, request, self.light_masks(stored))
 
+    def plan(self, map_id: str, request):
+        return handlers.plan_request(self.get_map(map_id), request)
+
     def save_map(self, name: str, bundle, replace: bool = False) -> dict:
         if name == "demo":
             from lidia_core import InvalidInput

@@ -16,6 +16,9 @@ from lidia_service.schemas import (
     BestViewRequest,
     BestViewResponse,
     Options,
+    PlanNode,
+    PlanRequest,
+    PlanResponse,
     PoseQuality,
     QualityRequest,
     QualityResponse,
@@ -111,3 +114,32 @@ def best_view_request(
         n_orientations=int(view.lidia.size),
         best=best,
     )
+
+
+def _xyz(p) -> list[float]:
+    return [p.x, p.y, p.z]
+
+
+def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
+    """Plan a path on a map under the request's lights."""
+    from lidia_core.planning import plan_in_box, plan_on_sphere
+
+    lights = lights_from_specs(request.lights)
+    common = {"model": request.model, "metric": request.metric, "iterations": request.iterations,
+              "epsilon": request.epsilon, "seed": request.seed}  # fmt: skip
+    args = (stored.landmarks, stored.scene, stored.camera, lights)
+    if request.mode == "sphere":
+        result = plan_on_sphere(*args, _xyz(request.sphere.center), request.sphere.radius, _xyz(request.start),
+                                _xyz(request.goal), step=float(np.deg2rad(request.step_deg)), **common)  # fmt: skip
+    else:
+        result = plan_in_box(
+            *args, _xyz(request.box.min), _xyz(request.box.max), _xyz(request.start), _xyz(request.goal),
+            orientation=request.orientation, target=_xyz(request.target) if request.target else None,
+            robot_radius=request.robot_radius, quality_floor=request.quality_floor, step=request.step_m, **common,
+        )  # fmt: skip
+    nodes = [PlanNode(quality=float(q), **T_cw_to_wire(T)) for q, T in zip(result.qualities, result.T_cw)]
+    return PlanResponse(
+        map_id=stored.name, map_checksum=stored.checksum, found=result.found, model=result.model,
+        cost=_finite_or_none(result.cost), length_m=_finite_or_none(result.length), tree_size=result.tree_size,
+        iterations=result.iterations, seconds=round(result.seconds, 4), nodes=nodes,
+    )  # fmt: skip

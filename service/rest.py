@@ -27,6 +27,8 @@ from lidia_service.schemas import (
     BestViewRequest,
     BestViewResponse,
     MapListEntry,
+    PlanRequest,
+    PlanResponse,
     Problem,
     QualityRequest,
     QualityResponse,
@@ -256,3 +258,15 @@ def score_poses(map_id: MapId, request: QualityRequest, engine: EngineDep) -> Qu
 )
 def best_view(map_id: MapId, request: BestViewRequest, engine: EngineDep) -> BestViewResponse:
     return _timed(engine, "best_view", lambda: engine.best_view(map_id, request))
+
+
+@router.post(
+    "/v1/maps/{map_id}/plan",
+    operation_id="plan_path",
+    tags=["planning"],
+    response_model=PlanResponse,
+    summary="Plan a path with RRT* that keeps the camera localizable (cost eq. 31), under LIDIA or FIF",
+    description=POSE_CONVENTIONS + " step_deg applies to the sphere mode, step_m to the box mode.",
+)
+def plan_path(map_id: MapId, request: PlanRequest, engine: EngineDep) -> PlanResponse:
+    return _timed(engine, "plan", lambda: engine.plan(map_id, request))

@@ -345,3 +345,68 @@ class Problem(BaseModel):
     instance: str | None = None
     field: str | None = Field(default=None, description="the offending field, for invalid input")
     errors: list[dict] | None = None
+
+
+class SphereSpec(Strict):
+    center: Point
+    radius: Annotated[float, Field(gt=0.0, le=MAX_COORDINATE, allow_inf_nan=False)]
+
+
+class BoxSpec(Strict):
+    min: Point
+    max: Point
+
+
+class PlanRequest(Strict):
+    """Plan a path with RRT* that keeps the camera localizable (cost eq. 31)."""
+
+    mode: Literal["sphere", "box"] = Field(
+        description="sphere: the paper's planner (poses look at the centre); box: 3D with collisions"
+    )
+    model: Literal["lidia", "fif"] = "lidia"
+    lights: list[LightSpec] = []
+    start: Point
+    goal: Point
+    sphere: SphereSpec | None = None
+    box: BoxSpec | None = None
+    orientation: Literal["target", "best_view"] = "target"
+    target: Point | None = Field(
+        default=None, description="box mode: the point every pose looks at (default: the box's centre)"
+    )
+    robot_radius: Annotated[float, Field(ge=0.0, le=1e6, allow_inf_nan=False)] = 0.0
+    quality_floor: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] | None = None
+    iterations: Annotated[int, Field(ge=1, le=20_000)] = 500
+    step_deg: Annotated[float, Field(gt=0.0, le=180.0, allow_inf_nan=False)] = 8.6
+    step_m: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1.0
+    epsilon: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1e-3
+    metric: Metric = "trace"
+    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
+
+    @model_validator(mode="after")
+    def _mode_fields(self) -> PlanRequest:
+        if self.mode == "sphere" and self.sphere is None:
+            raise ValueError("mode 'sphere' needs 'sphere': {center, radius}")
+        if self.mode == "box" and self.box is None:
+            raise ValueError("mode 'box' needs 'box': {min, max}")
+        return self
+
+
+class PlanNode(BaseModel):
+    quality: float
+    pose: dict = Field(description="ROS geometry_msgs/Pose of the optical frame in the map frame (T_wc)")
+    q_cw: list[float]
+    t_cw: list[float]
+    T_cw: list[list[float]]
+
+
+class PlanResponse(BaseModel):
+    map_id: str
+    map_checksum: str
+    found: bool
+    model: str
+    cost: float | None = Field(description="eq. (31) of the path; null when none was found")
+    length_m: float | None
+    tree_size: int
+    iterations: int
+    seconds: float
+    nodes: list[PlanNode]

@@ -6,6 +6,7 @@ Key expressions
 - ``lidia/v1/maps/{map_id}/quality``: the body of ``POST /v1/maps/{map_id}/quality`` as JSON, or a binary
   ``lidia.PoseBatch`` (see :mod:`lidia_service.binary`), answered in the same form;
 - ``lidia/v1/maps/{map_id}/best-view``: the body of ``POST /v1/maps/{map_id}/best-view``;
+- ``lidia/v1/maps/{map_id}/plan``: the body of ``POST /v1/maps/{map_id}/plan``;
 - ``lidia/v1/alive/{instance}``: a liveliness token, so robots can discover the service.
 
 Errors are ``reply_err`` with the same RFC 9457 problem body as REST (``application/problem+json``). Every query
@@ -32,7 +33,14 @@ from lidia_service.binary import (
 )
 from lidia_service.engine import Engine
 from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for
-from lidia_service.schemas import BestViewRequest, Options, QualityRequest, T_cw_from_layout, validation_message
+from lidia_service.schemas import (
+    BestViewRequest,
+    Options,
+    PlanRequest,
+    QualityRequest,
+    T_cw_from_layout,
+    validation_message,
+)
 from lidia_service.settings import Settings
 
 log = logging.getLogger("lidia.zenoh")
@@ -77,6 +85,7 @@ class ZenohService:
             s.declare_queryable(f"{PREFIX}/maps", self._dispatch(self._list)),
             s.declare_queryable(f"{PREFIX}/maps/*/quality", self._dispatch(self._quality)),
             s.declare_queryable(f"{PREFIX}/maps/*/best-view", self._dispatch(self._best_view)),
+            s.declare_queryable(f"{PREFIX}/maps/*/plan", self._dispatch(self._plan)),
             s.liveliness().declare_token(f"{PREFIX}/alive/{self.settings.instance}"),
         ]
 
@@ -169,3 +178,7 @@ class ZenohService:
     def _best_view(self, query):
         request = self._json(query, BestViewRequest)
         return self.engine.best_view(self._map_id(query), request).model_dump_json().encode(), JSON
+
+    def _plan(self, query):
+        request = self._json(query, PlanRequest)
+        return self.engine.plan(self._map_id(query), request).model_dump_json().encode(), JSON

@@ -47,3 +47,45 @@ def fidelity_plots(results: dict, out: Path) -> list[Path]:
         plt.close(fig)
         written.append(path)
     return written
+
+
+def plan_figure(panels: list[dict], out: Path, title: str = "") -> Path:
+    """Paths on the map, one panel per case (like the paper's Fig. 7).
+
+    panels : dicts with ``title``, ``landmarks`` (L, 3), ``lit`` (L,) bool, ``paths`` {label: (K, 3) positions},
+             ``center`` (3,)
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(panels)
+    fig = plt.figure(figsize=(4.2 * n, 4.4))
+    for k, panel in enumerate(panels):
+        ax = fig.add_subplot(1, n, k + 1, projection="3d")
+        pts, lit = panel["landmarks"], panel["lit"]
+        ax.scatter(*pts[~lit].T, s=1, c="#555555", alpha=0.35)
+        ax.scatter(*pts[lit].T, s=1.5, c="#f2c200", alpha=0.8)
+        for label, path in panel["paths"].items():
+            color = COLORS.get(label.lower(), None)
+            if len(path):
+                ax.plot(*np.asarray(path).T, color=color, lw=2.2, label=label)
+                ax.scatter(*np.asarray(path)[[0, -1]].T, color=color, s=25)
+        c = np.asarray(panel["center"])
+        span = max(
+            float(
+                np.max(np.abs(np.concatenate([np.asarray(p) for p in panel["paths"].values() if len(p)] or [pts]) - c))
+            ),
+            1.0,
+        )
+        for setter, i in ((ax.set_xlim, 0), (ax.set_ylim, 1), (ax.set_zlim, 2)):
+            setter(c[i] - span, c[i] + span)
+        ax.set_title(panel["title"], fontsize=10)
+        ax.legend(loc="upper left", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return Path(out)

@@ -235,3 +235,24 @@ def test_wire_pose_from_best_view_scores_its_quality(http):
     assert again["results"][0]["lidia"] == pytest.approx(best["quality"], rel=1e-9)
     assert T_cw_to_wire(np.array(best["T_cw"]))["q_cw"] == pytest.approx(best["q_cw"])
     assert demo_map().checksum == body["map_checksum"]
+
+
+def test_rest_plan_equals_the_core_and_zenoh_agrees(http, zsession):
+    from lidia_core.planning import plan_on_sphere
+    from tests.service.conftest import zget
+
+    body = {"mode": "sphere", "model": "lidia", "lights": [SUN], "start": {"x": 1.5, "y": 14.0, "z": 0.5},
+            "goal": {"x": 1.5, "y": -14.0, "z": 0.5}, "sphere": {"center": {"x": 1.5, "y": 0.0, "z": 0.5}, "radius": 14.0},
+            "iterations": 400, "seed": 2}  # fmt: skip
+    rest = http.post("/v1/maps/demo/plan", json=body).json()
+    demo = demo_scene()
+    core = plan_on_sphere(demo.landmarks, demo.scene, demo.camera, [Sun(SUN["direction"])], [1.5, 0, 0.5], 14.0,
+                          [1.5, 14.0, 0.5], [1.5, -14.0, 0.5], iterations=400, step=np.deg2rad(8.6), seed=2)  # fmt: skip
+    assert rest["found"] and core.found and rest["cost"] == pytest.approx(core.cost, rel=1e-12)
+    np.testing.assert_allclose([n["T_cw"] for n in rest["nodes"]], core.T_cw, atol=1e-12)
+    assert rest["tree_size"] == core.tree_size and rest["iterations"] == 400
+    ok, payload, _, _ = zget(zsession, "lidia/v1/maps/demo/plan", json.dumps(body).encode())
+    zen = json.loads(payload)
+    assert ok and zen["cost"] == rest["cost"] and zen["nodes"] == rest["nodes"]
+    bad = dict(body, mode="box")
+    assert_problem(http.post("/v1/maps/demo/plan", json=bad), 422, "invalid-input")
