@@ -24,7 +24,7 @@ def test_openapi_has_stable_operation_ids_and_states_the_conventions():
     doc = json.loads(Path(DEFAULT_PATH).read_text(encoding="utf-8"))
     ids = {op["operationId"] for path in doc["paths"].values() for op in path.values()}
     assert ids == {"healthz", "readyz", "metrics", "list_maps", "get_map", "create_map", "delete_map",
-                   "score_poses", "best_view"}  # fmt: skip
+                   "score_poses", "best_view", "plan_path"}  # fmt: skip
     quality = doc["paths"]["/v1/maps/{map_id}/quality"]["post"]
     assert "T_wc" in quality["description"] and "camera_link" in quality["description"]
     assert "application/problem+json" in quality["responses"]["404"]["content"]
