@@ -35,7 +35,7 @@ from lidia_core.information import (
 )
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import Light, check_lights, illumination_mask, lit_by_mounted_light, shadow_length
-from lidia_core.raycast import Scene, thread_pool, worker_count
+from lidia_core.raycast import Scene
 
 #: A function returning the (L,) bool illumination mask of a world-fixed light; the service passes a cached one.
 MaskProvider = Callable[[Light], np.ndarray]
@@ -143,18 +143,25 @@ class _Job:
     include_ids: bool
 
 
-def _score_chunk(job: _Job, T_cw: np.ndarray, threads: int | None) -> dict:
+def _prepare_chunk(job: _Job, T_cw: np.ndarray):
+    """The field-of-view pairs of a chunk, with their occlusion query already running on the pool."""
+    pose_idx, lm_idx = np.nonzero(fov_mask(job.points, T_cw, job.camera))
+    centers = camera_centers(T_cw)
+    occluded = None
+    if job.scene is not None:
+        rays = job.scene.pair_rays(job.points32, job.scene.normalized(centers), lm_idx, pose_idx)
+        occluded = job.scene.submit_normalized(*rays)
+    return pose_idx, lm_idx, centers, occluded
+
+
+def _score_chunk(job: _Job, T_cw: np.ndarray, threads: int | None, prepared=None) -> dict:
     n = T_cw.shape[0]
     points = job.points
-    pose_idx, lm_idx = np.nonzero(fov_mask(points, T_cw, job.camera))
-    centers = camera_centers(T_cw)
+    pose_idx, lm_idx, centers, occluded = prepared if prepared is not None else _prepare_chunk(job, T_cw)
     n_rays = 0
-    if job.scene is not None:
-        occluded = job.scene.occluded_pairs(
-            job.points32, job.scene.normalized(centers), lm_idx, pose_idx, threads=threads
-        )
+    if occluded is not None:
         n_rays += int(lm_idx.size)
-        geo_idx = np.flatnonzero(~occluded)
+        geo_idx = np.flatnonzero(~occluded())
     else:
         geo_idx = np.arange(lm_idx.size)
     X = np.take(points, np.take(lm_idx, geo_idx), axis=0)
@@ -271,12 +278,16 @@ def score(
     per_chunk = max(1, int(chunk_pairs) // len(landmarks))
     bounds = list(range(0, B, per_chunk)) + [B]
     chunks = [T[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
-    workers = worker_count()
-    if len(chunks) >= 2 and workers > 1:
-        # Chunks in parallel, each casting its rays on its own thread (Embree and NumPy release the GIL).
-        parts = list(thread_pool().map(lambda c: _score_chunk(job, c, threads=1), chunks))
-    else:
-        parts = [_score_chunk(job, c, threads=None) for c in chunks]
+    # A pipeline: while Embree answers one chunk's rays on every core, this thread prepares the next chunk and
+    # then finishes the previous one. NumPy work stays on one thread (no contention for the interpreter).
+    parts, pending = [], None
+    for chunk in chunks:
+        prepared = _prepare_chunk(job, chunk)
+        if pending is not None:
+            parts.append(_score_chunk(job, pending[0], None, pending[1]))
+        pending = (chunk, prepared)
+    if pending is not None:
+        parts.append(_score_chunk(job, pending[0], None, pending[1]))
 
     def cat(key, dtype):
         return np.concatenate([p[key] for p in parts]).astype(dtype) if parts else np.zeros(0, dtype)

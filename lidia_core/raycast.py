@@ -238,6 +238,33 @@ class Scene:
             (np.asarray(points, dtype=np.float64) - self.center) / self.diameter, dtype=np.float32
         )
 
+    def submit_normalized(self, origins32: np.ndarray, directions32: np.ndarray, tfar32: np.ndarray):
+        """Start an occlusion query on the pool, split over every core; returns a function that waits for the
+        ``(N,) bool`` answer. Lets the caller prepare the next batch while Embree works."""
+        n = origins32.shape[0]
+        embree = self._embree
+        parts = max(1, min(worker_count(), n // 4096))
+        bounds = np.linspace(0, n, parts + 1).astype(int)
+        futures = [
+            thread_pool().submit(embree.run, origins32[a:b], directions32[a:b], dists=np.ascontiguousarray(tfar32[a:b]),
+                                 query="OCCLUDED")  # fmt: skip
+            for a, b in zip(bounds[:-1], bounds[1:])
+            if b > a
+        ]
+        return lambda: np.concatenate([f.result() for f in futures]) != -1 if futures else np.zeros(0, dtype=bool)
+
+    def pair_rays(self, starts32, ends32, start_idx, end_idx):
+        """The float32 rays of :meth:`occluded_pairs`: origins, directions, tfar."""
+        origins = np.take(starts32, start_idx, axis=0)
+        directions = np.take(ends32, end_idx, axis=0)
+        directions -= origins
+        length = np.sqrt(np.einsum("ij,ij->i", directions, directions))
+        eps = np.float32(self.surface_epsilon / self.diameter)
+        skip = eps / np.maximum(length, np.float32(1e-30))
+        origins += directions * skip[:, None]
+        tfar = np.maximum(np.float32(1.0) - skip, np.float32(0.0))
+        return origins, directions, tfar
+
     def occluded_pairs(
         self,
         starts32: np.ndarray,
@@ -255,15 +282,7 @@ class Scene:
         ends32   : (B, 3) float32, the cameras or lights
         returns  : (P,) bool, True where the segment hits the mesh
         """
-        origins = np.take(starts32, start_idx, axis=0)
-        directions = np.take(ends32, end_idx, axis=0)
-        directions -= origins
-        length = np.sqrt(np.einsum("ij,ij->i", directions, directions))
-        eps = np.float32(self.surface_epsilon / self.diameter)
-        skip = eps / np.maximum(length, np.float32(1e-30))
-        origins += directions * skip[:, None]
-        tfar = np.maximum(np.float32(1.0) - skip, np.float32(0.0))
-        return self.run_normalized(origins, directions, tfar, threads=threads)
+        return self.run_normalized(*self.pair_rays(starts32, ends32, start_idx, end_idx), threads=threads)
 
     def segment_rays(self, starts: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Normalised float32 rays for segments from ``starts`` to ``ends``, skipping the first epsilon.
