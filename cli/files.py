@@ -146,9 +146,13 @@ def write_results(response, path: Path, suffix: str) -> None:
         with open(path, "w", newline="", encoding="utf-8") as fh:
             writer = csv.writer(fh)
             ids = response.options.include_landmark_ids
-            writer.writerow(["index", "lidia", "fif", "n_fov", "n_geo", "n_lidia"] + (["landmark_ids"] if ids else []))
+            graded = any(r.graded is not None for r in results)
+            writer.writerow(["index", "lidia", "fif", "n_fov", "n_geo", "n_lidia"] + (["graded"] if graded else [])
+                            + (["landmark_ids"] if ids else []))  # fmt: skip
             for i, r in enumerate(results):
-                row = [i, _num(r.lidia), _num(r.fif), r.n_fov, r.n_geo, r.n_lidia]
+                row = [i, _num(r.lidia), _num(r.fif), r.n_fov, r.n_geo, r.n_lidia] + (
+                    [_num(r.graded)] if graded else []
+                )
                 writer.writerow(row + ([" ".join(map(str, r.landmark_ids or []))] if ids else []))
     elif suffix == ".npz":
         arrays = {
@@ -156,6 +160,8 @@ def write_results(response, path: Path, suffix: str) -> None:
             "fif": np.array([_num(r.fif) for r in results], float),
             **{k: np.array([getattr(r, k) for r in results], np.int64) for k in ("n_fov", "n_geo", "n_lidia")},
         }
+        if any(r.graded is not None for r in results):
+            arrays["graded"] = np.array([_num(r.graded) for r in results], float)
         with open(path, "wb") as fh:
             np.savez(fh, **arrays)
     else:

@@ -531,8 +531,9 @@ def _score_with_progress(stored, request, handler):
 def _summary(response) -> None:
     from rich.table import Table
 
+    keys = ("lidia", "fif", "graded", "n_fov", "n_geo", "n_lidia")
     values = {k: np.array([getattr(r, k) if getattr(r, k) is not None else -np.inf for r in response.results], float)
-              for k in ("lidia", "fif", "n_fov", "n_geo", "n_lidia")}  # fmt: skip
+              for k in keys if k != "graded" or any(r.graded is not None for r in response.results)}  # fmt: skip
     table = Table(title=f"{len(response.results)} poses on {response.map_id!r} ({response.options.metric})")
     for col in ("", "min", "median", "max"):
         table.add_column(col, justify="right")

@@ -119,17 +119,26 @@ def sum_by_pose(values: np.ndarray, pose_idx: np.ndarray, n_poses: int) -> np.nd
 
 
 def summed_fim_by_pose(
-    points: np.ndarray, centers: np.ndarray, pose_idx: np.ndarray, n_poses: int, sigma: float, perturbation: str
+    points: np.ndarray,
+    centers: np.ndarray,
+    pose_idx: np.ndarray,
+    n_poses: int,
+    sigma: float,
+    perturbation: str,
+    weights: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Σ of :func:`pair_fim` over the pairs of each pose, in blocks to bound memory.
+    """Σ of :func:`pair_fim` (times ``weights``, if given) over the pairs of each pose, in blocks to bound memory.
 
-    points, centers : (P, 3) float64, pair-aligned; pose_idx : (P,) int sorted
+    points, centers : (P, 3) float64, pair-aligned; pose_idx : (P,) int sorted; weights : (P,) float64 or None
     returns         : (n_poses, 6, 6) float64
     """
     out = np.zeros((n_poses, 6, 6))
     for a in range(0, points.shape[0], _SUM_BLOCK):
         sl = slice(a, a + _SUM_BLOCK)
-        out += sum_by_pose(pair_fim(points[sl], centers[sl], sigma, perturbation), pose_idx[sl], n_poses)
+        fim = pair_fim(points[sl], centers[sl], sigma, perturbation)
+        if weights is not None:
+            fim *= weights[sl, None, None]
+        out += sum_by_pose(fim, pose_idx[sl], n_poses)
     return out
 
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import Camera, camera_centers, validate_poses_T_cw
+from lidia_core.geometry import Camera, as_finite_array, camera_centers, validate_poses_T_cw
 from lidia_core.information import (
     check_metric,
     check_perturbation,
@@ -34,7 +34,16 @@ from lidia_core.information import (
     summed_fim_by_pose,
 )
 from lidia_core.landmarks import LandmarkMap
-from lidia_core.lights import Light, check_lights, illumination_mask, lit_by_mounted_light, shadow_length
+from lidia_core.lights import (
+    Light,
+    Spotlight,
+    Sun,
+    check_lights,
+    illumination_mask,
+    lit_by_mounted_light,
+    shadow_length,
+)
+from lidia_core.photometry import GradedParams, detectability, facing, spot_irradiance, sun_irradiance, view_weight
 from lidia_core.raycast import Scene
 
 #: A function returning the (L,) bool illumination mask of a world-fixed light; the service passes a cached one.
@@ -49,6 +58,7 @@ class ScoreResult:
     """Per-pose predictions, in request order.
 
     lidia, fif            : (B,) float64, Q(P_LIDIA) and Q(P_geo) under ``metric``
+    graded                : (B,) float64, the graded photometric model, or None without normals
     n_fov, n_geo, n_lidia : (B,) int64, |P_FoV|, |P_geo|, |P_LIDIA|
     lidia_ids             : per pose, the (n_lidia,) int64 landmark ids of P_LIDIA, or None if not requested
     occlusion_modelled    : False when there was no mesh (no occlusion, no cast shadows)
@@ -57,6 +67,7 @@ class ScoreResult:
 
     lidia: np.ndarray
     fif: np.ndarray
+    graded: np.ndarray | None
     n_fov: np.ndarray
     n_geo: np.ndarray
     n_lidia: np.ndarray
@@ -141,6 +152,10 @@ class _Job:
     metric: str
     perturbation: str
     include_ids: bool
+    normals: np.ndarray | None = None
+    world_lights: tuple = ()
+    world_masks: tuple = ()
+    graded: GradedParams | None = None
 
 
 def _prepare_chunk(job: _Job, T_cw: np.ndarray):
@@ -176,9 +191,24 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, threads: int | None, prepared=None
         geo_idx = np.cumsum(keep)[geo_keep] - 1
         X, C = np.delete(X, at_center, axis=0), np.delete(C, at_center, axis=0)
     geo_pose = np.take(pose_idx, geo_idx)
-    lit = np.take(job.lit_world, np.take(lm_idx, geo_idx))
+    geo_lm = np.take(lm_idx, geo_idx)
+    lit = np.take(job.lit_world, geo_lm)
+    graded_weights = None
+    if job.graded is not None:
+        normals, cos_view = facing(np.take(job.normals, geo_lm, axis=0), X, C)
+        irradiance = np.zeros(X.shape[0])
+        for light, mask in zip(job.world_lights, job.world_masks):
+            on = np.take(mask, geo_lm)
+            irradiance += np.where(
+                on,
+                _irradiance(
+                    light, normals, X, light.direction, light.position if isinstance(light, Spotlight) else None
+                ),
+                0.0,
+            )
     for light in job.mounted:
-        pending = np.flatnonzero(~lit)
+        # Binary LIDIA needs only the pairs no light reaches yet; the graded model needs each light's own pairs.
+        pending = np.arange(lit.size) if job.graded is not None else np.flatnonzero(~lit)
         if pending.size == 0:
             break
         R_wc = np.swapaxes(T_cw[geo_pose[pending], :3, :3], 1, 2)
@@ -187,26 +217,43 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, threads: int | None, prepared=None
         )
         lit[pending[got]] = True
         n_rays += cast
+        if job.graded is not None:
+            hit = pending[got]
+            direction = np.einsum("pij,j->pi", R_wc[got], light.direction)
+            position = (
+                C[hit] + np.einsum("pij,j->pi", R_wc[got], light.position) if isinstance(light, Spotlight) else None
+            )
+            irradiance[hit] += _irradiance(light, normals[hit], X[hit], direction, position)
+    if job.graded is not None:
+        graded_weights = detectability(irradiance, job.graded) * view_weight(cos_view, job.graded)
     lidia_sel = np.flatnonzero(lit)
 
     n_fov = np.bincount(pose_idx, minlength=n)
     n_geo = np.bincount(geo_pose, minlength=n)
     n_lidia = np.bincount(geo_pose[lidia_sel], minlength=n)
+    graded = None
     if job.metric == "trace":
         info = pair_trace(X, C, job.sigma, job.perturbation)
         fif = np.bincount(geo_pose, weights=info, minlength=n)
         lidia = np.bincount(geo_pose[lidia_sel], weights=info[lidia_sel], minlength=n)
+        if graded_weights is not None:
+            graded = np.bincount(geo_pose, weights=info * graded_weights, minlength=n)
     else:
         fim_geo = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation)
         fim_lidia = summed_fim_by_pose(X[lidia_sel], C[lidia_sel], geo_pose[lidia_sel], n, job.sigma, job.perturbation)
         fif = fim_metric(fim_geo, job.metric)
         lidia = fim_metric(fim_lidia, job.metric)
+        if graded_weights is not None:
+            graded = fim_metric(
+                summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation, graded_weights), job.metric
+            )
     ids = None
     if job.include_ids:
         ids = np.split(job.ids[lm_idx[geo_idx[lidia_sel]]], np.cumsum(n_lidia)[:-1])
     return {
         "lidia": lidia,
         "fif": fif,
+        "graded": graded,
         "n_fov": n_fov,
         "n_geo": n_geo,
         "n_lidia": n_lidia,
@@ -215,17 +262,32 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, threads: int | None, prepared=None
     }
 
 
+def _irradiance(light: Light, normals: np.ndarray, points: np.ndarray, direction, position) -> np.ndarray:
+    """Irradiance of one light at lit points facing ``normals`` (see :mod:`lidia_core.photometry`)."""
+    if isinstance(light, Sun):
+        return sun_irradiance(normals, direction, light.intensity)
+    return spot_irradiance(normals, points, position, light.intensity)
+
+
+def _world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None) -> tuple:
+    """P_illum of each world-fixed light as an ``(L,) bool`` mask; ``masks`` supplies cached ones."""
+    out = []
+    for light in lights:
+        if light.frame == "world":
+            mask = masks(light) if masks is not None else illumination_mask(landmarks, scene, light)
+            if mask.shape != (len(landmarks),) or mask.dtype != bool:
+                raise InvalidInput("light_masks", f"mask of shape {mask.shape} does not fit the map")
+            out.append(mask)
+    return tuple(out)
+
+
 def world_light_union(
     landmarks: LandmarkMap, scene: Scene | None, lights: Sequence[Light], masks: MaskProvider | None = None
 ) -> np.ndarray:
     """⋃ P_illum over the world-fixed lights, ``(L,) bool``; ``masks`` supplies (cached) per-light masks."""
     lit = np.zeros(len(landmarks), dtype=bool)
-    for light in lights:
-        if light.frame == "world":
-            mask = masks(light) if masks is not None else illumination_mask(landmarks, scene, light)
-            if mask.shape != lit.shape or mask.dtype != bool:
-                raise InvalidInput("light_masks", f"mask of shape {mask.shape} does not fit the map")
-            lit |= mask
+    for mask in _world_masks(landmarks, scene, lights, masks):
+        lit |= mask
     return lit
 
 
@@ -241,6 +303,8 @@ def score(
     include_landmark_ids: bool = False,
     light_masks: MaskProvider | None = None,
     chunk_pairs: int = CHUNK_PAIRS,
+    normals: np.ndarray | None = None,
+    graded: GradedParams | None = None,
 ) -> ScoreResult:
     """Predict the localization quality of each pose under LIDIA and FIF.
 
@@ -248,6 +312,8 @@ def score(
     camera    : intrinsics; T_cw : (B, 4, 4) or (4, 4) float64 world-to-camera poses
     lights    : Suns and Spotlights, world-fixed or camera-mounted; no light leaves P_LIDIA empty
     metric    : "trace" (the paper's), "logdet" or "min_eig"; perturbation : "world" (paper) or "camera"
+    normals   : (L, 3) float64 unit surface normals of the landmarks (from ingest): adds the graded model
+                (:mod:`lidia_core.photometry`) with ``graded`` parameters (default :class:`GradedParams`)
     returns   : :class:`ScoreResult`, poses in input order
     """
     if not isinstance(landmarks, LandmarkMap):
@@ -260,6 +326,19 @@ def score(
     lights = check_lights(lights)
     metric = check_metric(metric)
     perturbation = check_perturbation(perturbation)
+    world_lights = tuple(light for light in lights if light.frame == "world")
+    if normals is not None:
+        normals = as_finite_array(normals, "normals", (len(landmarks), 3))
+        normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+        graded = graded or GradedParams()
+        if scene is None:
+            raise InvalidInput("normals", "the graded model needs the map's mesh")
+    elif graded is not None:
+        raise InvalidInput("graded", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
+    world_masks = _world_masks(landmarks, scene, world_lights, light_masks)
+    lit_world = np.zeros(len(landmarks), dtype=bool)
+    for mask in world_masks:
+        lit_world |= mask
     job = _Job(
         points=landmarks.points,
         ids=landmarks.ids,
@@ -267,12 +346,16 @@ def score(
         scene=scene,
         camera=camera,
         points32=scene.normalized(landmarks.points) if scene is not None else None,
-        lit_world=world_light_union(landmarks, scene, lights, light_masks),
+        lit_world=lit_world,
         mounted=tuple(light for light in lights if light.frame == "camera"),
         shadow_len=shadow_length(landmarks.points, scene),
         metric=metric,
         perturbation=perturbation,
         include_ids=include_landmark_ids,
+        normals=normals,
+        world_lights=world_lights,
+        world_masks=world_masks if normals is not None else (),
+        graded=graded if normals is not None else None,
     )
     B = T.shape[0]
     per_chunk = max(1, int(chunk_pairs) // len(landmarks))
@@ -298,6 +381,7 @@ def score(
     return ScoreResult(
         lidia=cat("lidia", np.float64),
         fif=cat("fif", np.float64),
+        graded=cat("graded", np.float64) if job.graded is not None else None,
         n_fov=cat("n_fov", np.int64),
         n_geo=cat("n_geo", np.int64),
         n_lidia=cat("n_lidia", np.int64),

@@ -246,8 +246,9 @@ class Scene:
         parts = max(1, min(worker_count(), n // 4096))
         bounds = np.linspace(0, n, parts + 1).astype(int)
         futures = [
-            thread_pool().submit(embree.run, origins32[a:b], directions32[a:b], dists=np.ascontiguousarray(tfar32[a:b]),
-                                 query="OCCLUDED")  # fmt: skip
+            thread_pool().submit(
+                embree.run, origins32[a:b], directions32[a:b], dists=np.ascontiguousarray(tfar32[a:b]), query="OCCLUDED"
+            )  # fmt: skip
             for a, b in zip(bounds[:-1], bounds[1:])
             if b > a
         ]

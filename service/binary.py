@@ -11,8 +11,8 @@ The header holds ``layout`` (``"T_cw"``: 16 numbers row-major; ``"q_cw_t_cw"``: 
 
 Response, encoding ``application/octet-stream;lidia.QualityBatch.f64le.v1``: the same framing with magic
 ``b"LQB1"``, a header with ``map_id``, ``map_checksum``, ``occlusion_modelled``, ``options``, ``camera_frame``,
-``n`` and ``columns`` = [lidia, fif, n_fov, n_geo, n_lidia], then B × 5 float64 (−inf for a rank-deficient
-log-det).
+``n`` and ``columns`` = [lidia, fif, n_fov, n_geo, n_lidia] (and ``graded`` when the map has normals), then
+B × len(columns) float64 (−inf for a rank-deficient log-det).
 """
 
 from __future__ import annotations
@@ -86,15 +86,19 @@ def decode_pose_batch(payload: bytes, max_poses: int) -> tuple[PoseBatchHeader, 
 
 
 def encode_quality_batch(map_id: str, checksum: str, result: ScoreResult, options: Options, camera_frame: str) -> bytes:
-    table = np.stack([result.lidia, result.fif, result.n_fov, result.n_geo, result.n_lidia], axis=1).astype(np.float64)
+    columns = [result.lidia, result.fif, result.n_fov, result.n_geo, result.n_lidia]
+    names = list(RESULT_COLUMNS)
+    if result.graded is not None:
+        columns.append(result.graded)
+        names.append("graded")
+    table = np.stack(columns, axis=1).astype(np.float64)
     header = {"map_id": map_id, "map_checksum": checksum, "occlusion_modelled": result.occlusion_modelled,
-              "options": options.model_dump(), "camera_frame": camera_frame, "n": len(result),
-              "columns": list(RESULT_COLUMNS)}  # fmt: skip
+              "options": options.model_dump(), "camera_frame": camera_frame, "n": len(result), "columns": names}  # fmt: skip
     return _frame(b"LQB1", header, table)
 
 
 def decode_quality_batch(payload: bytes) -> tuple[dict, np.ndarray]:
     """The header and the ``(B, 5) float64`` table of a QualityBatch payload."""
     header, body = _unframe(payload, b"LQB1", "lidia.QualityBatch")
-    table = np.frombuffer(body, dtype="<f8").reshape(int(header["n"]), len(RESULT_COLUMNS))
+    table = np.frombuffer(body, dtype="<f8").reshape(int(header["n"]), len(header["columns"]))
     return header, table

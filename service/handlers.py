@@ -43,17 +43,20 @@ def score_arrays(
         stored.landmarks, stored.scene, stored.camera, T_cw, lights_from_specs(light_specs),
         metric=options.metric, perturbation=options.perturbation,
         include_landmark_ids=options.include_landmark_ids, light_masks=light_masks,
+        normals=stored.normals if stored.scene is not None else None,
     )  # fmt: skip
 
 
 def quality_response(stored: StoredMap, result: ScoreResult, options: Options, camera_frame: str) -> QualityResponse:
     ids = result.lidia_ids if options.include_landmark_ids else [None] * len(result)
     lidia, fif = result.lidia.tolist(), result.fif.tolist()
+    graded = result.graded.tolist() if result.graded is not None else [None] * len(result)
     n_fov, n_geo, n_lidia = result.n_fov.tolist(), result.n_geo.tolist(), result.n_lidia.tolist()
     results = [
         PoseQuality(
             lidia=_finite_or_none(lidia[i]),
             fif=_finite_or_none(fif[i]),
+            graded=_finite_or_none(graded[i]) if graded[i] is not None else None,
             n_fov=n_fov[i],
             n_geo=n_geo[i],
             n_lidia=n_lidia[i],

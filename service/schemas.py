@@ -150,6 +150,9 @@ class QualityRequest(Strict):
 class PoseQuality(BaseModel):
     lidia: float | None = Field(description="Q(P_LIDIA) (eq. 28); null for a rank-deficient log-det (−inf)")
     fif: float | None = Field(description="Q(P_geo), the exact FIF baseline; null for −inf")
+    graded: float | None = Field(
+        default=None, description="the graded photometric model (maps with a mesh); null without normals or for −inf"
+    )
     n_fov: int
     n_geo: int
     n_lidia: int

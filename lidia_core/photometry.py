@@ -1,0 +1,94 @@
+"""The graded photometric model: how much of a visible landmark's information survives the pipeline.
+
+Frames and units: world frame, metres; irradiance in units of a light's ``intensity`` (a sun of intensity 1 at
+normal incidence gives 1; a spotlight of intensity 1 gives 1 at 1 m, normal incidence).
+
+Each geometrically visible landmark's information is weighted by ``w = d(E) · v(cos θ_view)``:
+
+- ``E``: the irradiance from the lights that reach it directly (those of P_illum): a sun gives
+  ``intensity · max(0, n·(−ℓ_d))``, a spotlight ``intensity · max(0, cos θ_inc) / r²`` inside its cone; lights add;
+- ``d``: a logistic detectability curve of E around ``irradiance_threshold`` with scale ``irradiance_width``,
+  shifted and scaled so that ``d(0) = 0`` and ``d(∞) = 1``;
+- ``v``: the same kind of curve of the cosine between the normal and the direction to the camera, around
+  ``view_threshold`` with scale ``view_width``, with ``v(0) = 0`` and ``v(1) = 1``.
+
+Normals come from the mesh at ingest (the nearest face) and are flipped at query time to face the camera, so
+thin two-sided surfaces (a solar panel seen from behind) are handled. Both curves are at most 1, so the graded
+quality is at most the binary LIDIA quality under ``trace``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lidia_core.errors import InvalidInput
+
+
+@dataclass(frozen=True)
+class GradedParams:
+    """The curves' parameters. Defaults chosen on the evaluation of the demo scene, seed 0 (see the README)."""
+
+    irradiance_threshold: float = 0.25
+    irradiance_width: float = 0.08
+    view_threshold: float = 0.35
+    view_width: float = 0.12
+
+    def __post_init__(self) -> None:
+        for name in ("irradiance_threshold", "irradiance_width", "view_threshold", "view_width"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and np.isfinite(value)):
+                raise InvalidInput(f"graded.{name}", f"must be a finite number, got {value!r}")
+        if self.irradiance_width <= 0 or self.view_width <= 0:
+            raise InvalidInput("graded", "widths must be positive")
+
+
+def _normalized_logistic(x: np.ndarray, centre: float, width: float, top: float | None) -> np.ndarray:
+    def s(t):
+        return 1.0 / (1.0 + np.exp(-np.clip(t, -60.0, 60.0)))
+
+    zero = s((0.0 - centre) / width)
+    one = 1.0 if top is None else s((top - centre) / width)
+    return np.clip((s((x - centre) / width) - zero) / (one - zero), 0.0, 1.0)
+
+
+def detectability(irradiance: np.ndarray, params: GradedParams = GradedParams()) -> np.ndarray:
+    """d(E): 0 in the dark, 1 in bright light, smooth around the threshold; ``(N,)`` → ``(N,)``."""
+    return _normalized_logistic(np.asarray(irradiance, dtype=np.float64), params.irradiance_threshold,
+                                params.irradiance_width, None)  # fmt: skip
+
+
+def view_weight(cos_view: np.ndarray, params: GradedParams = GradedParams()) -> np.ndarray:
+    """v(cos θ_view): 0 at grazing view, 1 seen face-on; ``(N,)`` → ``(N,)``."""
+    return _normalized_logistic(np.clip(cos_view, 0.0, 1.0), params.view_threshold, params.view_width, 1.0)
+
+
+def facing(normals: np.ndarray, points: np.ndarray, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Normals flipped towards the camera, and the cosine between each and the direction to the camera.
+
+    normals, points, centers : (P, 3) float64 (centers may broadcast)
+    returns : (P, 3) unit normals facing the camera; (P,) cos θ_view in [0, 1]
+    """
+    to_camera = centers - points
+    dist = np.linalg.norm(to_camera, axis=-1, keepdims=True)
+    to_camera = to_camera / np.maximum(dist, 1e-300)
+    cos = np.einsum("ij,ij->i", normals, np.broadcast_to(to_camera, normals.shape))
+    flipped = np.where((cos < 0)[:, None], -normals, normals)
+    return flipped, np.abs(cos)
+
+
+def sun_irradiance(normals: np.ndarray, travel_directions: np.ndarray, intensity: float) -> np.ndarray:
+    """intensity · max(0, n·(−ℓ_d)); normals (P, 3), travel_directions (P, 3) or (3,)."""
+    return intensity * np.maximum(
+        0.0, -np.einsum("ij,ij->i", normals, np.broadcast_to(travel_directions, normals.shape))
+    )
+
+
+def spot_irradiance(normals: np.ndarray, points: np.ndarray, positions: np.ndarray, intensity: float) -> np.ndarray:
+    """intensity · max(0, cos θ_inc) / r² (the cone test is the caller's); positions (P, 3) or (3,)."""
+    v = np.broadcast_to(positions, points.shape) - points
+    r2 = np.einsum("ij,ij->i", v, v)
+    r = np.sqrt(r2)
+    cos = np.einsum("ij,ij->i", normals, v) / np.maximum(r, 1e-300)
+    return intensity * np.maximum(0.0, cos) / np.maximum(r2, 1e-300)
