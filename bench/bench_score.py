@@ -228,7 +228,8 @@ def maxrss_mib() -> float:
 # ----------------------------------------------------------------------------------------------------------------
 @contextmanager
 def capture_rays() -> Iterator[list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
-    """Record every ray array handed to :meth:`Scene.run_normalized` inside the ``with`` block.
+    """Record every ray array handed to :meth:`Scene.run_normalized` or :meth:`Scene.submit_normalized` inside
+    the ``with`` block.
 
     The method is wrapped on the class for the duration of the block (in this process only; no file changes),
     so whatever path ``score()`` takes to build its rays, the arrays Embree receives are the ones kept.
@@ -247,11 +248,20 @@ def capture_rays() -> Iterator[list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
             calls.append((origins32, directions32, tfar32))
         return original(self, origins32, directions32, tfar32, threads=threads)
 
+    original_submit = Scene.submit_normalized
+
+    def spy_submit(self, origins32, directions32, tfar32):
+        with lock:
+            calls.append((origins32, directions32, tfar32))
+        return original_submit(self, origins32, directions32, tfar32)
+
     Scene.run_normalized = spy
+    Scene.submit_normalized = spy_submit
     try:
         yield calls
     finally:
         Scene.run_normalized = original
+        Scene.submit_normalized = original_submit
 
 
 def reproduce_counts(landmarks: LandmarkMap, scene: Scene, camera: Camera, T_cw: np.ndarray) -> tuple[int, np.ndarray]:
