@@ -84,6 +84,41 @@ def _may_see(directions: np.ndarray, offsets32: np.ndarray, camera: Camera) -> n
     return directions @ axis >= np.cos(limit)
 
 
+#: Orientations whose quality is within this relative distance of the best one tie.
+TIE_TOLERANCE = 1e-9
+
+
+def _tie_break(q: np.ndarray, T_all: np.ndarray, offsets32: np.ndarray, camera: Camera, lit_in_view) -> int:
+    """The best orientation; among those within a relative 1e-9 of the best, the one whose chosen landmarks
+    sit closest to the principal point on average (mean squared offset in half-image units). Remaining ties go
+    to the first in lattice order.
+
+    The information depends on the camera position and on which landmarks are seen, not otherwise on the
+    rotation, so many orientations at one position tie exactly (the whole object in view, say).
+    """
+    top = float(np.max(q))
+    if not np.isfinite(top):
+        ties = np.flatnonzero(q == top)
+    else:
+        ties = np.flatnonzero(q >= top - TIE_TOLERANCE * max(abs(top), 1e-300))
+    if ties.size <= 1:
+        return int(np.argmax(q))
+    T = T_all[ties]
+    mask = fov_mask_relative32(offsets32, T, camera)
+    if lit_in_view is not None:
+        mask, _ = lit_in_view(T, mask)
+    x_c = np.einsum("mij,gj->mgi", T[:, :3, :3], offsets32.astype(np.float64))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        du = (camera.fx * x_c[..., 0] / x_c[..., 2]) / (camera.width / 2.0)
+        dv = (camera.fy * x_c[..., 1] / x_c[..., 2]) / (camera.height / 2.0)
+        offset = np.where(mask, du * du + dv * dv, 0.0)
+        centring = offset.sum(axis=1) / np.maximum(mask.sum(axis=1), 1)
+    centring[mask.sum(axis=1) == 0] = np.inf
+    if not np.any(np.isfinite(centring)):
+        return int(ties[0])
+    return int(ties[int(np.argmin(centring))])
+
+
 def default_rolls(camera: Camera) -> np.ndarray:
     """Rolls tried per direction: 0 for a square image, else 0°, 45°, 90°, 135° (radians)."""
     if camera.width == camera.height:
@@ -110,7 +145,8 @@ def best_view(
     position   : (3,) float64, world
     directions : (N, 3) float64 to use instead of the Fibonacci lattice of ``n_directions``
     rolls      : (R,) float64 radians, default :func:`default_rolls`
-    Ties go to the first orientation in lattice order (direction-major, then roll).
+    Ties (within a relative 1e-9 of the best) go to the orientation that centres its chosen landmarks in the
+    image best, then to the first in lattice order (direction-major, then roll).
     """
     if not isinstance(landmarks, LandmarkMap):
         raise InvalidInput("landmarks", "expected a LandmarkMap")
@@ -204,7 +240,7 @@ def best_view(
 
     best = {}
     for name, q in (("lidia", lidia_q), ("fif", fif_q)):
-        k = int(np.argmax(q))
+        k = _tie_break(q, T_all, offsets32, camera, None if name == "fif" else lit_in_view)
         # Report the winner's quality from the exact float64 field-of-view test, as score() would.
         T = T_all[k : k + 1]
         mask = fov_mask(Xg, T, camera)

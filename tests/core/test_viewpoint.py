@@ -93,3 +93,16 @@ def test_best_view_bad_input_raises_invalid_input(demo, kwargs, field):
     with pytest.raises(InvalidInput) as err:
         best_view(demo.landmarks, demo.scene, demo.camera, args.pop("position"), [], **args)
     assert err.value.field == field
+
+
+def test_tie_break_picks_the_direction_that_centres_the_landmarks(square_camera):
+    # A small cluster far ahead: every direction within ~40° of it sees all of it and ties exactly.
+    rng = np.random.default_rng(0)
+    cluster = np.array([10.0, 2.0, 1.0]) + rng.normal(size=(40, 3)) * 0.15
+    view = best_view(lm(cluster), None, square_camera, [0.0, 0.0, 0.0], [Sun((0.0, 0.0, -1.0))], n_directions=3000)
+    q = view.fif.ravel()
+    assert np.sum(q == q.max()) > 50  # many exact ties
+    centroid = cluster.mean(axis=0) / np.linalg.norm(cluster.mean(axis=0))
+    for name in ("fif", "lidia"):
+        angle = np.degrees(np.arccos(np.clip(view.best[name].direction @ centroid, -1, 1)))
+        assert angle < 3.0, (name, angle)  # the lattice is ~3.7° apart: the nearest direction to the centroid
