@@ -58,6 +58,11 @@ READY_TIMEOUT_S = 180.0
 HEAVY_PATTERNS = ("lidia eval", "bench_score")
 HEAVY_WAIT_S = 20 * 60
 REL_TOL = 1e-9
+#: Columns compared between the transports: two scores (within REL_TOL) and three counts (exactly).
+COLUMNS = ("lidia", "fif", "n_fov", "n_geo", "n_lidia")
+#: A case during which other processes used more CPU than this (percent of one core) is run again, up to RETRIES.
+MAX_OTHER_CPU_PCT = 20
+RETRIES = 2
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -110,6 +115,20 @@ def proc_cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def machine_busy_seconds() -> float:
+    """CPU time spent busy by the whole machine (all cores, all processes), from ``/proc/stat``, seconds."""
+    with open("/proc/stat") as f:
+        values = [int(v) for v in f.readline().split()[1:]]
+    idle = values[3] + (values[4] if len(values) > 4 else 0)
+    total = sum(values[:8])  # guest time is already counted in user
+    return (total - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def own_cpu_seconds() -> float:
+    t = os.times()
+    return t.user + t.system
 
 
 def client_peak_rss_kib() -> int:
@@ -214,22 +233,9 @@ def zenoh_query(session, payload: bytes, encoding: str) -> tuple[bool, bytes, st
 
 
 def json_results(body: bytes) -> np.ndarray:
-    """(B, 5) lidia, fif, n_fov, n_geo, n_lidia of a JSON quality response (None as -inf)."""
+    """(B, 5) COLUMNS of a JSON quality response (None as -inf)."""
     results = json.loads(body)["results"]
-    none = float("-inf")
-    return np.array(
-        [
-            [
-                none if r["lidia"] is None else r["lidia"],
-                none if r["fif"] is None else r["fif"],
-                r["n_fov"],
-                r["n_geo"],
-                r["n_lidia"],
-            ]
-            for r in results
-        ],
-        dtype=np.float64,
-    )
+    return np.array([[float("-inf") if r[c] is None else r[c] for c in COLUMNS] for r in results], dtype=np.float64)
 
 
 def agree(a: np.ndarray, b: np.ndarray) -> tuple[bool, float]:
@@ -268,12 +274,30 @@ def check_correctness(url: str, session, bodies: Bodies) -> tuple[bool, str]:
     header, table = decode_quality_batch(payload)
     if header.get("map_id") != MAP_ID or int(header.get("n", -1)) != bodies.n:
         return False, f"zenoh binary header {header}"
+    names = list(header.get("columns", ()))
+    missing = [c for c in COLUMNS if c not in names]
+    if missing:
+        return False, f"zenoh binary: columns {missing} missing from {names}"
+    full_table = np.asarray(table)
+    table = full_table[:, [names.index(c) for c in COLUMNS]]  # the binary form may carry more columns
     notes = []
     good = True
     for name, other in (("zenoh JSON", zjson), ("zenoh binary", np.asarray(table))):
         same, worst = agree(rest, other)
         good &= same
         notes.append(f"REST vs {name}: {'agree' if same else 'DISAGREE'} (worst relative difference {worst:.1e})")
+    if "graded" in names:  # the optional graded score, where both forms carry it
+        graded_json = [
+            float("-inf") if p.get("graded") is None else p["graded"] for p in json.loads(r.content)["results"]
+        ]
+        a, b = np.array(graded_json), full_table[:, names.index("graded")]
+        finite = np.isfinite(a) & np.isfinite(b)
+        same = bool(np.all(finite | (a == b)))
+        rel = np.abs(a - b)[finite] / np.maximum(np.maximum(np.abs(a), np.abs(b))[finite], 1e-300)
+        worst = float(rel.max()) if rel.size else 0.0
+        same &= worst <= REL_TOL
+        good &= same
+        notes.append(f"graded, REST vs zenoh binary: {'agree' if same else 'DISAGREE'} (worst {worst:.1e})")
     if rest.shape[0] != bodies.n:
         good = False
         notes.append(f"REST returned {rest.shape[0]} results for {bodies.n} poses")
@@ -294,6 +318,8 @@ class Case:
     first_error: str = ""
     elapsed: float = 0.0
     server_cpu_s: float = 0.0
+    client_cpu_s: float = 0.0
+    other_cpu_s: float = 0.0
     server_hwm_kib: int = 0
     server_rss_kib: int = 0
     client_rss_kib: int = 0
@@ -361,7 +387,7 @@ def run_case(transport: str, bodies: Bodies, url: str, session, clients: int, du
     threads = [threading.Thread(target=worker, name=f"bench-{i}", daemon=True) for i in range(clients)]
     for t in threads:
         t.start()
-    cpu0 = proc_cpu_seconds(pid)
+    cpu0, own0, busy0 = proc_cpu_seconds(pid), own_cpu_seconds(), machine_busy_seconds()
     t0 = time.perf_counter()
     deadline_box.append(t0 + duration)
     start_barrier.wait()
@@ -369,6 +395,8 @@ def run_case(transport: str, bodies: Bodies, url: str, session, clients: int, du
         t.join(timeout=duration + REQUEST_TIMEOUT_S + 30)
     case.elapsed = time.perf_counter() - t0
     case.server_cpu_s = proc_cpu_seconds(pid) - cpu0
+    case.client_cpu_s = own_cpu_seconds() - own0
+    case.other_cpu_s = max(0.0, machine_busy_seconds() - busy0 - case.server_cpu_s - case.client_cpu_s)
     status = proc_status(pid)
     case.server_hwm_kib, case.server_rss_kib = status["VmHWM"], status["VmRSS"]
     case.client_rss_kib = client_peak_rss_kib()
@@ -388,10 +416,12 @@ def case_row(c: Case) -> str:
     p50, p99, worst = (np.percentile(lat, 50), np.percentile(lat, 99), lat.max()) if n else (np.nan,) * 3
     rps = n / c.elapsed if c.elapsed else 0.0
     ok_poses = (n - c.errors) * c.batch / c.elapsed if c.elapsed else 0.0
-    cpu = 100.0 * c.server_cpu_s / c.elapsed if c.elapsed else 0.0
+    cpu, client, other = (
+        100.0 * x / c.elapsed if c.elapsed else 0.0 for x in (c.server_cpu_s, c.client_cpu_s, c.other_cpu_s)
+    )
     return (
         f"| {c.transport} | {c.batch} | {n} | {rps:,.1f} | {ok_poses:,.0f} | {p50:.2f} | {p99:.2f} | {worst:.1f} | "
-        f"{c.errors} | {cpu:.0f} | {mib(c.server_hwm_kib)} | {mib(c.server_rss_kib)} | {mib(c.client_rss_kib)} |"
+        f"{c.errors} | {cpu:.0f} | {client:.0f} | {other:.0f} | {mib(c.server_hwm_kib)} | {mib(c.server_rss_kib)} | {mib(c.client_rss_kib)} |"
     )
 
 
@@ -474,16 +504,26 @@ def main() -> int:
         log("## Throughput and latency")
         log()
         log("| transport | poses/request | requests | requests/s | poses/s | p50 ms | p99 ms | max ms | errors | "
-            "server CPU % | server VmHWM MiB | server VmRSS MiB | client peak RSS MiB |")  # fmt: skip
-        log("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+            "server CPU % | client CPU % | other CPU % | server VmHWM MiB | server VmRSS MiB | client peak RSS MiB |")  # fmt: skip
+        log("|---|" + "---:|" * 14)
         first_rows_status = proc_status(child.pid)
-        cases = []
+        cases: list[Case] = []
+        retried: list[str] = []
         for transport in TRANSPORTS:
             for n in batches:
-                wait_for_quiet_machine(log, not args.no_wait)
-                if child.poll() is not None:
-                    raise RuntimeError(f"the server exited with status {child.returncode}")
-                case = run_case(transport, bodies[n], url, session, args.clients, duration, child.pid)
+                for attempt in range(1 + RETRIES):
+                    wait_for_quiet_machine(log, not args.no_wait)
+                    if child.poll() is not None:
+                        raise RuntimeError(f"the server exited with status {child.returncode}")
+                    case = run_case(transport, bodies[n], url, session, args.clients, duration, child.pid)
+                    other = 100.0 * case.other_cpu_s / case.elapsed
+                    if args.no_wait or other <= MAX_OTHER_CPU_PCT or attempt == RETRIES:
+                        break
+                    print(
+                        f"({transport}, {n} poses: other processes used {other:.0f} % CPU; running it again)",
+                        flush=True,
+                    )
+                    retried.append(f"{transport}/{n}")
                 cases.append(case)
                 log(case_row(case))
         log()
@@ -491,11 +531,15 @@ def main() -> int:
         good &= not errors
         for c in errors:
             log(f"- {c.transport}, {c.batch} poses: {c.errors} errors; first: {c.first_error}")
+        if retried:
+            log(f"Cases run again because other processes used over {MAX_OTHER_CPU_PCT} % CPU: {', '.join(retried)}.")
         log(f"Server memory: VmRSS {mib(first_rows_status['VmRSS'])} MiB before the load, "
             f"{mib(cases[-1].server_rss_kib)} MiB after it; VmHWM {mib(cases[-1].server_hwm_kib)} MiB.")  # fmt: skip
         log(
             "requests/s counts every request; poses/s only those answered correctly. Server CPU % is the server "
-            f"process's CPU time over the case's wall time ({os.cpu_count()} cores = {100 * os.cpu_count()} %)."
+            f"process's CPU time over the case's wall time ({os.cpu_count()} cores = {100 * os.cpu_count()} %); "
+            "client CPU % the same for this process; other CPU % the rest of the machine's busy time (other "
+            "processes: interference)."
         )
     finally:
         if session is not None:

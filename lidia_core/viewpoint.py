@@ -89,9 +89,9 @@ TIE_TOLERANCE = 1e-9
 
 
 def _tie_break(q: np.ndarray, T_all: np.ndarray, offsets32: np.ndarray, camera: Camera, lit_in_view) -> int:
-    """The best orientation; among those within a relative 1e-9 of the best, the one whose chosen landmarks
-    sit closest to the principal point on average (mean squared offset in half-image units). Remaining ties go
-    to the first in lattice order.
+    """The best orientation; among those within a relative 1e-9 of the best, the one that centres its chosen
+    landmarks: whose optical axis is nearest the mean bearing of the landmarks it counts. Remaining ties go to
+    the first in lattice order.
 
     The information depends on the camera position and on which landmarks are seen, not otherwise on the
     rotation, so many orientations at one position tie exactly (the whole object in view, say).
@@ -107,16 +107,12 @@ def _tie_break(q: np.ndarray, T_all: np.ndarray, offsets32: np.ndarray, camera: 
     mask = fov_mask_relative32(offsets32, T, camera)
     if lit_in_view is not None:
         mask, _ = lit_in_view(T, mask)
-    x_c = np.einsum("mij,gj->mgi", T[:, :3, :3], offsets32.astype(np.float64))
+    bearings = offsets32 / np.linalg.norm(offsets32, axis=1, keepdims=True)
+    mean_bearing = mask.astype(np.float32) @ bearings  # (M, 3): one product for every tied orientation
+    norm = np.linalg.norm(mean_bearing, axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        du = (camera.fx * x_c[..., 0] / x_c[..., 2]) / (camera.width / 2.0)
-        dv = (camera.fy * x_c[..., 1] / x_c[..., 2]) / (camera.height / 2.0)
-        offset = np.where(mask, du * du + dv * dv, 0.0)
-        centring = offset.sum(axis=1) / np.maximum(mask.sum(axis=1), 1)
-    centring[mask.sum(axis=1) == 0] = np.inf
-    if not np.any(np.isfinite(centring)):
-        return int(ties[0])
-    return int(ties[int(np.argmin(centring))])
+        centring = np.where(norm > 0, np.einsum("mi,mi->m", T[:, 2, :3], mean_bearing) / norm, -np.inf)
+    return int(ties[int(np.argmax(centring))])
 
 
 def default_rolls(camera: Camera) -> np.ndarray:
@@ -145,8 +141,9 @@ def best_view(
     position   : (3,) float64, world
     directions : (N, 3) float64 to use instead of the Fibonacci lattice of ``n_directions``
     rolls      : (R,) float64 radians, default :func:`default_rolls`
-    Ties (within a relative 1e-9 of the best) go to the orientation that centres its chosen landmarks in the
-    image best, then to the first in lattice order (direction-major, then roll).
+    Ties (within a relative 1e-9 of the best) go to the orientation whose optical axis is nearest the mean
+    bearing of the landmarks it counts (it centres them in the image), then to the first in lattice order
+    (direction-major, then roll).
     """
     if not isinstance(landmarks, LandmarkMap):
         raise InvalidInput("landmarks", "expected a LandmarkMap")
