@@ -42,6 +42,8 @@ PAPER_TABLE_I = {
     "closer": {"FIF": [4.5, 11.4, 18.2, 40.9], "LIDIA": [20.5, 43.2, 70.5, 90.5]},
 }
 RANGES = ("database", "closer")
+#: Predictors of the fidelity experiment; view selection compares LIDIA and FIF (graded is not yet an objective).
+FIDELITY_PREDICTORS = ("lidia", "fif", "graded")
 
 #: Sun directions (the way the light travels); some leave much of the object dark from many viewpoints.
 DEFAULT_SUNS = {
@@ -125,8 +127,9 @@ def sample_pose(
 
 
 def _predictions(stored, T: np.ndarray, lights) -> dict:
-    r = score(stored.landmarks, stored.scene, stored.camera, T[None], lights)
-    return {"lidia": float(r.lidia[0]), "fif": float(r.fif[0]), "n_geo": int(r.n_geo[0]), "n_lidia": int(r.n_lidia[0])}
+    r = score(stored.landmarks, stored.scene, stored.camera, T[None], lights, normals=stored.normals)
+    return {"lidia": float(r.lidia[0]), "fif": float(r.fif[0]), "graded": float(r.graded[0]),
+            "n_geo": int(r.n_geo[0]), "n_lidia": int(r.n_lidia[0])}  # fmt: skip
 
 
 def _localize_at(es: EvalScene, fmap: FeatureMap, stored, T: np.ndarray, lights, range_name: str, seed: int,
@@ -258,7 +261,7 @@ def _summarize(range_name: str, fidelity: list[dict], views: list[dict], spearma
     rows = [f for f in fidelity if f["range"] == range_name]
     out: dict = {"n_poses": len(rows), "localized": sum(f["localized"] for f in rows)}
     actual = np.array([f["q_inlier"] for f in rows])
-    for predictor in ("lidia", "fif"):
+    for predictor in FIDELITY_PREDICTORS:
         pred = np.array([f[predictor] for f in rows])
         rho = spearmanr(pred, actual).statistic if len(rows) > 2 and np.ptp(actual) > 0 and np.ptp(pred) > 0 else None
         out[predictor] = {
@@ -298,7 +301,7 @@ def markdown_table(results: dict) -> str:
         lines += ["", f"Prediction fidelity ({s['n_poses']} poses, {s['localized']} localized):", "",
                   "| predictor | Spearman vs Q(P_inlier) | median pred − Q(P_det) | − Q(P_match) | − Q(P_inlier) |",
                   "|---|---|---|---|---|"]  # fmt: skip
-        for p in ("lidia", "fif"):
+        for p in FIDELITY_PREDICTORS:
             f = s[p]
             rho = f"{f['spearman_vs_inlier']:.2f}" if f["spearman_vs_inlier"] is not None else "–"
             lines.append(

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-COLORS = {"lidia": "#d95f02", "fif": "#1b9e77"}
+COLORS = {"lidia": "#d95f02", "fif": "#1b9e77", "graded": "#7570b3"}
+PREDICTORS = ("lidia", "fif", "graded")
 
 
 def fidelity_plots(results: dict, out: Path) -> list[Path]:
@@ -22,18 +23,19 @@ def fidelity_plots(results: dict, out: Path) -> list[Path]:
         rows = [f for f in results["fidelity"] if f["range"] == range_name]
         fig, axes = plt.subplots(1, 4, figsize=(16, 3.8), constrained_layout=True)
         for ax, ref in zip(axes[:3], ("det", "match", "inlier")):
-            data = [np.array([f[p] - f[f"q_{ref}"] for f in rows]) for p in ("lidia", "fif")]
+            present = [p for p in PREDICTORS if rows and p in rows[0]]
+            data = [np.array([f[p] - f[f"q_{ref}"] for f in rows]) for p in present]
             if rows:
                 parts = ax.violinplot(data, showmedians=True)
-                for body, p in zip(parts["bodies"], ("lidia", "fif")):
+                for body, p in zip(parts["bodies"], present):
                     body.set_facecolor(COLORS[p])
                     body.set_alpha(0.6)
             ax.axhline(0.0, color="k", lw=0.8)
-            ax.set_xticks([1, 2], ["LIDIA", "FIF"])
+            ax.set_xticks(range(1, len(present) + 1), [p.upper() for p in present])
             ax.set_title(f"predicted − Q(P_{ref})")
         ax = axes[3]
         actual = np.array([f["q_inlier"] for f in rows])
-        for p in ("lidia", "fif"):
+        for p in [p for p in PREDICTORS if rows and p in rows[0]]:
             ax.scatter(actual, [f[p] for f in rows], s=14, alpha=0.75, color=COLORS[p], label=p.upper())
         top = max([1.0] + [max(f["lidia"], f["fif"], f["q_inlier"]) for f in rows])
         ax.plot([0, top], [0, top], "k--", lw=0.8)
