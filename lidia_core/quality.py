@@ -9,12 +9,15 @@ For each pose the sets of the paper are built as masks over the map:
 - P_¬occ (eq. 19): the segment camera ↔ landmark does not hit the mesh (one ray per FoV landmark and pose);
 - P_geo = P_FoV ∩ P_¬occ (eq. 21), the set FIF sums over;
 - P_LIDIA = P_geo ∩ ⋃ P_illum(ℓ) (eq. 27), with world-fixed masks computed once per light (cacheable) and
-  camera-mounted lights tested only on the P_geo landmarks that no world light reaches.
+  camera-mounted lights tested only on the P_geo landmarks that no world light reaches (on all of P_geo when the
+  graded model needs each light's own irradiance).
 
-The quality is a scalar metric of the summed per-landmark FIM (eq. 14, 28).
+The quality is a scalar metric of the summed per-landmark FIM (eq. 14, 28). With the landmarks' normals, the
+graded model of :mod:`lidia_core.photometry` weights each P_geo landmark's FIM as well.
 
-Work is done in chunks of poses (bounded memory), the chunks spread over every core; no Python loop runs
-over landmarks or poses.
+Work is done in chunks of poses (bounded memory) as a pipeline: Embree answers one chunk's rays on every core
+while the calling thread prepares the next chunk and finishes the previous one. No Python loop runs over
+landmarks or poses.
 """
 
 from __future__ import annotations
@@ -169,10 +172,10 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray):
     return pose_idx, lm_idx, centers, occluded
 
 
-def _score_chunk(job: _Job, T_cw: np.ndarray, threads: int | None, prepared=None) -> dict:
+def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     n = T_cw.shape[0]
     points = job.points
-    pose_idx, lm_idx, centers, occluded = prepared if prepared is not None else _prepare_chunk(job, T_cw)
+    pose_idx, lm_idx, centers, occluded = prepared
     n_rays = 0
     if occluded is not None:
         n_rays += int(lm_idx.size)
@@ -213,7 +216,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, threads: int | None, prepared=None
             break
         R_wc = np.swapaxes(T_cw[geo_pose[pending], :3, :3], 1, 2)
         got, cast = lit_by_mounted_light(
-            X[pending], light, R_wc, C[pending], job.scene, job.shadow_len, viewing_segment_free=True, threads=threads
+            X[pending], light, R_wc, C[pending], job.scene, job.shadow_len, viewing_segment_free=True
         )
         lit[pending[got]] = True
         n_rays += cast
@@ -367,10 +370,10 @@ def score(
     for chunk in chunks:
         prepared = _prepare_chunk(job, chunk)
         if pending is not None:
-            parts.append(_score_chunk(job, pending[0], None, pending[1]))
+            parts.append(_score_chunk(job, *pending))
         pending = (chunk, prepared)
     if pending is not None:
-        parts.append(_score_chunk(job, pending[0], None, pending[1]))
+        parts.append(_score_chunk(job, *pending))
 
     def cat(key, dtype):
         return np.concatenate([p[key] for p in parts]).astype(dtype) if parts else np.zeros(0, dtype)
