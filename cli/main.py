@@ -679,7 +679,7 @@ def plan_cmd(
     quality_floor: Annotated[
         float | None, typer.Option("--quality-floor", help="Box mode: least quality of every pose.")
     ] = None,  # fmt: skip
-    model: Annotated[str, typer.Option(help="lidia or fif.")] = "lidia",
+    model: Annotated[str, typer.Option(help="lidia, fif or graded.")] = "lidia",
     iterations: Annotated[int, typer.Option(min=1, max=20000)] = 500,
     seed: Annotated[int, typer.Option()] = 0,
     plot: Annotated[

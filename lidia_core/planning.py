@@ -7,7 +7,7 @@ Cost of a path of poses Λ = (T⁽⁰⁾ … T⁽ᴷ⁾), eq. (31)::
     J(Λ) = length(Λ) / (ε + Σ_k Q(T⁽ᵏ⁾))
 
 with the length the sum of the edges' lengths (arcs on the sphere, straight segments in the box) and Q the
-quality of each pose of the path (its nodes) under the chosen model (``"lidia"`` or ``"fif"``). J is a ratio,
+quality of each pose of the path (its nodes) under the chosen model (``"lidia"``, ``"fif"`` or ``"graded"``). J is a ratio,
 not a sum over edges, so each node keeps the length and the quality sum of its path from the start; a new node
 picks the parent that gives it the lowest J, and rewiring moves a neighbour under the new node when that lowers
 the neighbour's J (its subtree follows). The best path to the goal found so far is kept, so with a fixed seed,
@@ -36,7 +36,7 @@ from lidia_core.lights import Light, check_lights, illumination_cache_key, illum
 from lidia_core.quality import score
 from lidia_core.raycast import Scene
 
-MODELS = ("lidia", "fif")
+MODELS = ("lidia", "fif", "graded")
 
 #: Share of RRT* samples that are the goal itself.
 GOAL_BIAS = 0.05
@@ -69,7 +69,7 @@ def path_cost(lengths: np.ndarray, qualities: np.ndarray, epsilon: float) -> flo
 
 def _check_model(model: str) -> str:
     if model not in MODELS:
-        raise InvalidInput("model", f"must be 'lidia' or 'fif', got {model!r}")
+        raise InvalidInput("model", f"must be 'lidia', 'fif' or 'graded', got {model!r}")
     return model
 
 
@@ -86,11 +86,14 @@ def _check_iterations(iterations) -> int:
 class _Quality:
     """Quality of poses under one model, with the world-fixed lights' masks computed once."""
 
-    def __init__(self, landmarks, scene, camera, lights, model, metric):
+    def __init__(self, landmarks, scene, camera, lights, model, metric, normals=None):
         self.args = (landmarks, scene, camera)
         self.lights = check_lights(lights)
         self.model = _check_model(model)
         self.metric = metric
+        if self.model == "graded" and normals is None:
+            raise InvalidInput("model", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
+        self.normals = normals if self.model == "graded" else None
         masks = {illumination_cache_key(landmarks, scene, li): illumination_mask(landmarks, scene, li)
                  for li in self.lights if li.frame == "world"}  # fmt: skip
         self.masks = lambda light: masks[illumination_cache_key(landmarks, scene, light)]
@@ -98,8 +101,8 @@ class _Quality:
 
     def __call__(self, T_cw: np.ndarray) -> np.ndarray:
         self.calls += 1
-        r = score(*self.args, T_cw, self.lights, metric=self.metric, light_masks=self.masks)
-        q = r.lidia if self.model == "lidia" else r.fif
+        r = score(*self.args, T_cw, self.lights, metric=self.metric, light_masks=self.masks, normals=self.normals)
+        q = {"lidia": r.lidia, "fif": r.fif, "graded": r.graded}[self.model]
         return np.where(np.isfinite(q), q, 0.0)
 
 
@@ -244,7 +247,7 @@ def _slerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
 def plan_on_sphere(
     landmarks: LandmarkMap, scene: Scene | None, camera: Camera, lights: list[Light], center, radius: float,
     start, goal, *, model: str = "lidia", metric: str = "trace", iterations: int = 500, step: float = 0.15,
-    epsilon: float = 1e-3, seed: int = 0,
+    epsilon: float = 1e-3, seed: int = 0, normals=None,
 ) -> PlanResult:  # fmt: skip
     """RRT* over camera positions on the sphere (``center (3,)``, ``radius`` m), each pose looking at the centre.
 
@@ -260,7 +263,7 @@ def plan_on_sphere(
         raise InvalidInput("step", f"must lie in (0, π] radians, got {step!r}")
     s = _on_sphere(start, center, "start")
     g = _on_sphere(goal, center, "goal")
-    q = _Quality(landmarks, scene, camera, lights, model, metric)
+    q = _Quality(landmarks, scene, camera, lights, model, metric, normals)
     rng = np.random.default_rng(seed)
 
     def poses(states):
@@ -310,7 +313,7 @@ def plan_in_box(
     landmarks: LandmarkMap, scene: Scene | None, camera: Camera, lights: list[Light], box_min, box_max, start, goal,
     *, model: str = "lidia", metric: str = "trace", orientation: str = "target", target=None, n_directions: int = 200,
     robot_radius: float = 0.0, quality_floor: float | None = None, floor_spacing: float | None = None,
-    iterations: int = 500, step: float = 1.0, epsilon: float = 1e-3, seed: int = 0,
+    iterations: int = 500, step: float = 1.0, epsilon: float = 1e-3, seed: int = 0, normals=None,
 ) -> PlanResult:  # fmt: skip
     """RRT* over positions in the box ``[box_min, box_max]`` avoiding the mesh.
 
@@ -340,7 +343,7 @@ def plan_in_box(
     iterations = _check_iterations(iterations)
     if not (isinstance(step, (int, float)) and np.isfinite(step) and step > 0):
         raise InvalidInput("step", f"must be a positive number of metres, got {step!r}")
-    q = _Quality(landmarks, scene, camera, lights, model, metric)
+    q = _Quality(landmarks, scene, camera, lights, model, metric, normals)
     rng = np.random.default_rng(seed)
     spacing = floor_spacing or step / 4.0
     views: dict[bytes, np.ndarray] = {}
@@ -351,7 +354,7 @@ def plan_in_box(
         key = p.tobytes()
         if key not in views:
             v = best_view(landmarks, scene, camera, p, q.lights, n_directions=n_directions, metric=metric,
-                          light_masks=q.masks)  # fmt: skip
+                          light_masks=q.masks, normals=q.normals)  # fmt: skip
             views[key] = v.best[model].T_cw
         return views[key]
 

@@ -21,8 +21,9 @@ from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, as_finite_array, fibonacci_sphere, look_poses_T_cw
 from lidia_core.information import check_metric, check_perturbation, fim_metric, pair_fim, pair_trace
 from lidia_core.landmarks import LandmarkMap
-from lidia_core.lights import Light, check_lights, lit_by_mounted_light, shadow_length
-from lidia_core.quality import MaskProvider, fov_mask, fov_mask_relative32, world_light_union
+from lidia_core.lights import Light, Spotlight, check_lights, lit_by_mounted_light, shadow_length
+from lidia_core.photometry import GradedParams, detectability, facing, view_weight
+from lidia_core.quality import MaskProvider, _irradiance, _world_masks, fov_mask, fov_mask_relative32, world_light_union
 from lidia_core.raycast import Scene, thread_pool, worker_count
 
 PREDICTORS = ("lidia", "fif")
@@ -46,7 +47,8 @@ class BestViewResult:
     """Qualities of every candidate orientation and the best one per predictor.
 
     directions : (N, 3) float64 unit; rolls : (R,) float64 radians
-    lidia, fif : (N, R) float64 qualities; best : {"lidia": ViewChoice, "fif": ViewChoice}
+    lidia, fif : (N, R) float64 qualities; graded : (N, R) or None without normals
+    best       : {"lidia": ViewChoice, "fif": ViewChoice} (and "graded" with normals)
     """
 
     position: np.ndarray
@@ -54,6 +56,7 @@ class BestViewResult:
     rolls: np.ndarray
     lidia: np.ndarray
     fif: np.ndarray
+    graded: np.ndarray | None
     best: dict[str, ViewChoice]
     metric: str
     perturbation: str
@@ -135,12 +138,15 @@ def best_view(
     metric: str = "trace",
     perturbation: str = "world",
     light_masks: MaskProvider | None = None,
+    normals=None,
+    graded: GradedParams | None = None,
 ) -> BestViewResult:
     """Score every lattice direction (× roll) at one position and pick the best under LIDIA and under FIF.
 
     position   : (3,) float64, world
     directions : (N, 3) float64 to use instead of the Fibonacci lattice of ``n_directions``
     rolls      : (R,) float64 radians, default :func:`default_rolls`
+    normals    : (L, 3) float64 landmark normals: adds the graded model as a third predictor
     Ties (within a relative 1e-9 of the best) go to the orientation whose optical axis is nearest the mean
     bearing of the landmarks it counts (it centres them in the image), then to the first in lattice order
     (direction-major, then roll).
@@ -182,13 +188,52 @@ def best_view(
     else:
         info = pair_fim(Xg, C, landmarks.sigma, perturbation).reshape(-1, 36)
     length = shadow_length(points, scene)
+    use_graded = normals is not None
+    if use_graded:
+        if scene is None:
+            raise InvalidInput("normals", "the graded model needs the map's mesh")
+        normals = as_finite_array(normals, "normals", (len(landmarks), 3))
+        graded = graded or GradedParams()
+        # At one position the world lights' irradiance and the view angle of each landmark are fixed.
+        n_face, cos_view = facing(normals[g] / np.linalg.norm(normals[g], axis=1, keepdims=True), Xg, C)
+        view_g = view_weight(cos_view, graded)
+        world = [li for li in lights if li.frame == "world"]
+        e_world = np.zeros(g.size)
+        for light, mask in zip(world, _world_masks(landmarks, scene, world, light_masks)):
+            e = _irradiance(
+                light, n_face, Xg, light.direction, light.position if isinstance(light, Spotlight) else None
+            )
+            e_world += np.where(mask[g], e, 0.0)
+
+    def graded_in_view(T: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, int]:
+        """(M, G) float64 graded weights of the landmarks in view of poses T (0 out of view)."""
+        E = np.broadcast_to(e_world, mask.shape).copy()
+        cast = 0
+        for light in mounted:
+            o_idx, l_idx = np.nonzero(mask)
+            R_wc = np.swapaxes(T[o_idx, :3, :3], 1, 2)
+            got, k = lit_by_mounted_light(
+                Xg[l_idx], light, R_wc, np.broadcast_to(C, (o_idx.size, 3)), scene, length,
+                viewing_segment_free=True, threads=1,
+            )  # fmt: skip
+            cast += k
+            o, lm, R = o_idx[got], l_idx[got], R_wc[got]
+            direction = np.einsum("pij,j->pi", R, light.direction)
+            position = C + np.einsum("pij,j->pi", R, light.position) if isinstance(light, Spotlight) else None
+            E[o, lm] += _irradiance(light, n_face[lm], Xg[lm], direction, position)
+        return np.where(mask, detectability(E, graded) * view_g, 0.0), cast
 
     n_rolls = roll_list.shape[0]
     n_orient = dirs.shape[0] * n_rolls
     T_all = look_poses_T_cw(C, np.repeat(dirs, n_rolls, axis=0), np.tile(roll_list, dirs.shape[0]))
     offsets32 = np.ascontiguousarray(Xg - C, dtype=np.float32)
-    # Without camera-mounted lights one product gives both predictors: [info, info · lit] (G, 2k).
-    both = None if mounted else np.concatenate([info, info * lit_g[:, None]], axis=1)
+    # Without camera-mounted lights one product gives every predictor: [info, info · lit, info · w] (G, 2k or 3k).
+    both = None
+    if not mounted:
+        columns = [info, info * lit_g[:, None]]
+        if use_graded:
+            columns.append(info * (detectability(e_world, graded) * view_g)[:, None])
+        both = np.concatenate(columns, axis=1)
 
     def lit_in_view(T: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, int]:
         """(M, G) bool: in view and lit by some light, given the FoV mask of poses T (M, 4, 4)."""
@@ -207,14 +252,20 @@ def best_view(
             cast += k
         return lit, cast
 
+    k_info = info.shape[1]
+
     def run(idx: np.ndarray):
         T = T_all[idx]
         mask = fov_mask_relative32(offsets32, T, camera)
         if both is not None:
             q = mask.astype(np.float64) @ both
-            return q[:, : info.shape[1]], q[:, info.shape[1] :], 0
+            return q[:, :k_info], q[:, k_info : 2 * k_info], (q[:, 2 * k_info :] if use_graded else None), 0
         lit, cast = lit_in_view(T, mask)
-        return mask.astype(np.float64) @ info, lit.astype(np.float64) @ info, cast
+        graded_q = None
+        if use_graded:
+            weights, more = graded_in_view(T, mask)
+            graded_q, cast = weights @ info, cast + more
+        return mask.astype(np.float64) @ info, lit.astype(np.float64) @ info, graded_q, cast
 
     # Orientations that cannot see a single unoccluded landmark are skipped: their set is empty.
     candidates = np.flatnonzero(np.repeat(_may_see(dirs, offsets32, camera), n_rolls))
@@ -224,26 +275,40 @@ def best_view(
         parts = list(thread_pool().map(run, spans))
     else:
         parts = [run(span) for span in spans]
-    fif_raw = np.zeros((n_orient, info.shape[1]))
-    lidia_raw = np.zeros((n_orient, info.shape[1]))
-    for span, (fif_part, lidia_part, cast) in zip(spans, parts):
+    fif_raw = np.zeros((n_orient, k_info))
+    lidia_raw = np.zeros((n_orient, k_info))
+    graded_raw = np.zeros((n_orient, k_info)) if use_graded else None
+    for span, (fif_part, lidia_part, graded_part, cast) in zip(spans, parts):
         fif_raw[span], lidia_raw[span] = fif_part, lidia_part
+        if use_graded:
+            graded_raw[span] = graded_part
         n_rays += cast
-    if metric == "trace":
-        fif_q, lidia_q = fif_raw[:, 0], lidia_raw[:, 0]
-    else:
-        fif_q = fim_metric(fif_raw.reshape(-1, 6, 6), metric)
-        lidia_q = fim_metric(lidia_raw.reshape(-1, 6, 6), metric)
 
+    def to_metric(raw):
+        return raw[:, 0] if metric == "trace" else fim_metric(raw.reshape(-1, 6, 6), metric)
+
+    fif_q, lidia_q = to_metric(fif_raw), to_metric(lidia_raw)
+    graded_q = to_metric(graded_raw) if use_graded else None
+
+    def graded_mask(T, mask):
+        weights, _ = graded_in_view(T, mask)
+        return weights > 0, 0
+
+    counted = {"fif": None, "lidia": lit_in_view, "graded": graded_mask}
     best = {}
-    for name, q in (("lidia", lidia_q), ("fif", fif_q)):
-        k = _tie_break(q, T_all, offsets32, camera, None if name == "fif" else lit_in_view)
+    for name, q in (("lidia", lidia_q), ("fif", fif_q), ("graded", graded_q)):
+        if q is None:
+            continue
+        k = _tie_break(q, T_all, offsets32, camera, counted[name])
         # Report the winner's quality from the exact float64 field-of-view test, as score() would.
         T = T_all[k : k + 1]
         mask = fov_mask(Xg, T, camera)
         if name == "lidia":
             mask, _ = lit_in_view(T, mask)
-        exact = mask.astype(np.float64) @ info
+        if name == "graded":
+            exact = graded_in_view(T, mask)[0] @ info
+        else:
+            exact = mask.astype(np.float64) @ info
         quality = float(exact[0, 0]) if metric == "trace" else float(fim_metric(exact.reshape(1, 6, 6), metric)[0])
         best[name] = ViewChoice(
             T_cw=T_all[k],
@@ -259,6 +324,7 @@ def best_view(
         rolls=roll_list,
         lidia=lidia_q.reshape(shape),
         fif=fif_q.reshape(shape),
+        graded=graded_q.reshape(shape) if use_graded else None,
         best=best,
         metric=metric,
         perturbation=perturbation,

@@ -97,6 +97,7 @@ def best_view_request(
         stored.landmarks, stored.scene, stored.camera, [p.x, p.y, p.z], lights_from_specs(request.lights),
         n_directions=request.n_directions, rolls=rolls, metric=request.metric,
         perturbation=request.perturbation, light_masks=light_masks,
+        normals=stored.normals if stored.scene is not None else None,
     )  # fmt: skip
     best = {
         name: ViewChoiceOut(
@@ -129,7 +130,8 @@ def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
 
     lights = lights_from_specs(request.lights)
     common = {"model": request.model, "metric": request.metric, "iterations": request.iterations,
-              "epsilon": request.epsilon, "seed": request.seed}  # fmt: skip
+              "epsilon": request.epsilon, "seed": request.seed,
+              "normals": stored.normals if request.model == "graded" else None}  # fmt: skip
     args = (stored.landmarks, stored.scene, stored.camera, lights)
     if request.mode == "sphere":
         result = plan_on_sphere(*args, _xyz(request.sphere.center), request.sphere.radius, _xyz(request.start),

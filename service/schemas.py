@@ -366,7 +366,7 @@ class PlanRequest(Strict):
     mode: Literal["sphere", "box"] = Field(
         description="sphere: the paper's planner (poses look at the centre); box: 3D with collisions"
     )
-    model: Literal["lidia", "fif"] = "lidia"
+    model: Literal["lidia", "fif", "graded"] = "lidia"
     lights: list[LightSpec] = []
     start: Point
     goal: Point

@@ -42,8 +42,9 @@ PAPER_TABLE_I = {
     "closer": {"FIF": [4.5, 11.4, 18.2, 40.9], "LIDIA": [20.5, 43.2, 70.5, 90.5]},
 }
 RANGES = ("database", "closer")
-#: Predictors of the fidelity experiment; view selection compares LIDIA and FIF (graded is not yet an objective).
+#: The predictors compared in both experiments.
 FIDELITY_PREDICTORS = ("lidia", "fif", "graded")
+VIEW_PREDICTORS = FIDELITY_PREDICTORS
 
 #: Sun directions (the way the light travels); some leave much of the object dark from many viewpoints.
 DEFAULT_SUNS = {
@@ -198,11 +199,17 @@ def run(
             for _ in range(cfg.n_view_positions):
                 position = -(T := sample_pose(es, r_name, rng, normals, fmap.points))[:3, :3].T @ T[:3, 3]
                 choice = best_view(
-                    stored.landmarks, stored.scene, stored.camera, position, [sun], n_directions=cfg.n_directions
+                    stored.landmarks,
+                    stored.scene,
+                    stored.camera,
+                    position,
+                    [sun],
+                    n_directions=cfg.n_directions,
+                    normals=stored.normals,
                 )
                 row = {"range": r_name, "sun": s_name, "position": position.tolist()}
-                for predictor in ("lidia", "fif"):
-                    seed = cfg.seed * 200003 + len(views) * 2 + (predictor == "fif")
+                for k, predictor in enumerate(VIEW_PREDICTORS):
+                    seed = cfg.seed * 200003 + len(views) * 3 + k
                     T_best = choice.best[predictor].T_cw
                     loc = _localize_at(
                         es, fmap, stored, T_best, [sun], r_name, seed, params if r_name == "database" else close_params
@@ -271,13 +278,13 @@ def _summarize(range_name: str, fidelity: list[dict], views: list[dict], spearma
         }  # fmt: skip
     vrows = [v for v in views if v["range"] == range_name]
     table = {}
-    for predictor in ("lidia", "fif"):
+    for predictor in VIEW_PREDICTORS:
         shares = []
         for t_max, r_max in THRESHOLDS:
             ok = [v[predictor]["localized"] and v[predictor]["translation_error"] <= t_max
                   and v[predictor]["rotation_error_deg"] <= r_max for v in vrows]  # fmt: skip
             shares.append(100.0 * float(np.mean(ok)) if ok else None)
-        table[predictor.upper() if predictor == "fif" else "LIDIA"] = shares
+        table[predictor.upper()] = shares
     out["table_i"] = table
     out["n_positions"] = len(vrows)
     return out
@@ -293,11 +300,14 @@ def markdown_table(results: dict) -> str:
         s = results["summary"][r]
         paper = PAPER_TABLE_I[r]
         lines += [f"## {r.capitalize()} range: view selection ({s['n_positions']} positions)", "",
-                  "| localized within | FIF (ours) | LIDIA (ours) | FIF (paper) | LIDIA (paper) |", "|---|---|---|---|---|"]  # fmt: skip
+                  "| localized within | FIF (ours) | LIDIA (ours) | graded (ours) | FIF (paper) | LIDIA (paper) |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
         for i, (t, a) in enumerate(THRESHOLDS):
-            ours = [s["table_i"][k][i] for k in ("FIF", "LIDIA")]
+            ours = [s["table_i"][k][i] for k in ("FIF", "LIDIA", "GRADED")]
             cells = [f"{v:.1f}%" if v is not None else "–" for v in ours]
-            lines.append(f"| {t} m, {a}° | {cells[0]} | {cells[1]} | {paper['FIF'][i]}% | {paper['LIDIA'][i]}% |")
+            lines.append(
+                f"| {t} m, {a}° | {cells[0]} | {cells[1]} | {cells[2]} | {paper['FIF'][i]}% | {paper['LIDIA'][i]}% |"
+            )
         lines += ["", f"Prediction fidelity ({s['n_poses']} poses, {s['localized']} localized):", "",
                   "| predictor | Spearman vs Q(P_inlier) | median pred − Q(P_det) | − Q(P_match) | − Q(P_inlier) |",
                   "|---|---|---|---|---|"]  # fmt: skip

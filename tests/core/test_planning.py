@@ -115,3 +115,18 @@ def test_bad_plan_input_raises_invalid_input(demo, kwargs, field):
         plan_on_sphere(demo.landmarks, demo.scene, demo.camera, [], args.pop("center"), args.pop("radius"),
                        args.pop("start"), args.pop("goal"), **args)  # fmt: skip
     assert err.value.field == field
+
+
+def test_graded_model_plans_and_its_cost_is_eq31():
+    from lidia_core.demo import demo_map
+
+    stored = demo_map()
+    sun = Sun((0.0, 0.0, -1.0))
+    result = plan_on_sphere(stored.landmarks, stored.scene, stored.camera, [sun], CENTER, RADIUS, CENTER + [0, RADIUS, 0],
+                            CENTER - [0, RADIUS, 0], model="graded", iterations=300, seed=3, normals=stored.normals)  # fmt: skip
+    assert result.found
+    qualities = score(stored.landmarks, stored.scene, stored.camera, result.T_cw, [sun], normals=stored.normals).graded
+    np.testing.assert_allclose(result.qualities, qualities, rtol=1e-12)
+    with pytest.raises(InvalidInput):
+        plan_on_sphere(stored.landmarks, stored.scene, stored.camera, [sun], CENTER, RADIUS, CENTER + [0, RADIUS, 0],
+                       CENTER - [0, RADIUS, 0], model="graded")  # fmt: skip

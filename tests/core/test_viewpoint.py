@@ -106,3 +106,26 @@ def test_tie_break_picks_the_direction_that_centres_the_landmarks(square_camera)
     for name in ("fif", "lidia"):
         angle = np.degrees(np.arccos(np.clip(view.best[name].direction @ centroid, -1, 1)))
         assert angle < 3.0, (name, angle)  # the lattice is ~3.7° apart: the nearest direction to the centroid
+
+
+@pytest.mark.parametrize("mounted", [False, True])
+def test_best_view_graded_equals_score_of_every_orientation(mounted):
+    from lidia_core.demo import demo_map
+
+    stored = demo_map()
+    position = np.array([10.0, 5.0, 2.0])
+    lights = [Sun((-0.6, -0.5, -0.4), intensity=0.8)]
+    if mounted:
+        lights.append(Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 20.0, frame="camera", intensity=40.0))
+    view = best_view(stored.landmarks, stored.scene, stored.camera, position, lights, n_directions=40,
+                     normals=stored.normals)  # fmt: skip
+    dirs = np.repeat(view.directions, len(view.rolls), axis=0)
+    rolls = np.tile(view.rolls, len(view.directions))
+    ref = score(stored.landmarks, stored.scene, stored.camera, look_poses_T_cw(position, dirs, rolls), lights,
+                normals=stored.normals)  # fmt: skip
+    np.testing.assert_allclose(view.graded.ravel(), ref.graded, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(view.lidia.ravel(), ref.lidia, rtol=1e-9, atol=1e-12)
+    best = view.best["graded"]
+    again = score(stored.landmarks, stored.scene, stored.camera, best.T_cw, lights, normals=stored.normals)
+    assert again.graded[0] == pytest.approx(best.quality, rel=1e-6)
+    assert best.quality == pytest.approx(ref.graded.max(), rel=1e-6)
