@@ -28,12 +28,14 @@ from lidia_core.errors import InvalidInput
 
 @dataclass(frozen=True)
 class GradedParams:
-    """The curves' parameters. Defaults chosen on the evaluation of the demo scene, seed 0 (see the README)."""
+    """The curves' parameters. The defaults were chosen by ``bench/tune_graded.py``: a grid search maximising
+    the mean Spearman correlation with the actual quality over both ranges of ``lidia eval`` on the demo scene,
+    seed 0. They are reported on Hubble, which they were not tuned on."""
 
     irradiance_threshold: float = 0.25
-    irradiance_width: float = 0.08
-    view_threshold: float = 0.35
-    view_width: float = 0.12
+    irradiance_width: float = 0.15
+    view_threshold: float = 0.6
+    view_width: float = 0.06
 
     def __post_init__(self) -> None:
         for name in ("irradiance_threshold", "irradiance_width", "view_threshold", "view_width"):
