@@ -66,7 +66,7 @@ def main(argv: list[str]) -> None:
     mean, params, rho = best
     print(f"best on {tune_scene} (tuned): {params}  Spearman {rho}  mean {mean:.3f}")
     print(f"same parameters on {report_scene} (not tuned on): {correlations(*report, params)}")
-    print(f"previous defaults {GradedParams()} on {report_scene}: {correlations(*report, GradedParams())}")
+    print(f"current defaults {GradedParams()} on {report_scene}: {correlations(*report, GradedParams())}")
 
 
 if __name__ == "__main__":
