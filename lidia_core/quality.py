@@ -199,16 +199,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     graded_weights = None
     if job.graded is not None:
         normals, cos_view = facing(np.take(job.normals, geo_lm, axis=0), X, C)
-        irradiance = np.zeros(X.shape[0])
-        for light, mask in zip(job.world_lights, job.world_masks):
-            on = np.take(mask, geo_lm)
-            irradiance += np.where(
-                on,
-                _irradiance(
-                    light, normals, X, light.direction, light.position if isinstance(light, Spotlight) else None
-                ),
-                0.0,
-            )
+        irradiance = world_irradiance(job.world_lights, job.world_masks, geo_lm, normals, X)
     for light in job.mounted:
         # Binary LIDIA needs only the pairs no light reaches yet; the graded model needs each light's own pairs.
         pending = np.arange(lit.size) if job.graded is not None else np.flatnonzero(~lit)
@@ -270,6 +261,21 @@ def _irradiance(light: Light, normals: np.ndarray, points: np.ndarray, direction
     if isinstance(light, Sun):
         return sun_irradiance(normals, direction, light.intensity)
     return spot_irradiance(normals, points, position, light.intensity)
+
+
+def world_irradiance(lights, masks, landmark_idx: np.ndarray, normals: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Irradiance of world-fixed lights at landmarks (0 where a light's mask says it does not reach them).
+
+    lights, masks : the world lights and their (L,) bool masks; landmark_idx : (P,) indices into the map
+    normals, points : (P, 3) float64, normals facing the camera; returns (P,) float64
+    """
+    irradiance = np.zeros(points.shape[0])
+    for light, mask in zip(lights, masks):
+        position = light.position if isinstance(light, Spotlight) else None
+        irradiance += np.where(
+            np.take(mask, landmark_idx), _irradiance(light, normals, points, light.direction, position), 0.0
+        )
+    return irradiance
 
 
 def _world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None) -> tuple:

@@ -23,7 +23,15 @@ from lidia_core.information import check_metric, check_perturbation, fim_metric,
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import Light, Spotlight, check_lights, lit_by_mounted_light, shadow_length
 from lidia_core.photometry import GradedParams, detectability, facing, view_weight
-from lidia_core.quality import MaskProvider, _irradiance, _world_masks, fov_mask, fov_mask_relative32, world_light_union
+from lidia_core.quality import (
+    MaskProvider,
+    _irradiance,
+    _world_masks,
+    fov_mask,
+    fov_mask_relative32,
+    world_irradiance,
+    world_light_union,
+)
 from lidia_core.raycast import Scene, thread_pool, worker_count
 
 PREDICTORS = ("lidia", "fif")
@@ -198,12 +206,7 @@ def best_view(
         n_face, cos_view = facing(normals[g] / np.linalg.norm(normals[g], axis=1, keepdims=True), Xg, C)
         view_g = view_weight(cos_view, graded)
         world = [li for li in lights if li.frame == "world"]
-        e_world = np.zeros(g.size)
-        for light, mask in zip(world, _world_masks(landmarks, scene, world, light_masks)):
-            e = _irradiance(
-                light, n_face, Xg, light.direction, light.position if isinstance(light, Spotlight) else None
-            )
-            e_world += np.where(mask[g], e, 0.0)
+        e_world = world_irradiance(world, _world_masks(landmarks, scene, world, light_masks), g, n_face, Xg)
 
     def graded_in_view(T: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, int]:
         """(M, G) float64 graded weights of the landmarks in view of poses T (0 out of view)."""
