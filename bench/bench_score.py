@@ -21,6 +21,8 @@ What is measured
 3. ``best_view()`` at one position: directions/s and orientations/s (4 rolls per direction: 640 × 480).
 4. A straightforward per-pose reference (a Python loop: project, then trimesh's Embree ray intersector for
    occlusion and for the sun) on a few poses: the speed-up of ``score()`` and the agreement of the counts.
+5. The graded model's cost: ``score()`` with the landmarks' normals (LIDIA, FIF and graded) against the same
+   call without them (LIDIA and FIF), under a world sun, a headlamp, and both (``--graded`` runs this alone).
 
 Timing: ``time.perf_counter``; the Embree scenes and the thread pool are built before timing; short runs are
 repeated and the best time is kept (a run that takes over the time budget is run once).
@@ -49,7 +51,7 @@ import numpy as np
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-from lidia_core import LandmarkMap, Scene, Sun, best_view, score
+from lidia_core import LandmarkMap, Scene, Spotlight, Sun, best_view, score
 from lidia_core.demo import demo_camera, spacecraft_mesh
 from lidia_core.geometry import Camera, camera_centers, look_at_T_cw
 from lidia_core.information import pair_trace
@@ -69,6 +71,7 @@ SUN = Sun((-1.0, 0.0, 0.0))
 TARGET_RATIO = 1.5
 TARGET_DIRECTIONS_PER_S = 20_000
 TARGET_SPEEDUP = 100.0
+TARGET_GRADED_RATIO = 1.2
 #: Largest batch for which score() is also timed with a cached sun mask.
 CACHED_SUN_MAX_POSES = 100
 
@@ -111,8 +114,13 @@ def sample_landmarks(mesh: trimesh.Trimesh, n: int, seed: int) -> LandmarkMap:
     LandmarkMap
         The landmarks, sigma = 1 rad.
     """
-    points, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
-    return LandmarkMap(points=np.asarray(points, dtype=np.float64), sigma=1.0)
+    return sample_landmarks_with_normals(mesh, n, seed)[0]
+
+
+def sample_landmarks_with_normals(mesh: trimesh.Trimesh, n: int, seed: int) -> tuple[LandmarkMap, np.ndarray]:
+    """As :func:`sample_landmarks` (the same points), with each landmark's face normal, ``(n, 3) float64``."""
+    points, face = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return LandmarkMap(points=np.asarray(points, dtype=np.float64), sigma=1.0), mesh.face_normals[face]
 
 
 def make_poses(n: int, seed: int) -> np.ndarray:
@@ -588,6 +596,69 @@ def reference_score(
 # ----------------------------------------------------------------------------------------------------------------
 # Main
 # ----------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------------
+# 5. The graded model against binary LIDIA
+# ----------------------------------------------------------------------------------------------------------------
+HEADLAMP = Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 30.0, frame="camera", intensity=60.0)
+
+
+def paired_best(fa: Callable[[], object], fb: Callable[[], object], budget: float, max_reps: int = 25):
+    """Best times of two calls run alternately (a, b, a, b, …), so that load from elsewhere hits both alike."""
+    ta = tb = math.inf
+    spent, reps = 0.0, 0
+    while reps < max_reps and (reps < 2 or spent < budget):
+        t0 = time.perf_counter()
+        fa()
+        t1 = time.perf_counter()
+        fb()
+        t2 = time.perf_counter()
+        ta, tb = min(ta, t1 - t0), min(tb, t2 - t1)
+        spent += t2 - t0
+        reps += 1
+    return ta, tb, reps
+
+
+def bench_graded(meshes: dict, camera: Camera, budget: float, cases) -> None:
+    """Print the table of section 5: graded (normals given) against binary LIDIA, same poses and lights."""
+    from lidia_core.demo import demo_map
+
+    demo = demo_map()
+    scenes = [("demo", demo.scene, demo.landmarks, demo.normals)]
+    for mesh, scene in meshes.values():
+        for n_landmarks in cases:
+            landmarks, normals = sample_landmarks_with_normals(mesh, n_landmarks, seed=n_landmarks)
+            scenes.append((f"{scene.n_faces:,}", scene, landmarks, normals))
+    print("| faces | L | B | lights | LIDIA + FIF ms | with graded ms | ratio | runs |")
+    print("|---:|---:|---:|:---|---:|---:|---:|---:|")
+    ratios = []
+    for label, scene, landmarks, normals in scenes:
+        mask = illumination_mask(landmarks, scene, SUN)
+        for n_poses in (100, 1000):
+            T = make_poses(n_poses, seed=1000 + n_poses)
+            for name, lights in (("sun (cached mask)", [SUN]), ("headlamp", [HEADLAMP]),
+                                 ("sun (cached) + headlamp", [SUN, HEADLAMP])):  # fmt: skip
+
+                def binary(lm=landmarks, sc=scene, T=T, li=lights, m=mask) -> object:
+                    return score(lm, sc, camera, T, li, light_masks=lambda _light: m)
+
+                def graded(lm=landmarks, sc=scene, T=T, li=lights, n=normals, m=mask) -> object:
+                    return score(lm, sc, camera, T, li, light_masks=lambda _light: m, normals=n)
+
+                ta, tb, reps = paired_best(binary, graded, budget)
+                ratios.append(tb / ta)
+                print(
+                    f"| {label} | {len(landmarks):,} | {n_poses:,} | {name} | {ta * 1e3:,.1f} | {tb * 1e3:,.1f} | "
+                    f"{tb / ta:.2f} | {reps} |"
+                )
+    print(
+        f"\n- graded at most {TARGET_GRADED_RATIO}× binary LIDIA: {sum(r <= TARGET_GRADED_RATIO for r in ratios)}"
+        f"/{len(ratios)} cases (ratio {min(ratios):.2f}–{max(ratios):.2f}, median {np.median(ratios):.2f}). "
+        "The demo row is the built-in map (its ingest normals); the others use the sampled faces' normals. "
+        f"Headlamp: a {np.rad2deg(HEADLAMP.half_angle):g}° spotlight at the optical centre, intensity "
+        f"{HEADLAMP.intensity:g}."
+    )
+
+
 def cpu_model() -> str:
     """The CPU model name from /proc/cpuinfo, or the platform's processor string."""
     try:
@@ -623,6 +694,7 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a subset that runs in under a minute")
+    parser.add_argument("--graded", action="store_true", help="only section 5, the graded model's cost")
     args = parser.parse_args(argv)
     quick = args.quick
     budget = 0.3 if quick else 1.0
@@ -669,6 +741,11 @@ def main(argv: list[str] | None = None) -> int:
     first_scene = next(iter(meshes.values()))[1]
     warm_landmarks = sample_landmarks(next(iter(meshes.values()))[0], 20_000, seed=0)
     score(warm_landmarks, first_scene, camera, make_poses(200, seed=0), [SUN])
+    graded_cases = (1_000, 10_000) if quick else (1_000, 10_000, 100_000)
+    if args.graded:
+        print("\n## The graded model's cost against binary LIDIA\n")
+        bench_graded(meshes, camera, budget, graded_cases)
+        return 0
 
     # 1. score() vs raw Embree
     rows = []
@@ -817,6 +894,10 @@ def main(argv: list[str] | None = None) -> int:
                 f"{t_ref / t_score:,.0f}× | {b1000_txt} | {t_ref_embree / (t_ref * ref_poses):.0%} | "
                 f"{equal:.0%} | {close:.0%} | {lidia_equal:.0%} | {lidia_close:.0%} | {fif_diff:.1e} |"
             )
+
+    # 5. graded
+    print("\n## The graded model's cost against binary LIDIA\n")
+    bench_graded(meshes, camera, budget, graded_cases)
 
     # Targets
     print("\n## Targets\n")

@@ -65,12 +65,21 @@ def pair_trace(points: np.ndarray, centers: np.ndarray, sigma: float, perturbati
     returns : (P,) float64; 0 where a landmark coincides with the camera
     """
     v = points - centers
-    d2 = np.einsum("ij,ij->i", v, v)
+    return trace_from_offsets(points, v, np.einsum("ij,ij->i", v, v), sigma, perturbation)
+
+
+def trace_from_offsets(
+    points: np.ndarray, offsets: np.ndarray, d2: np.ndarray, sigma: float, perturbation: str = "world"
+) -> np.ndarray:
+    """:func:`pair_trace` from the offsets ``v = X − C`` and ``d² = ‖v‖²`` a caller already holds.
+
+    points, offsets : (P, 3) float64; d2 : (P,) float64; returns (P,) float64, 0 where d² = 0
+    """
     with np.errstate(divide="ignore", invalid="ignore"):
         if perturbation == "camera":
             tr = 2.0 / d2 + 2.0
         else:
-            pu2 = np.einsum("ij,ij->i", points, v) ** 2 / d2  # (p·u)²
+            pu2 = np.einsum("ij,ij->i", points, offsets) ** 2 / d2  # (p·u)²
             tr = (2.0 + np.einsum("ij,ij->i", points, points) + pu2) / d2
     return np.where(d2 > 0, tr, 0.0) / sigma**2
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import as_finite_array, frozen, unit_vector
+from lidia_core.geometry import as_finite_array, camera_centers, frozen, unit_vector
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.raycast import Scene
 
@@ -218,32 +218,45 @@ def illumination_mask(
     return mask
 
 
+def mounted_light_in_world(light: Light, T_cw: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Where a camera-mounted light is at each pose.
+
+    T_cw    : (B, 4, 4) float64 world-to-camera poses
+    returns : directions (B, 3) float64 unit, world; positions (B, 3) float64, world (None for a sun)
+    """
+    R_cw = T_cw[:, :3, :3]
+    # R_wc · a = R_cwᵀ · a = a · R_cw (row vector times matrix), for every pose at once.
+    directions = np.einsum("j,bji->bi", light.direction, R_cw)
+    if isinstance(light, Sun):
+        return directions, None
+    return directions, camera_centers(T_cw) + np.einsum("j,bji->bi", light.position, R_cw)
+
+
 def lit_by_mounted_light(
     points: np.ndarray,
     light: Light,
-    R_wc: np.ndarray,
-    centers: np.ndarray,
+    directions: np.ndarray,
+    positions: np.ndarray | None,
     scene: Scene | None,
     length: float,
     viewing_segment_free: bool = False,
     threads: int | None = None,
 ) -> tuple[np.ndarray, int]:
-    """P_illum of a camera-mounted light, for points each paired with the pose that carries the light.
+    """P_illum of a camera-mounted light, for points each paired with the light's placement at its pose
+    (from :func:`mounted_light_in_world`, indexed by the point's pose).
 
     points               : (P, 3) float64, world
-    R_wc                 : (P, 3, 3) float64, camera-to-world rotation of each point's pose
-    centers              : (P, 3) float64, camera centre of each point's pose
+    directions           : (P, 3) float64, unit, world: the light's direction at each point's pose
+    positions            : (P, 3) float64, world: the spotlight's position at each point's pose (None: a sun)
     viewing_segment_free : the caller knows camera ↔ point is unoccluded (a P_geo point): a spotlight at the
                            optical centre then needs no ray of its own
     returns              : (P,) bool, and the number of rays cast
     """
-    direction_w = np.einsum("pij,j->pi", R_wc, light.direction)
     if isinstance(light, Sun):
-        return sun_lit(points, direction_w, scene, length, threads=threads), (points.shape[0] if scene else 0)
-    position_w = centers + np.einsum("pij,j->pi", R_wc, light.position)
-    inside = spot_cone(points, position_w, direction_w, light.cos_half_angle)
+        return sun_lit(points, directions, scene, length, threads=threads), (points.shape[0] if scene else 0)
+    inside = spot_cone(points, positions, directions, light.cos_half_angle)
     if scene is None or (viewing_segment_free and not np.any(light.position)):
         return inside, 0
     idx = np.flatnonzero(inside)
-    inside[idx] = ~scene.occluded_segments(points[idx], position_w[idx], threads=threads)
+    inside[idx] = ~scene.occluded_segments(points[idx], positions[idx], threads=threads)
     return inside, int(idx.size)

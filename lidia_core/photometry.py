@@ -47,12 +47,18 @@ class GradedParams:
 
 
 def _normalized_logistic(x: np.ndarray, centre: float, width: float, top: float | None) -> np.ndarray:
-    def s(t):
-        return 1.0 / (1.0 + np.exp(-np.clip(t, -60.0, 60.0)))
-
-    zero = s((0.0 - centre) / width)
-    one = 1.0 if top is None else s((top - centre) / width)
-    return np.clip((s((x - centre) / width) - zero) / (one - zero), 0.0, 1.0)
+    """The logistic s((x − c)/w) = ½ + ½·tanh((x − c)/2w), shifted and scaled to 0 at x = 0 and 1 at ``top``
+    (at +∞ when None), clipped to [0, 1]; evaluated in place on one temporary, as it runs once per visible pair."""
+    zero = np.tanh((0.0 - centre) / (2.0 * width))
+    one = 1.0 if top is None else np.tanh((top - centre) / (2.0 * width))
+    t = np.subtract(x, centre, dtype=np.float64)
+    t *= 1.0 / (2.0 * width)
+    np.tanh(t, out=t)
+    # (tanh − zero) / (one − zero) = scale·tanh + offset
+    scale = 1.0 / (one - zero)
+    t *= scale
+    t -= zero * scale
+    return np.clip(t, 0.0, 1.0, out=t)
 
 
 def detectability(irradiance: np.ndarray, params: GradedParams = GradedParams()) -> np.ndarray:
@@ -94,3 +100,30 @@ def spot_irradiance(normals: np.ndarray, points: np.ndarray, positions: np.ndarr
     r = np.sqrt(r2)
     cos = np.einsum("ij,ij->i", normals, v) / np.maximum(r, 1e-300)
     return intensity * np.maximum(0.0, cos) / np.maximum(r2, 1e-300)
+
+
+def world_irradiance_table(lights, masks, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Irradiance of world-fixed lights at each landmark, for both sides of its surface.
+
+    lights  : world-fixed Suns and Spotlights; masks : their (L,) bool P_illum masks (0 where a light does not
+              reach); points, normals : (L, 3) float64, normals unit
+    returns : (L, 2) float64: column 0 for the normal as stored, column 1 for the flipped one; a pair whose
+              camera sees the back of the surface (n·(X − C) > 0) reads column 1
+    """
+    from lidia_core.lights import Sun
+
+    table = np.zeros((points.shape[0], 2))
+    for light, mask in zip(lights, masks):
+        if isinstance(light, Sun):
+            facing_light = -(normals @ light.direction)  # n·(−ℓ_d)
+            falloff = 1.0
+        else:
+            to_light = light.position - points
+            r2 = np.einsum("ij,ij->i", to_light, to_light)
+            r = np.sqrt(r2)
+            facing_light = np.einsum("ij,ij->i", normals, to_light) / np.maximum(r, 1e-300)
+            falloff = 1.0 / np.maximum(r2, 1e-300)
+        e = light.intensity * falloff * mask
+        table[:, 0] += e * np.maximum(0.0, facing_light)
+        table[:, 1] += e * np.maximum(0.0, -facing_light)
+    return table

@@ -33,20 +33,20 @@ from lidia_core.information import (
     check_metric,
     check_perturbation,
     fim_metric,
-    pair_trace,
     summed_fim_by_pose,
+    trace_from_offsets,
 )
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import (
     Light,
     Spotlight,
-    Sun,
     check_lights,
     illumination_mask,
     lit_by_mounted_light,
+    mounted_light_in_world,
     shadow_length,
 )
-from lidia_core.photometry import GradedParams, detectability, facing, spot_irradiance, sun_irradiance, view_weight
+from lidia_core.photometry import GradedParams, detectability, view_weight, world_irradiance_table
 from lidia_core.raycast import Scene
 
 #: A function returning the (L,) bool illumination mask of a world-fixed light; the service passes a cached one.
@@ -156,9 +156,11 @@ class _Job:
     perturbation: str
     include_ids: bool
     normals: np.ndarray | None = None
-    world_lights: tuple = ()
-    world_masks: tuple = ()
     graded: GradedParams | None = None
+    #: (2L,) float64: world lights' irradiance per landmark and side (``2l`` as stored, ``2l + 1`` flipped)
+    world_irradiance: np.ndarray | None = None
+    #: (2L,) float64: d(E) of that, when no camera-mounted light adds to it
+    world_detectability: np.ndarray | None = None
 
 
 def _prepare_chunk(job: _Job, T_cw: np.ndarray):
@@ -174,65 +176,95 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray):
 
 def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     n = T_cw.shape[0]
-    points = job.points
     pose_idx, lm_idx, centers, occluded = prepared
     n_rays = 0
     if occluded is not None:
         n_rays += int(lm_idx.size)
-        geo_idx = np.flatnonzero(~occluded())
+        visible = np.flatnonzero(~occluded())
+        geo_lm, geo_pose = np.take(lm_idx, visible), np.take(pose_idx, visible)
     else:
-        geo_idx = np.arange(lm_idx.size)
-    X = np.take(points, np.take(lm_idx, geo_idx), axis=0)
-    C = np.take(centers, np.take(pose_idx, geo_idx), axis=0)
+        geo_lm, geo_pose = lm_idx, pose_idx
+    X = np.take(job.points, geo_lm, axis=0)
+    v = X - np.take(centers, geo_pose, axis=0)  # X − C, pair by pair
+    d2 = np.einsum("ij,ij->i", v, v)
+    n_fov = np.bincount(pose_idx, minlength=n)
     # A landmark at the optical centre has no bearing: neither in view nor informative.
-    at_center = np.flatnonzero(np.all(X == C, axis=1))
+    at_center = np.flatnonzero(d2 == 0)
     if at_center.size:
-        keep = np.ones(lm_idx.size, dtype=bool)
-        keep[geo_idx[at_center]] = False
-        lm_idx, pose_idx = lm_idx[keep], pose_idx[keep]
-        geo_keep = np.delete(geo_idx, at_center)
-        geo_idx = np.cumsum(keep)[geo_keep] - 1
-        X, C = np.delete(X, at_center, axis=0), np.delete(C, at_center, axis=0)
-    geo_pose = np.take(pose_idx, geo_idx)
-    geo_lm = np.take(lm_idx, geo_idx)
+        n_fov -= np.bincount(geo_pose[at_center], minlength=n)
+        geo_lm, geo_pose = np.delete(geo_lm, at_center), np.delete(geo_pose, at_center)
+        X, v, d2 = np.delete(X, at_center, axis=0), np.delete(v, at_center, axis=0), np.delete(d2, at_center)
     lit = np.take(job.lit_world, geo_lm)
     graded_weights = None
     if job.graded is not None:
-        normals, cos_view = facing(np.take(job.normals, geo_lm, axis=0), X, C)
-        irradiance = world_irradiance(job.world_lights, job.world_masks, geo_lm, normals, X)
+        nv = np.einsum("ij,ij->i", np.take(job.normals, geo_lm, axis=0), v)  # n·(X − C) > 0: seen from behind
+        back = nv > 0
+        cos_view = np.abs(nv)
+        cos_view /= np.sqrt(d2)
+        side = 2 * geo_lm + back
+        if not job.mounted:
+            detect = np.take(job.world_detectability, side)
+        else:
+            irradiance = np.take(job.world_irradiance, side)
     for light in job.mounted:
-        # Binary LIDIA needs only the pairs no light reaches yet; the graded model needs each light's own pairs.
-        pending = np.arange(lit.size) if job.graded is not None else np.flatnonzero(~lit)
+        directions, positions = mounted_light_in_world(light, T_cw)
+        if isinstance(light, Spotlight) and not np.any(light.position):
+            # A lamp at the optical centre: light → landmark is the viewing segment (free on P_geo), r = d, and
+            # the face turned to the camera is turned to the lamp (cos θ_inc = cos θ_view). No ray, no temporaries.
+            if job.graded is None:  # binary LIDIA needs only the pairs no light reaches yet
+                pending = np.flatnonzero(~lit)
+                along = np.einsum("ij,ij->i", v[pending], np.take(directions, geo_pose[pending], axis=0))
+                lit[pending[along >= light.cos_half_angle * np.sqrt(d2[pending])]] = True
+            else:
+                inside = np.einsum("ij,ij->i", v, np.take(directions, geo_pose, axis=0))
+                inside = inside >= light.cos_half_angle * np.sqrt(d2)
+                lit |= inside
+                irradiance += np.where(inside, light.intensity * cos_view / d2, 0.0)
+            continue
+        directions = np.take(directions, geo_pose, axis=0)
+        positions = None if positions is None else np.take(positions, geo_pose, axis=0)
+        if job.graded is None:
+            # Binary LIDIA needs only the pairs no light reaches yet.
+            pending = np.flatnonzero(~lit)
+        else:
+            # The graded model also needs this light's irradiance wherever it falls on the visible face (the
+            # stored normal turned towards the camera).
+            sign = np.where(back, -1.0, 1.0)
+            normal_facing = sign * np.einsum("ij,ij->i", np.take(job.normals, geo_lm, axis=0),
+                                             -directions if positions is None else positions - X)  # fmt: skip
+            pending = np.flatnonzero(~lit | (normal_facing > 0))
         if pending.size == 0:
-            break
-        R_wc = np.swapaxes(T_cw[geo_pose[pending], :3, :3], 1, 2)
+            continue
         got, cast = lit_by_mounted_light(
-            X[pending], light, R_wc, C[pending], job.scene, job.shadow_len, viewing_segment_free=True
-        )
-        lit[pending[got]] = True
+            X[pending], light, directions[pending], None if positions is None else positions[pending],
+            job.scene, job.shadow_len, viewing_segment_free=True,
+        )  # fmt: skip
+        hit = pending[got]
+        lit[hit] = True
         n_rays += cast
         if job.graded is not None:
-            hit = pending[got]
-            direction = np.einsum("pij,j->pi", R_wc[got], light.direction)
-            position = (
-                C[hit] + np.einsum("pij,j->pi", R_wc[got], light.position) if isinstance(light, Spotlight) else None
-            )
-            irradiance[hit] += _irradiance(light, normals[hit], X[hit], direction, position)
+            gain = np.maximum(normal_facing[hit], 0.0) * light.intensity
+            if positions is not None:  # a spotlight: cos θ_inc / r², with normal_facing = n·(P − X) = r·cos θ_inc
+                r2 = np.einsum("ij,ij->i", positions[hit] - X[hit], positions[hit] - X[hit])
+                gain /= np.maximum(r2, 1e-300) ** 1.5
+            irradiance[hit] += gain
     if job.graded is not None:
-        graded_weights = detectability(irradiance, job.graded) * view_weight(cos_view, job.graded)
+        if job.mounted:
+            detect = detectability(irradiance, job.graded)
+        graded_weights = detect * view_weight(cos_view, job.graded)
     lidia_sel = np.flatnonzero(lit)
 
-    n_fov = np.bincount(pose_idx, minlength=n)
     n_geo = np.bincount(geo_pose, minlength=n)
     n_lidia = np.bincount(geo_pose[lidia_sel], minlength=n)
     graded = None
     if job.metric == "trace":
-        info = pair_trace(X, C, job.sigma, job.perturbation)
+        info = trace_from_offsets(X, v, d2, job.sigma, job.perturbation)
         fif = np.bincount(geo_pose, weights=info, minlength=n)
         lidia = np.bincount(geo_pose[lidia_sel], weights=info[lidia_sel], minlength=n)
         if graded_weights is not None:
             graded = np.bincount(geo_pose, weights=info * graded_weights, minlength=n)
     else:
+        C = X - v
         fim_geo = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation)
         fim_lidia = summed_fim_by_pose(X[lidia_sel], C[lidia_sel], geo_pose[lidia_sel], n, job.sigma, job.perturbation)
         fif = fim_metric(fim_geo, job.metric)
@@ -243,7 +275,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
             )
     ids = None
     if job.include_ids:
-        ids = np.split(job.ids[lm_idx[geo_idx[lidia_sel]]], np.cumsum(n_lidia)[:-1])
+        ids = np.split(job.ids[geo_lm[lidia_sel]], np.cumsum(n_lidia)[:-1])
     return {
         "lidia": lidia,
         "fif": fif,
@@ -254,28 +286,6 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         "ids": ids,
         "n_rays": n_rays,
     }
-
-
-def _irradiance(light: Light, normals: np.ndarray, points: np.ndarray, direction, position) -> np.ndarray:
-    """Irradiance of one light at lit points facing ``normals`` (see :mod:`lidia_core.photometry`)."""
-    if isinstance(light, Sun):
-        return sun_irradiance(normals, direction, light.intensity)
-    return spot_irradiance(normals, points, position, light.intensity)
-
-
-def world_irradiance(lights, masks, landmark_idx: np.ndarray, normals: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Irradiance of world-fixed lights at landmarks (0 where a light's mask says it does not reach them).
-
-    lights, masks : the world lights and their (L,) bool masks; landmark_idx : (P,) indices into the map
-    normals, points : (P, 3) float64, normals facing the camera; returns (P,) float64
-    """
-    irradiance = np.zeros(points.shape[0])
-    for light, mask in zip(lights, masks):
-        position = light.position if isinstance(light, Spotlight) else None
-        irradiance += np.where(
-            np.take(mask, landmark_idx), _irradiance(light, normals, points, light.direction, position), 0.0
-        )
-    return irradiance
 
 
 def _world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None) -> tuple:
@@ -348,6 +358,9 @@ def score(
     lit_world = np.zeros(len(landmarks), dtype=bool)
     for mask in world_masks:
         lit_world |= mask
+    table = (
+        world_irradiance_table(world_lights, world_masks, landmarks.points, normals) if normals is not None else None
+    )
     job = _Job(
         points=landmarks.points,
         ids=landmarks.ids,
@@ -362,9 +375,9 @@ def score(
         perturbation=perturbation,
         include_ids=include_landmark_ids,
         normals=normals,
-        world_lights=world_lights,
-        world_masks=world_masks if normals is not None else (),
         graded=graded if normals is not None else None,
+        world_irradiance=table.ravel() if table is not None else None,
+        world_detectability=detectability(table, graded).ravel() if table is not None else None,
     )
     B = T.shape[0]
     per_chunk = max(1, int(chunk_pairs) // len(landmarks))

@@ -21,17 +21,9 @@ from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, as_finite_array, fibonacci_sphere, look_poses_T_cw
 from lidia_core.information import check_metric, check_perturbation, fim_metric, pair_fim, pair_trace
 from lidia_core.landmarks import LandmarkMap
-from lidia_core.lights import Light, Spotlight, check_lights, lit_by_mounted_light, shadow_length
-from lidia_core.photometry import GradedParams, detectability, facing, view_weight
-from lidia_core.quality import (
-    MaskProvider,
-    _irradiance,
-    _world_masks,
-    fov_mask,
-    fov_mask_relative32,
-    world_irradiance,
-    world_light_union,
-)
+from lidia_core.lights import Light, check_lights, lit_by_mounted_light, mounted_light_in_world, shadow_length
+from lidia_core.photometry import GradedParams, detectability, view_weight, world_irradiance_table
+from lidia_core.quality import MaskProvider, _world_masks, fov_mask, fov_mask_relative32, world_light_union
 from lidia_core.raycast import Scene, thread_pool, worker_count
 
 PREDICTORS = ("lidia", "fif")
@@ -203,28 +195,48 @@ def best_view(
         normals = as_finite_array(normals, "normals", (len(landmarks), 3))
         graded = graded or GradedParams()
         # At one position the world lights' irradiance and the view angle of each landmark are fixed.
-        n_face, cos_view = facing(normals[g] / np.linalg.norm(normals[g], axis=1, keepdims=True), Xg, C)
-        view_g = view_weight(cos_view, graded)
+        n_g = normals[g] / np.linalg.norm(normals[g], axis=1, keepdims=True)
+        nv = np.einsum("ij,ij->i", n_g, Xg - C)  # > 0: the camera sees the back of the surface
+        back = nv > 0
+        view_g = view_weight(np.abs(nv) / np.linalg.norm(Xg - C, axis=1), graded)
+        n_face = np.where(back[:, None], -n_g, n_g)  # normals turned towards the camera
         world = [li for li in lights if li.frame == "world"]
-        e_world = world_irradiance(world, _world_masks(landmarks, scene, world, light_masks), g, n_face, Xg)
+        masks_g = [mask[g] for mask in _world_masks(landmarks, scene, world, light_masks)]
+        table = world_irradiance_table(world, masks_g, Xg, n_g)
+        e_world = table[np.arange(g.size), back.astype(np.intp)]
 
-    def graded_in_view(T: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, int]:
-        """(M, G) float64 graded weights of the landmarks in view of poses T (0 out of view)."""
-        E = np.broadcast_to(e_world, mask.shape).copy()
+    def in_view(T: np.ndarray, mask: np.ndarray, want_graded: bool):
+        """Given the FoV mask (M, G) of poses T (M, 4, 4): the (M, G) bool mask of landmarks in view and lit by
+        some light, the (M, G) float64 graded weights (0 out of view) when ``want_graded``, and the rays cast.
+        Each camera-mounted light casts once for both models."""
+        lit = mask & lit_g
+        E = np.broadcast_to(e_world, mask.shape).copy() if want_graded else None
         cast = 0
         for light in mounted:
-            o_idx, l_idx = np.nonzero(mask)
-            R_wc = np.swapaxes(T[o_idx, :3, :3], 1, 2)
+            directions, positions = mounted_light_in_world(light, T)
+            o_idx, l_idx = np.nonzero(mask if want_graded else mask & ~lit)
+            if want_graded:
+                towards = -directions[o_idx] if positions is None else positions[o_idx] - Xg[l_idx]
+                normal_facing = np.einsum("ij,ij->i", n_face[l_idx], towards)
+                keep = np.flatnonzero(~lit[o_idx, l_idx] | (normal_facing > 0))
+                o_idx, l_idx, normal_facing = o_idx[keep], l_idx[keep], normal_facing[keep]
+            if o_idx.size == 0:
+                continue
             got, k = lit_by_mounted_light(
-                Xg[l_idx], light, R_wc, np.broadcast_to(C, (o_idx.size, 3)), scene, length,
-                viewing_segment_free=True, threads=1,
+                Xg[l_idx], light, directions[o_idx], None if positions is None else positions[o_idx], scene,
+                length, viewing_segment_free=True, threads=1,
             )  # fmt: skip
             cast += k
-            o, lm, R = o_idx[got], l_idx[got], R_wc[got]
-            direction = np.einsum("pij,j->pi", R, light.direction)
-            position = C + np.einsum("pij,j->pi", R, light.position) if isinstance(light, Spotlight) else None
-            E[o, lm] += _irradiance(light, n_face[lm], Xg[lm], direction, position)
-        return np.where(mask, detectability(E, graded) * view_g, 0.0), cast
+            o, lm = o_idx[got], l_idx[got]
+            lit[o, lm] = True
+            if want_graded:
+                gain = np.maximum(normal_facing[got], 0.0) * light.intensity
+                if positions is not None:  # normal_facing = r·cos θ_inc: E = I·cos θ_inc / r²
+                    gain /= np.maximum(np.einsum("ij,ij->i", positions[o] - Xg[lm], positions[o] - Xg[lm]),
+                                       1e-300) ** 1.5  # fmt: skip
+                E[o, lm] += gain  # each (orientation, landmark) pair appears once per light
+        weights = np.where(mask, detectability(E, graded) * view_g, 0.0) if want_graded else None
+        return lit, weights, cast
 
     n_rolls = roll_list.shape[0]
     n_orient = dirs.shape[0] * n_rolls
@@ -238,23 +250,6 @@ def best_view(
             columns.append(info * (detectability(e_world, graded) * view_g)[:, None])
         both = np.concatenate(columns, axis=1)
 
-    def lit_in_view(T: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, int]:
-        """(M, G) bool: in view and lit by some light, given the FoV mask of poses T (M, 4, 4)."""
-        lit = mask & lit_g
-        cast = 0
-        for light in mounted:
-            o_idx, l_idx = np.nonzero(mask & ~lit)
-            if o_idx.size == 0:
-                break
-            R_wc = np.swapaxes(T[o_idx, :3, :3], 1, 2)
-            got, k = lit_by_mounted_light(
-                Xg[l_idx], light, R_wc, np.broadcast_to(C, (o_idx.size, 3)), scene, length,
-                viewing_segment_free=True, threads=1,
-            )  # fmt: skip
-            lit[o_idx[got], l_idx[got]] = True
-            cast += k
-        return lit, cast
-
     k_info = info.shape[1]
 
     def run(idx: np.ndarray):
@@ -263,11 +258,8 @@ def best_view(
         if both is not None:
             q = mask.astype(np.float64) @ both
             return q[:, :k_info], q[:, k_info : 2 * k_info], (q[:, 2 * k_info :] if use_graded else None), 0
-        lit, cast = lit_in_view(T, mask)
-        graded_q = None
-        if use_graded:
-            weights, more = graded_in_view(T, mask)
-            graded_q, cast = weights @ info, cast + more
+        lit, weights, cast = in_view(T, mask, use_graded)
+        graded_q = weights @ info if use_graded else None
         return mask.astype(np.float64) @ info, lit.astype(np.float64) @ info, graded_q, cast
 
     # Orientations that cannot see a single unoccluded landmark are skipped: their set is empty.
@@ -293,11 +285,11 @@ def best_view(
     fif_q, lidia_q = to_metric(fif_raw), to_metric(lidia_raw)
     graded_q = to_metric(graded_raw) if use_graded else None
 
-    def graded_mask(T, mask):
-        weights, _ = graded_in_view(T, mask)
-        return weights > 0, 0
-
-    counted = {"fif": None, "lidia": lit_in_view, "graded": graded_mask}
+    counted = {
+        "fif": None,
+        "lidia": lambda T, mask: (in_view(T, mask, False)[0], 0),
+        "graded": lambda T, mask: (in_view(T, mask, True)[1] > 0, 0),
+    }
     best = {}
     for name, q in (("lidia", lidia_q), ("fif", fif_q), ("graded", graded_q)):
         if q is None:
@@ -307,9 +299,9 @@ def best_view(
         T = T_all[k : k + 1]
         mask = fov_mask(Xg, T, camera)
         if name == "lidia":
-            mask, _ = lit_in_view(T, mask)
+            mask = in_view(T, mask, False)[0]
         if name == "graded":
-            exact = graded_in_view(T, mask)[0] @ info
+            exact = in_view(T, mask, True)[1] @ info
         else:
             exact = mask.astype(np.float64) @ info
         quality = float(exact[0, 0]) if metric == "trace" else float(fim_metric(exact.reshape(1, 6, 6), metric)[0])

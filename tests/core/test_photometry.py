@@ -129,3 +129,37 @@ def test_graded_needs_normals_and_a_mesh(square_camera, floor):
         score(lm([(0, 0, 0)]), None, square_camera, camera_at(0.1), [], normals=[[0, 0, 1.0]])
     r = score(lm([(0, 0, 0)]), floor, square_camera, camera_at(0.1), [])
     assert r.graded is None
+
+
+def _fixed_in_world(light, T_cw: np.ndarray):
+    """The world-fixed light a camera-mounted one is at the pose T_cw (4, 4), with its intensity."""
+    R_wc, C = T_cw[:3, :3].T, -T_cw[:3, :3].T @ T_cw[:3, 3]
+    if isinstance(light, Sun):
+        return Sun(R_wc @ light.direction, intensity=light.intensity)
+    return Spotlight(R_wc @ light.position + C, R_wc @ light.direction, light.half_angle, intensity=light.intensity)
+
+
+@pytest.mark.parametrize(
+    "mounted",
+    [
+        Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 25.0, frame="camera", intensity=60.0),
+        Spotlight.from_degrees((0.5, -0.3, 0.2), (0.05, 0.1, 1.0), 30.0, frame="camera", intensity=60.0),
+        Sun((0.2, 0.3, 1.0), frame="camera", intensity=0.7),
+    ],
+    ids=["headlamp", "offset-spot", "mounted-sun"],
+)
+@pytest.mark.parametrize("with_sun", [False, True], ids=["alone", "with-a-world-sun"])
+def test_mounted_light_weights_as_its_world_fixed_equivalent(mounted, with_sun):
+    # The pose-by-pose world-fixed light goes through the per-landmark table; the mounted one through the
+    # per-pair path (the headlamp through its no-ray shortcut): both must give the same graded quality.
+    stored = _demo()
+    rng = np.random.default_rng(3)
+    T = look_at_T_cw(rng.normal(size=(6, 3)) * 3 + [9.0, 4.0, 3.0], rng.normal(size=(6, 3)) * 0.5)
+    world = [Sun((-0.6, -0.3, -0.7), intensity=0.4)] if with_sun else []
+    both = score(stored.landmarks, stored.scene, stored.camera, T, world + [mounted], normals=stored.normals)
+    assert np.all(both.n_geo > 100) and np.any(both.graded > 0)
+    for b in range(T.shape[0]):
+        fixed = score(stored.landmarks, stored.scene, stored.camera, T[b : b + 1],
+                      world + [_fixed_in_world(mounted, T[b])], normals=stored.normals)  # fmt: skip
+        assert both.graded[b] == pytest.approx(fixed.graded[0], rel=1e-9, abs=1e-12)
+        assert both.lidia[b] == pytest.approx(fixed.lidia[0], rel=1e-12)
