@@ -26,7 +26,7 @@ from lidia_core.geometry import as_finite_array, frozen
 SURFACE_EPSILON_REL = 1e-4
 
 #: Below this many rays a query runs on the calling thread.
-_PARALLEL_MIN_RAYS = 20_000
+_PARALLEL_MIN_RAYS = 8_192
 
 _POOL: ThreadPoolExecutor | None = None
 
@@ -185,6 +185,8 @@ class Scene:
         if workers == 1 or n < _PARALLEL_MIN_RAYS:
             return embree.run(origins32, directions32, dists=tfar32, query="OCCLUDED") != -1
         bounds = np.linspace(0, n, workers + 1).astype(int)
+        spans = list(zip(bounds[:-1], bounds[1:]))
+        # The pool casts all but the last part; the calling thread casts that one instead of idling.
         futures = [
             thread_pool().submit(
                 embree.run,
@@ -193,9 +195,11 @@ class Scene:
                 dists=np.ascontiguousarray(tfar32[a:b]),
                 query="OCCLUDED",
             )
-            for a, b in zip(bounds[:-1], bounds[1:])
+            for a, b in spans[:-1]
         ]
-        return np.concatenate([f.result() for f in futures]) != -1
+        a, b = spans[-1]
+        last = embree.run(origins32[a:b], directions32[a:b], dists=np.ascontiguousarray(tfar32[a:b]), query="OCCLUDED")
+        return np.concatenate([f.result() for f in futures] + [last]) != -1
 
     @cached_property
     def face_normals(self) -> np.ndarray:
@@ -243,6 +247,10 @@ class Scene:
         ``(N,) bool`` answer. Lets the caller prepare the next batch while Embree works."""
         n = origins32.shape[0]
         embree = self._embree
+        if n < _PARALLEL_MIN_RAYS:
+            # A small batch: handing it to a pool thread costs more than casting it here.
+            hit = self.run_normalized(origins32, directions32, tfar32, threads=1)
+            return lambda: hit
         parts = max(1, min(worker_count(), n // 4096))
         bounds = np.linspace(0, n, parts + 1).astype(int)
         futures = [
