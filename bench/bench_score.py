@@ -920,7 +920,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"- ≥ {TARGET_SPEEDUP:.0f}× the per-pose reference: best speed-up per case {min(speedups):,.0f}×–"
-        f"{max(speedups):,.0f}× ({'met' if min(speedups) >= TARGET_SPEEDUP else 'missed'} in "
+        f"{max(speedups):,.0f}× (met in "
         f"{sum(s >= TARGET_SPEEDUP for s in speedups)}/{len(speedups)} cases)"
     )
     print(

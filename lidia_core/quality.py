@@ -9,11 +9,14 @@ For each pose the sets of the paper are built as masks over the map:
 - P_¬occ (eq. 19): the segment camera ↔ landmark does not hit the mesh (one ray per FoV landmark and pose);
 - P_geo = P_FoV ∩ P_¬occ (eq. 21), the set FIF sums over;
 - P_LIDIA = P_geo ∩ ⋃ P_illum(ℓ) (eq. 27), with world-fixed masks computed once per light (cacheable) and
-  camera-mounted lights tested only on the P_geo landmarks that no world light reaches (on all of P_geo when the
-  graded model needs each light's own irradiance).
+  camera-mounted lights tested only on the P_geo landmarks that no world light reaches (for the graded model, also
+  on those whose camera-facing side faces the light, as it needs each light's own irradiance). A spotlight at
+  the optical centre (a headlamp) needs no ray at all on P_geo: its segment is the viewing segment.
 
 The quality is a scalar metric of the summed per-landmark FIM (eq. 14, 28). With the landmarks' normals, the
-graded model of :mod:`lidia_core.photometry` weights each P_geo landmark's FIM as well.
+graded model of :mod:`lidia_core.photometry` weights each P_geo landmark's FIM as well; the world lights'
+irradiance and its detectability are tabulated once per call for both sides of each landmark's surface, so a
+pair only looks up the side its camera sees.
 
 Work is done in chunks of poses (bounded memory) as a pipeline: Embree answers one chunk's rays on every core
 while the calling thread prepares the next chunk and finishes the previous one. No Python loop runs over
@@ -22,6 +25,7 @@ landmarks or poses.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -47,13 +51,16 @@ from lidia_core.lights import (
     shadow_length,
 )
 from lidia_core.photometry import GradedParams, detectability, view_weight, world_irradiance_table
-from lidia_core.raycast import Scene
+from lidia_core.raycast import Scene, blas_single_threaded
 
 #: A function returning the (L,) bool illumination mask of a world-fixed light; the service passes a cached one.
 MaskProvider = Callable[[Light], np.ndarray]
 
 #: Default bound on (pose, landmark) pairs held at once per chunk.
 CHUNK_PAIRS = 1 << 18
+
+#: Chunks whose rays are queued for Embree while the calling thread finishes an older one.
+PIPELINE_DEPTH = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -310,6 +317,7 @@ def world_light_union(
     return lit
 
 
+@blas_single_threaded
 def score(
     landmarks: LandmarkMap,
     scene: Scene | None,
@@ -380,25 +388,25 @@ def score(
         world_detectability=detectability(table, graded).ravel() if table is not None else None,
     )
     B = T.shape[0]
-    per_chunk = max(1, int(chunk_pairs) // len(landmarks))
+    per_chunk = max(1, int(chunk_pairs) // len(job.points))
     bounds = list(range(0, B, per_chunk)) + [B]
     chunks = [T[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
-    # A pipeline: while Embree answers one chunk's rays on every core, this thread prepares the next chunk and
-    # then finishes the previous one. NumPy work stays on one thread (no contention for the interpreter).
-    parts, pending = [], None
+    # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares the
+    # next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has rays
+    # to cast while this thread works. NumPy work stays on one thread (no contention for the interpreter).
+    parts, in_flight = [], deque()
     for chunk in chunks:
-        prepared = _prepare_chunk(job, chunk)
-        if pending is not None:
-            parts.append(_score_chunk(job, *pending))
-        pending = (chunk, prepared)
-    if pending is not None:
-        parts.append(_score_chunk(job, *pending))
+        in_flight.append((chunk, _prepare_chunk(job, chunk)))
+        if len(in_flight) > PIPELINE_DEPTH:
+            parts.append(_score_chunk(job, *in_flight.popleft()))
+    while in_flight:
+        parts.append(_score_chunk(job, *in_flight.popleft()))
 
     def cat(key, dtype):
         return np.concatenate([p[key] for p in parts]).astype(dtype) if parts else np.zeros(0, dtype)
 
     ids = None
-    if include_landmark_ids:
+    if job.include_ids:
         ids = [a for p in parts for a in p["ids"]]
     return ScoreResult(
         lidia=cat("lidia", np.float64),
@@ -408,8 +416,8 @@ def score(
         n_geo=cat("n_geo", np.int64),
         n_lidia=cat("n_lidia", np.int64),
         lidia_ids=ids,
-        metric=metric,
-        perturbation=perturbation,
-        occlusion_modelled=scene is not None,
+        metric=job.metric,
+        perturbation=job.perturbation,
+        occlusion_modelled=job.scene is not None,
         n_rays=int(sum(p["n_rays"] for p in parts)),
     )

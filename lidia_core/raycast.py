@@ -11,9 +11,13 @@ surface does not occlude itself; segments stop exactly at their far end.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
+import threading
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -45,6 +49,54 @@ def thread_pool() -> ThreadPoolExecutor:
     if _POOL is None:
         _POOL = ThreadPoolExecutor(max_workers=worker_count(), thread_name_prefix="lidia-cpu")
     return _POOL
+
+
+_BLAS_LOCK = threading.Lock()
+_BLAS_USERS = 0
+_BLAS_LIMITER = None
+_BLAS_CONTROLLER = None
+
+
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Run the body with the BLAS library (NumPy's OpenBLAS) limited to one thread.
+
+    LIDIA parallelises its own work (Embree on :func:`thread_pool`); OpenBLAS's worker threads, started by a
+    matrix product beside it, busy-wait for work after each call and took a third of both cores from Embree
+    (``bench/bench_score.py``). The limit is process-wide while any such body runs (nested and concurrent
+    bodies share it; the last to leave restores the previous setting), so other threads' products run on one
+    thread meanwhile as well. OpenBLAS only lets the thread that loaded it raise its thread count again: when
+    the last body to leave runs on another thread (a server's worker), BLAS stays at one thread, which is what
+    a process doing LIDIA's work wants anyway.
+    """
+    global _BLAS_USERS, _BLAS_LIMITER, _BLAS_CONTROLLER
+    with _BLAS_LOCK:
+        if _BLAS_USERS == 0:
+            if _BLAS_CONTROLLER is None:
+                from threadpoolctl import ThreadpoolController
+
+                _BLAS_CONTROLLER = ThreadpoolController()
+            _BLAS_LIMITER = _BLAS_CONTROLLER.limit(limits=1, user_api="blas")
+        _BLAS_USERS += 1
+    try:
+        yield
+    finally:
+        with _BLAS_LOCK:
+            _BLAS_USERS -= 1
+            if _BLAS_USERS == 0:
+                _BLAS_LIMITER.restore_original_limits()
+                _BLAS_LIMITER = None
+
+
+def blas_single_threaded(fn: Callable) -> Callable:
+    """Decorator: run ``fn`` under :func:`single_threaded_blas`."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with single_threaded_blas():
+            return fn(*args, **kwargs)
+
+    return wrapper
 
 
 def clean_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
@@ -249,7 +301,7 @@ class Scene:
         embree = self._embree
         if n < _PARALLEL_MIN_RAYS:
             # A small batch: handing it to a pool thread costs more than casting it here.
-            hit = self.run_normalized(origins32, directions32, tfar32, threads=1)
+            hit = embree.run(origins32, directions32, dists=tfar32, query="OCCLUDED") != -1 if n else np.zeros(0, bool)
             return lambda: hit
         parts = max(1, min(worker_count(), n // 4096))
         bounds = np.linspace(0, n, parts + 1).astype(int)

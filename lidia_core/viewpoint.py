@@ -24,7 +24,7 @@ from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import Light, check_lights, lit_by_mounted_light, mounted_light_in_world, shadow_length
 from lidia_core.photometry import GradedParams, detectability, view_weight, world_irradiance_table
 from lidia_core.quality import MaskProvider, _world_masks, fov_mask, fov_mask_relative32, world_light_union
-from lidia_core.raycast import Scene, thread_pool, worker_count
+from lidia_core.raycast import Scene, blas_single_threaded, thread_pool, worker_count
 
 PREDICTORS = ("lidia", "fif")
 
@@ -125,6 +125,7 @@ def default_rolls(camera: Camera) -> np.ndarray:
     return np.deg2rad([0.0, 45.0, 90.0, 135.0])
 
 
+@blas_single_threaded
 def best_view(
     landmarks: LandmarkMap,
     scene: Scene | None,

@@ -1,0 +1,84 @@
+"""single_threaded_blas: one BLAS thread while LIDIA works, the previous setting back afterwards."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from threadpoolctl import ThreadpoolController
+
+from lidia_core import score
+from lidia_core.raycast import blas_single_threaded, single_threaded_blas
+
+
+def blas_threads() -> list[int]:
+    """Threads of NumPy's own BLAS (SciPy may load a second one later, which LIDIA does not call)."""
+    numpy_dir = str(Path(np.__file__).parent.parent)
+    return [
+        lib["num_threads"]
+        for lib in ThreadpoolController().info()
+        if lib["user_api"] == "blas" and lib["filepath"].startswith(numpy_dir) and "numpy" in lib["filepath"]
+    ]
+
+
+@pytest.fixture
+def two_blas_threads():
+    controller = ThreadpoolController()
+    if not blas_threads():
+        pytest.skip("NumPy reports no BLAS library to limit")
+    with controller.limit(limits=2, user_api="blas"):
+        yield
+
+
+def test_limit_inside_and_restored_after_nested_and_concurrent_bodies(two_blas_threads):
+    inside, started, release = [], threading.Event(), threading.Event()
+
+    def worker():
+        with single_threaded_blas():
+            started.set()
+            release.wait(5)
+            inside.append(set(blas_threads()))
+
+    thread = threading.Thread(target=worker)
+    with single_threaded_blas():
+        assert set(blas_threads()) == {1}
+        thread.start()
+        started.wait(5)
+        with single_threaded_blas():
+            assert set(blas_threads()) == {1}
+        release.set()
+        thread.join(5)
+        # The other thread's body has left; this one still runs: the limit holds.
+        assert inside == [{1}] and set(blas_threads()) == {1}
+    assert set(blas_threads()) == {2}
+
+
+def test_score_runs_with_one_blas_thread_and_restores(two_blas_threads, monkeypatch):
+    seen = []
+    import lidia_core.quality as quality
+
+    original = quality.fov_mask
+
+    def spy(*args):
+        seen.append(blas_threads())
+        return original(*args)
+
+    monkeypatch.setattr(quality, "fov_mask", spy)
+    from lidia_core.demo import demo_ring, demo_scene
+
+    demo = demo_scene(200)
+    score(demo.landmarks, demo.scene, demo.camera, demo_ring(4))
+    assert seen and all(set(s) == {1} for s in seen)
+    assert set(blas_threads()) == {2}
+
+
+def test_decorator_keeps_the_signature_and_the_result():
+    @blas_single_threaded
+    def f(a, *, b=2):
+        """Doc."""
+        return a + b
+
+    assert f(1, b=3) == 4 and f.__doc__ == "Doc." and f.__name__ == "f"
+    assert np.isfinite(f(1.0))
