@@ -62,6 +62,9 @@ CHUNK_PAIRS = 1 << 18
 #: Chunks whose rays are queued for Embree while the calling thread finishes an older one.
 PIPELINE_DEPTH = 2
 
+#: Smallest chunk the planner cuts work into (pairs) when it splits a batch for the pipeline.
+MIN_CHUNK_PAIRS = 1 << 15
+
 
 @dataclass(frozen=True, eq=False)
 class ScoreResult:
@@ -170,15 +173,31 @@ class _Job:
     world_detectability: np.ndarray | None = None
 
 
-def _prepare_chunk(job: _Job, T_cw: np.ndarray):
-    """The field-of-view pairs of a chunk, with their occlusion query already running on the pool."""
-    pose_idx, lm_idx = np.nonzero(fov_mask(job.points, T_cw, job.camera))
+def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int):
+    """The field-of-view pairs of a chunk (poses T_cw, landmarks l0:l1), their occlusion query already running."""
+    pose_idx, lm_idx = np.nonzero(fov_mask(job.points[l0:l1], T_cw, job.camera))
+    if l0:
+        lm_idx += l0
     centers = camera_centers(T_cw)
     occluded = None
     if job.scene is not None:
         rays = job.scene.pair_rays(job.points32, job.scene.normalized(centers), lm_idx, pose_idx)
         occluded = job.scene.submit_normalized(*rays)
     return pose_idx, lm_idx, centers, occluded
+
+
+def _chunk_plan(n_poses: int, n_landmarks: int, chunk_pairs: int) -> list[tuple[int, int, int, int]]:
+    """Chunks ``(pose a, pose b, landmark l0, landmark l1)`` of at most ``chunk_pairs`` pairs each.
+
+    Work of more than ``4 · MIN_CHUNK_PAIRS`` pairs is cut into at least four chunks, so that the pipeline has
+    something to overlap even for one pose against a large map; chunks span whole poses when a pose fits.
+    """
+    total = n_poses * n_landmarks
+    size = max(1, min(int(chunk_pairs), max(MIN_CHUNK_PAIRS, -(-total // 4))))
+    if size >= n_landmarks:
+        per = size // n_landmarks
+        return [(a, min(a + per, n_poses), 0, n_landmarks) for a in range(0, n_poses, per)]
+    return [(b, b + 1, l0, min(l0 + size, n_landmarks)) for b in range(n_poses) for l0 in range(0, n_landmarks, size)]
 
 
 def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
@@ -263,6 +282,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
 
     n_geo = np.bincount(geo_pose, minlength=n)
     n_lidia = np.bincount(geo_pose[lidia_sel], minlength=n)
+    # Sums per pose: of the FIM's trace under "trace" (additive), else of the 6 × 6 FIMs (the metric comes last).
     graded = None
     if job.metric == "trace":
         info = trace_from_offsets(X, v, d2, job.sigma, job.perturbation)
@@ -272,14 +292,10 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
             graded = np.bincount(geo_pose, weights=info * graded_weights, minlength=n)
     else:
         C = X - v
-        fim_geo = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation)
-        fim_lidia = summed_fim_by_pose(X[lidia_sel], C[lidia_sel], geo_pose[lidia_sel], n, job.sigma, job.perturbation)
-        fif = fim_metric(fim_geo, job.metric)
-        lidia = fim_metric(fim_lidia, job.metric)
+        fif = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation)
+        lidia = summed_fim_by_pose(X[lidia_sel], C[lidia_sel], geo_pose[lidia_sel], n, job.sigma, job.perturbation)
         if graded_weights is not None:
-            graded = fim_metric(
-                summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation, graded_weights), job.metric
-            )
+            graded = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation, graded_weights)
     ids = None
     if job.include_ids:
         ids = np.split(job.ids[geo_lm[lidia_sel]], np.cumsum(n_lidia)[:-1])
@@ -388,36 +404,49 @@ def score(
         world_detectability=detectability(table, graded).ravel() if table is not None else None,
     )
     B = T.shape[0]
-    per_chunk = max(1, int(chunk_pairs) // len(job.points))
-    bounds = list(range(0, B, per_chunk)) + [B]
-    chunks = [T[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+    shape = (B,) if metric == "trace" else (B, 6, 6)
+    sums = {key: np.zeros(shape) for key in ("fif", "lidia", "graded")}
+    counts = {key: np.zeros(B, dtype=np.int64) for key in ("n_fov", "n_geo", "n_lidia")}
+    ids = [[] for _ in range(B)] if include_landmark_ids else None
+    n_rays = 0
+
+    def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
+        nonlocal n_rays
+        part = _score_chunk(job, T_chunk, prepared)
+        for key in ("fif", "lidia", "graded"):
+            if part[key] is not None:
+                sums[key][a:b] += part[key]
+        for key in counts:
+            counts[key][a:b] += part[key]
+        if ids is not None:
+            for i, chunk_ids in enumerate(part["ids"]):
+                ids[a + i].append(chunk_ids)
+        n_rays += part["n_rays"]
+
     # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares the
     # next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has rays
     # to cast while this thread works. NumPy work stays on one thread (no contention for the interpreter).
-    parts, in_flight = [], deque()
-    for chunk in chunks:
-        in_flight.append((chunk, _prepare_chunk(job, chunk)))
+    in_flight = deque()
+    for a, b, l0, l1 in _chunk_plan(B, len(landmarks), chunk_pairs):
+        in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
         if len(in_flight) > PIPELINE_DEPTH:
-            parts.append(_score_chunk(job, *in_flight.popleft()))
+            finish(*in_flight.popleft())
     while in_flight:
-        parts.append(_score_chunk(job, *in_flight.popleft()))
+        finish(*in_flight.popleft())
 
-    def cat(key, dtype):
-        return np.concatenate([p[key] for p in parts]).astype(dtype) if parts else np.zeros(0, dtype)
+    def quality(key: str) -> np.ndarray:
+        return sums[key] if metric == "trace" else fim_metric(sums[key], metric)
 
-    ids = None
-    if job.include_ids:
-        ids = [a for p in parts for a in p["ids"]]
     return ScoreResult(
-        lidia=cat("lidia", np.float64),
-        fif=cat("fif", np.float64),
-        graded=cat("graded", np.float64) if job.graded is not None else None,
-        n_fov=cat("n_fov", np.int64),
-        n_geo=cat("n_geo", np.int64),
-        n_lidia=cat("n_lidia", np.int64),
-        lidia_ids=ids,
-        metric=job.metric,
-        perturbation=job.perturbation,
-        occlusion_modelled=job.scene is not None,
-        n_rays=int(sum(p["n_rays"] for p in parts)),
+        lidia=quality("lidia"),
+        fif=quality("fif"),
+        graded=quality("graded") if job.graded is not None else None,
+        n_fov=counts["n_fov"],
+        n_geo=counts["n_geo"],
+        n_lidia=counts["n_lidia"],
+        lidia_ids=None if ids is None else [np.concatenate(p) if p else np.zeros(0, np.int64) for p in ids],
+        metric=metric,
+        perturbation=perturbation,
+        occlusion_modelled=scene is not None,
+        n_rays=int(n_rays),
     )

@@ -138,6 +138,25 @@ def test_score_chunking_and_threads_do_not_change_results(box_world):
     assert all(np.array_equal(a, b) for a, b in zip(one.lidia_ids, many.lidia_ids))
 
 
+@pytest.mark.parametrize("metric", ["trace", "logdet", "min_eig"])
+def test_score_split_within_a_pose_sums_to_the_whole(metric):
+    # chunk_pairs below the map's size cuts each pose's landmarks into blocks whose sums must add up exactly.
+    from lidia_core.demo import demo_map, demo_ring
+
+    stored = demo_map()
+    T = demo_ring(5)
+    lights = [Sun((-0.6, -0.3, -0.7)), Spotlight.from_degrees((0, 0, 0), (0, 0, 1), 20.0, frame="camera", intensity=9)]
+    args = (stored.landmarks, stored.scene, stored.camera, T, lights)
+    whole = score(*args, metric=metric, include_landmark_ids=True, normals=stored.normals)
+    split = score(*args, metric=metric, include_landmark_ids=True, normals=stored.normals, chunk_pairs=700)
+    for name in ("lidia", "fif", "graded"):
+        np.testing.assert_allclose(getattr(split, name), getattr(whole, name), rtol=1e-9)
+    for name in ("n_fov", "n_geo", "n_lidia"):
+        np.testing.assert_array_equal(getattr(split, name), getattr(whole, name))
+    assert all(np.array_equal(a, b) for a, b in zip(whole.lidia_ids, split.lidia_ids))
+    assert split.n_rays == whole.n_rays and np.all(whole.n_lidia > 0)
+
+
 def test_score_several_lights_light_the_union_of_their_sets(box_world):
     landmarks, scene, camera, T = box_world
     a = Spotlight.from_degrees((-3.0, 0.0, 4.0), (1.0, 0.0, -1.0), 20.0)
