@@ -18,9 +18,10 @@ graded model of :mod:`lidia_core.photometry` weights each P_geo landmark's FIM a
 irradiance and its detectability are tabulated once per call for both sides of each landmark's surface, so a
 pair only looks up the side its camera sees.
 
-Work is done in chunks of poses (bounded memory) as a pipeline: Embree answers one chunk's rays on every core
-while the calling thread prepares the next chunk and finishes the previous one. No Python loop runs over
-landmarks or poses.
+Work is done in chunks of pose–landmark pairs (bounded memory; a chunk spans whole poses, or part of one pose's
+landmarks for a large map) as a pipeline: Embree answers two chunks' rays on every core while the calling thread
+prepares the next chunk and finishes the oldest one; NumPy's BLAS runs on one thread meanwhile. No Python loop
+runs over landmarks or poses.
 """
 
 from __future__ import annotations
@@ -357,6 +358,7 @@ def score(
     metric    : "trace" (the paper's), "logdet" or "min_eig"; perturbation : "world" (paper) or "camera"
     normals   : (L, 3) float64 unit surface normals of the landmarks (from ingest): adds the graded model
                 (:mod:`lidia_core.photometry`) with ``graded`` parameters (default :class:`GradedParams`)
+    chunk_pairs : the most (pose, landmark) pairs held at once (memory bound; results do not depend on it)
     returns   : :class:`ScoreResult`, poses in input order
     """
     if not isinstance(landmarks, LandmarkMap):
