@@ -69,19 +69,36 @@ def pair_trace(points: np.ndarray, centers: np.ndarray, sigma: float, perturbati
 
 
 def trace_from_offsets(
-    points: np.ndarray, offsets: np.ndarray, d2: np.ndarray, sigma: float, perturbation: str = "world"
+    points: np.ndarray,
+    offsets: np.ndarray,
+    d2: np.ndarray,
+    sigma: float,
+    perturbation: str = "world",
+    sq_norms: np.ndarray | None = None,
+    positive: bool = False,
 ) -> np.ndarray:
     """:func:`pair_trace` from the offsets ``v = X − C`` and ``d² = ‖v‖²`` a caller already holds.
 
     points, offsets : (P, 3) float64; d2 : (P,) float64; returns (P,) float64, 0 where d² = 0
+    sq_norms        : (P,) float64 ‖X‖² if the caller has them (saves a pass)
+    positive        : the caller guarantees d² > 0 everywhere (saves the guard)
     """
     with np.errstate(divide="ignore", invalid="ignore"):
         if perturbation == "camera":
-            tr = 2.0 / d2 + 2.0
+            tr = 2.0 / d2
+            tr += 2.0
         else:
-            pu2 = np.einsum("ij,ij->i", points, offsets) ** 2 / d2  # (p·u)²
-            tr = (2.0 + np.einsum("ij,ij->i", points, points) + pu2) / d2
-    return np.where(d2 > 0, tr, 0.0) / sigma**2
+            tr = np.einsum("ij,ij->i", points, offsets)
+            tr *= tr
+            tr /= d2  # (p·u)²
+            tr += np.einsum("ij,ij->i", points, points) if sq_norms is None else sq_norms
+            tr += 2.0
+            tr /= d2
+    if not positive:
+        tr = np.where(d2 > 0, tr, 0.0)
+    if sigma != 1.0:
+        tr /= sigma**2
+    return tr
 
 
 def pair_fim(points: np.ndarray, centers: np.ndarray, sigma: float, perturbation: str = "world") -> np.ndarray:

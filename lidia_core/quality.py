@@ -172,11 +172,14 @@ class _Job:
     world_irradiance: np.ndarray | None = None
     #: (2L,) float64: d(E) of that, when no camera-mounted light adds to it
     world_detectability: np.ndarray | None = None
+    #: (L,) float64: ‖X‖² of each landmark (the trace under the world perturbation)
+    sq_norms: np.ndarray | None = None
 
 
 def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int):
     """The field-of-view pairs of a chunk (poses T_cw, landmarks l0:l1), their occlusion query already running."""
-    pose_idx, lm_idx = np.nonzero(fov_mask(job.points[l0:l1], T_cw, job.camera))
+    in_view = fov_mask(job.points[l0:l1], T_cw, job.camera)
+    pose_idx, lm_idx = np.nonzero(in_view)
     if l0:
         lm_idx += l0
     centers = camera_centers(T_cw)
@@ -184,7 +187,7 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int):
     if job.scene is not None:
         rays = job.scene.pair_rays(job.points32, job.scene.normalized(centers), lm_idx, pose_idx)
         occluded = job.scene.submit_normalized(*rays)
-    return pose_idx, lm_idx, centers, occluded
+    return pose_idx, lm_idx, np.count_nonzero(in_view, axis=1), centers, occluded
 
 
 def _chunk_plan(n_poses: int, n_landmarks: int, chunk_pairs: int) -> list[tuple[int, int, int, int]]:
@@ -203,7 +206,7 @@ def _chunk_plan(n_poses: int, n_landmarks: int, chunk_pairs: int) -> list[tuple[
 
 def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     n = T_cw.shape[0]
-    pose_idx, lm_idx, centers, occluded = prepared
+    pose_idx, lm_idx, n_fov, centers, occluded = prepared
     n_rays = 0
     if occluded is not None:
         n_rays += int(lm_idx.size)
@@ -214,7 +217,6 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     X = np.take(job.points, geo_lm, axis=0)
     v = X - np.take(centers, geo_pose, axis=0)  # X − C, pair by pair
     d2 = np.einsum("ij,ij->i", v, v)
-    n_fov = np.bincount(pose_idx, minlength=n)
     # A landmark at the optical centre has no bearing: neither in view nor informative.
     at_center = np.flatnonzero(d2 == 0)
     if at_center.size:
@@ -286,7 +288,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     # Sums per pose: of the FIM's trace under "trace" (additive), else of the 6 × 6 FIMs (the metric comes last).
     graded = None
     if job.metric == "trace":
-        info = trace_from_offsets(X, v, d2, job.sigma, job.perturbation)
+        info = trace_from_offsets(X, v, d2, job.sigma, job.perturbation, np.take(job.sq_norms, geo_lm), positive=True)
         fif = np.bincount(geo_pose, weights=info, minlength=n)
         lidia = np.bincount(geo_pose[lidia_sel], weights=info[lidia_sel], minlength=n)
         if graded_weights is not None:
@@ -404,6 +406,7 @@ def score(
         graded=graded if normals is not None else None,
         world_irradiance=table.ravel() if table is not None else None,
         world_detectability=detectability(table, graded).ravel() if table is not None else None,
+        sq_norms=np.einsum("ij,ij->i", landmarks.points, landmarks.points),
     )
     B = T.shape[0]
     shape = (B,) if metric == "trace" else (B, 6, 6)
