@@ -66,3 +66,19 @@ class LandmarkMap:
     def points_checksum(self) -> str:
         """Hash of the points alone: what illumination masks depend on (not ids, not σ)."""
         return hashlib.sha256(np.ascontiguousarray(self.points, dtype="<f8").tobytes()).hexdigest()
+
+    @cached_property
+    def bounds(self) -> np.ndarray:
+        """Axis-aligned bounding box of the points, ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``, ``(2, 3) float64``."""
+        return frozen(np.stack([self.points.min(axis=0), self.points.max(axis=0)]))
+
+    @cached_property
+    def sq_norms(self) -> np.ndarray:
+        """‖X‖² of each point, ``(L,) float64``."""
+        return frozen(np.einsum("ij,ij->i", self.points, self.points))
+
+    @cached_property
+    def derived(self) -> dict:
+        """Per-map cache of arrays derived from the points for a given scene (e.g. its normalised float32 copy),
+        filled by the scoring code; keyed by what they depend on."""
+        return {}

@@ -130,9 +130,15 @@ def check_lights(lights) -> tuple[Light, ...]:
     return lights
 
 
-def shadow_length(points: np.ndarray, scene: Scene | None) -> float:
-    """D_X of eq. (25): the diagonal of the box holding the mesh and the landmarks, metres."""
-    lo, hi = points.min(axis=0), points.max(axis=0)
+def shadow_length(points: np.ndarray | LandmarkMap, scene: Scene | None) -> float:
+    """D_X of eq. (25): the diagonal of the box holding the mesh and the landmarks, metres.
+
+    points : (L, 3) float64, or a :class:`LandmarkMap` (its cached bounds are used)
+    """
+    if isinstance(points, LandmarkMap):
+        lo, hi = points.bounds
+    else:
+        lo, hi = points.min(axis=0), points.max(axis=0)
     if scene is not None:
         b = scene.bounds
         lo, hi = np.minimum(lo, b[0]), np.maximum(hi, b[1])
@@ -211,7 +217,7 @@ def illumination_mask(
         raise InvalidInput("light.frame", "a camera-mounted light has no pose-independent mask")
     points = landmarks.points
     if isinstance(light, Sun):
-        mask = sun_lit(points, light.direction, scene, shadow_length(points, scene), threads=threads)
+        mask = sun_lit(points, light.direction, scene, shadow_length(landmarks, scene), threads=threads)
     else:
         mask = spot_lit(points, light.position, light.direction, light.cos_half_angle, scene, threads=threads)
     mask.setflags(write=False)

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import Camera, as_finite_array, camera_centers, validate_poses_T_cw
+from lidia_core.geometry import Camera, as_finite_array, camera_centers, frozen, validate_poses_T_cw
 from lidia_core.information import (
     check_metric,
     check_perturbation,
@@ -314,6 +314,17 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     }
 
 
+def _points32(landmarks: LandmarkMap, scene: Scene | None) -> np.ndarray | None:
+    """The landmarks in the scene's normalised float32 frame, ``(L, 3)``; computed once per (map, mesh)."""
+    if scene is None:
+        return None
+    key = ("points32", scene.checksum)
+    points32 = landmarks.derived.get(key)
+    if points32 is None:
+        points32 = landmarks.derived.setdefault(key, frozen(scene.normalized(landmarks.points)))
+    return points32
+
+
 def _world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None) -> tuple:
     """P_illum of each world-fixed light as an ``(L,) bool`` mask; ``masks`` supplies cached ones."""
     out = []
@@ -395,10 +406,10 @@ def score(
         sigma=landmarks.sigma,
         scene=scene,
         camera=camera,
-        points32=scene.normalized(landmarks.points) if scene is not None else None,
+        points32=_points32(landmarks, scene),
         lit_world=lit_world,
         mounted=tuple(light for light in lights if light.frame == "camera"),
-        shadow_len=shadow_length(landmarks.points, scene),
+        shadow_len=shadow_length(landmarks, scene),
         metric=metric,
         perturbation=perturbation,
         include_ids=include_landmark_ids,
@@ -406,7 +417,7 @@ def score(
         graded=graded if normals is not None else None,
         world_irradiance=table.ravel() if table is not None else None,
         world_detectability=detectability(table, graded).ravel() if table is not None else None,
-        sq_norms=np.einsum("ij,ij->i", landmarks.points, landmarks.points),
+        sq_norms=landmarks.sq_norms,
     )
     B = T.shape[0]
     shape = (B,) if metric == "trace" else (B, 6, 6)

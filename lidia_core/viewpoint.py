@@ -188,7 +188,7 @@ def best_view(
         info = pair_trace(Xg, C, landmarks.sigma, perturbation)[:, None]
     else:
         info = pair_fim(Xg, C, landmarks.sigma, perturbation).reshape(-1, 36)
-    length = shadow_length(points, scene)
+    length = shadow_length(landmarks, scene)
     use_graded = normals is not None
     if use_graded:
         if scene is None:

@@ -303,3 +303,23 @@ def test_score_landmark_at_the_optical_centre_is_dropped_with_a_mesh(wall_scene,
     assert (result.n_fov[0], result.n_geo[0], result.n_lidia[0]) == (2, 2, 2)
     assert result.lidia_ids[0].tolist() == [1, 2]
     assert np.isfinite(result.fif[0])
+
+
+def test_one_map_scored_against_two_meshes_keeps_each_meshs_answer(square_camera):
+    # The map caches its points in each mesh's normalised frame, keyed by the mesh: alternating meshes must give
+    # each mesh's own answer, as a fresh map would.
+    points = np.array([[-1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.0, 0.5, 0.5], [6.0, 0.2, -0.3]])
+    near = Scene.from_trimesh(trimesh.creation.box(extents=(0.1, 4.0, 4.0)))  # a wall at x = 0
+    far = trimesh.creation.box(extents=(0.1, 4.0, 4.0))
+    far.apply_translation((4.0, 0.0, 0.0))
+    far = Scene.from_trimesh(far)  # a wall at x = 4
+    T = look_at_T_cw([[-5.0, 0.0, 0.0]], [1.0, 0.0, 0.0])
+    shared = lm(points)
+    expected = {"near": 1, "far": 3}  # the near wall hides three landmarks, the far one only the one behind it
+    for name, scene in (("near", near), ("far", far), ("near", near), ("far", far)):
+        r = score(shared, scene, square_camera, T)
+        fresh = score(lm(points), scene, square_camera, T)
+        assert r.n_geo[0] == fresh.n_geo[0] == expected[name]
+        assert r.fif[0] == fresh.fif[0]
+    assert shared.bounds.tolist() == [points.min(axis=0).tolist(), points.max(axis=0).tolist()]
+    np.testing.assert_allclose(shared.sq_norms, (points**2).sum(axis=1), rtol=1e-15)
