@@ -72,34 +72,28 @@ def view_weight(cos_view: np.ndarray, params: GradedParams = GradedParams()) -> 
     return _normalized_logistic(np.clip(cos_view, 0.0, 1.0), params.view_threshold, params.view_width, 1.0)
 
 
-def facing(normals: np.ndarray, points: np.ndarray, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Normals flipped towards the camera, and the cosine between each and the direction to the camera.
+def facing_light(normals: np.ndarray, points: np.ndarray, directions: np.ndarray, positions) -> np.ndarray:
+    """n·(towards the light) at each point: ``n·(−ℓ_d)`` for a sun (``positions`` None), ``n·(P − X)`` for a
+    spotlight at P, which is r·cos θ_inc.
 
-    normals, points, centers : (P, 3) float64 (centers may broadcast)
-    returns : (P, 3) unit normals facing the camera; (P,) cos θ_view in [0, 1]
+    normals, points : (P, 3) float64 (normals unit); directions, positions : (P, 3) or (3,) float64, world
+    returns         : (P,) float64
     """
-    to_camera = centers - points
-    dist = np.linalg.norm(to_camera, axis=-1, keepdims=True)
-    to_camera = to_camera / np.maximum(dist, 1e-300)
-    cos = np.einsum("ij,ij->i", normals, np.broadcast_to(to_camera, normals.shape))
-    flipped = np.where((cos < 0)[:, None], -normals, normals)
-    return flipped, np.abs(cos)
+    towards = -np.broadcast_to(directions, points.shape) if positions is None else positions - points
+    return np.einsum("ij,ij->i", normals, towards)
 
 
-def sun_irradiance(normals: np.ndarray, travel_directions: np.ndarray, intensity: float) -> np.ndarray:
-    """intensity · max(0, n·(−ℓ_d)); normals (P, 3), travel_directions (P, 3) or (3,)."""
-    return intensity * np.maximum(
-        0.0, -np.einsum("ij,ij->i", normals, np.broadcast_to(travel_directions, normals.shape))
-    )
+def irradiance_from_facing(light, normal_facing: np.ndarray, points: np.ndarray, positions) -> np.ndarray:
+    """A light's irradiance from :func:`facing_light`'s value: ``intensity · max(0, cos θ_inc)`` for a sun,
+    ``intensity · max(0, cos θ_inc) / r²`` for a spotlight (its cone is the caller's test).
 
-
-def spot_irradiance(normals: np.ndarray, points: np.ndarray, positions: np.ndarray, intensity: float) -> np.ndarray:
-    """intensity · max(0, cos θ_inc) / r² (the cone test is the caller's); positions (P, 3) or (3,)."""
-    v = np.broadcast_to(positions, points.shape) - points
-    r2 = np.einsum("ij,ij->i", v, v)
-    r = np.sqrt(r2)
-    cos = np.einsum("ij,ij->i", normals, v) / np.maximum(r, 1e-300)
-    return intensity * np.maximum(0.0, cos) / np.maximum(r2, 1e-300)
+    normal_facing : (P,) float64; points : (P, 3); positions : (P, 3) or (3,), None for a sun; returns (P,)
+    """
+    gain = np.maximum(normal_facing, 0.0) * light.intensity
+    if positions is not None:  # normal_facing = r·cos θ_inc, so E = I · normal_facing / r³
+        to_light = positions - points
+        gain /= np.maximum(np.einsum("ij,ij->i", to_light, to_light), 1e-300) ** 1.5
+    return gain
 
 
 def world_irradiance_table(lights, masks, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -114,16 +108,8 @@ def world_irradiance_table(lights, masks, points: np.ndarray, normals: np.ndarra
 
     table = np.zeros((points.shape[0], 2))
     for light, mask in zip(lights, masks):
-        if isinstance(light, Sun):
-            facing_light = -(normals @ light.direction)  # n·(−ℓ_d)
-            falloff = 1.0
-        else:
-            to_light = light.position - points
-            r2 = np.einsum("ij,ij->i", to_light, to_light)
-            r = np.sqrt(r2)
-            facing_light = np.einsum("ij,ij->i", normals, to_light) / np.maximum(r, 1e-300)
-            falloff = 1.0 / np.maximum(r2, 1e-300)
-        e = light.intensity * falloff * mask
-        table[:, 0] += e * np.maximum(0.0, facing_light)
-        table[:, 1] += e * np.maximum(0.0, -facing_light)
+        position = None if isinstance(light, Sun) else light.position
+        front = facing_light(normals, points, light.direction, position)
+        table[:, 0] += mask * irradiance_from_facing(light, front, points, position)
+        table[:, 1] += mask * irradiance_from_facing(light, -front, points, position)
     return table

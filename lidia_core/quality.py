@@ -51,7 +51,14 @@ from lidia_core.lights import (
     mounted_light_in_world,
     shadow_length,
 )
-from lidia_core.photometry import GradedParams, detectability, view_weight, world_irradiance_table
+from lidia_core.photometry import (
+    GradedParams,
+    detectability,
+    facing_light,
+    irradiance_from_facing,
+    view_weight,
+    world_irradiance_table,
+)
 from lidia_core.raycast import Scene, blas_single_threaded
 
 #: A function returning the (L,) bool illumination mask of a world-fixed light; the service passes a cached one.
@@ -259,8 +266,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
             # The graded model also needs this light's irradiance wherever it falls on the visible face (the
             # stored normal turned towards the camera).
             sign = np.where(back, -1.0, 1.0)
-            normal_facing = sign * np.einsum("ij,ij->i", np.take(job.normals, geo_lm, axis=0),
-                                             -directions if positions is None else positions - X)  # fmt: skip
+            normal_facing = sign * facing_light(np.take(job.normals, geo_lm, axis=0), X, directions, positions)
             pending = np.flatnonzero(~lit | (normal_facing > 0))
         if pending.size == 0:
             continue
@@ -272,11 +278,9 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         lit[hit] = True
         n_rays += cast
         if job.graded is not None:
-            gain = np.maximum(normal_facing[hit], 0.0) * light.intensity
-            if positions is not None:  # a spotlight: cos θ_inc / r², with normal_facing = n·(P − X) = r·cos θ_inc
-                r2 = np.einsum("ij,ij->i", positions[hit] - X[hit], positions[hit] - X[hit])
-                gain /= np.maximum(r2, 1e-300) ** 1.5
-            irradiance[hit] += gain
+            irradiance[hit] += irradiance_from_facing(
+                light, normal_facing[hit], X[hit], None if positions is None else positions[hit]
+            )
     if job.graded is not None:
         if job.mounted:
             detect = detectability(irradiance, job.graded)

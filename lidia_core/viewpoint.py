@@ -22,7 +22,14 @@ from lidia_core.geometry import Camera, as_finite_array, fibonacci_sphere, look_
 from lidia_core.information import check_metric, check_perturbation, fim_metric, pair_fim, pair_trace
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import Light, check_lights, lit_by_mounted_light, mounted_light_in_world, shadow_length
-from lidia_core.photometry import GradedParams, detectability, view_weight, world_irradiance_table
+from lidia_core.photometry import (
+    GradedParams,
+    detectability,
+    facing_light,
+    irradiance_from_facing,
+    view_weight,
+    world_irradiance_table,
+)
 from lidia_core.quality import MaskProvider, _world_masks, fov_mask, fov_mask_relative32, world_light_union
 from lidia_core.raycast import Scene, blas_single_threaded, thread_pool, worker_count
 
@@ -217,8 +224,9 @@ def best_view(
             directions, positions = mounted_light_in_world(light, T)
             o_idx, l_idx = np.nonzero(mask if want_graded else mask & ~lit)
             if want_graded:
-                towards = -directions[o_idx] if positions is None else positions[o_idx] - Xg[l_idx]
-                normal_facing = np.einsum("ij,ij->i", n_face[l_idx], towards)
+                normal_facing = facing_light(
+                    n_face[l_idx], Xg[l_idx], directions[o_idx], None if positions is None else positions[o_idx]
+                )
                 keep = np.flatnonzero(~lit[o_idx, l_idx] | (normal_facing > 0))
                 o_idx, l_idx, normal_facing = o_idx[keep], l_idx[keep], normal_facing[keep]
             if o_idx.size == 0:
@@ -230,12 +238,10 @@ def best_view(
             cast += k
             o, lm = o_idx[got], l_idx[got]
             lit[o, lm] = True
-            if want_graded:
-                gain = np.maximum(normal_facing[got], 0.0) * light.intensity
-                if positions is not None:  # normal_facing = r·cos θ_inc: E = I·cos θ_inc / r²
-                    gain /= np.maximum(np.einsum("ij,ij->i", positions[o] - Xg[lm], positions[o] - Xg[lm]),
-                                       1e-300) ** 1.5  # fmt: skip
-                E[o, lm] += gain  # each (orientation, landmark) pair appears once per light
+            if want_graded:  # each (orientation, landmark) pair appears once per light
+                E[o, lm] += irradiance_from_facing(
+                    light, normal_facing[got], Xg[lm], None if positions is None else positions[o]
+                )
         weights = np.where(mask, detectability(E, graded) * view_g, 0.0) if want_graded else None
         return lit, weights, cast
 
