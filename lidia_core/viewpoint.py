@@ -196,6 +196,7 @@ def best_view(
     else:
         info = pair_fim(Xg, C, landmarks.sigma, perturbation).reshape(-1, 36)
     length = shadow_length(landmarks, scene)
+    offsets = Xg - C  # (G, 3) float64, camera → landmark
     use_graded = normals is not None
     if use_graded:
         if scene is None:
@@ -204,9 +205,9 @@ def best_view(
         graded = graded or GradedParams()
         # At one position the world lights' irradiance and the view angle of each landmark are fixed.
         n_g = normals[g] / np.linalg.norm(normals[g], axis=1, keepdims=True)
-        nv = np.einsum("ij,ij->i", n_g, Xg - C)  # > 0: the camera sees the back of the surface
+        nv = np.einsum("ij,ij->i", n_g, offsets)  # > 0: the camera sees the back of the surface
         back = nv > 0
-        view_g = view_weight(np.abs(nv) / np.linalg.norm(Xg - C, axis=1), graded)
+        view_g = view_weight(np.abs(nv) / np.linalg.norm(offsets, axis=1), graded)
         n_face = np.where(back[:, None], -n_g, n_g)  # normals turned towards the camera
         world = [li for li in lights if li.frame == "world"]
         masks_g = [mask[g] for mask in _world_masks(landmarks, scene, world, light_masks)]
@@ -248,7 +249,7 @@ def best_view(
     n_rolls = roll_list.shape[0]
     n_orient = dirs.shape[0] * n_rolls
     T_all = look_poses_T_cw(C, np.repeat(dirs, n_rolls, axis=0), np.tile(roll_list, dirs.shape[0]))
-    offsets32 = np.ascontiguousarray(Xg - C, dtype=np.float32)
+    offsets32 = np.ascontiguousarray(offsets, dtype=np.float32)
     # Without camera-mounted lights one product gives every predictor: [info, info · lit, info · w] (G, 2k or 3k).
     both = None
     if not mounted:
