@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lidia_core.errors import InvalidInput
+from lidia_core.kernels import first_bad_pose
 
 #: A quaternion whose norm differs from 1 by more than this is refused rather than normalised.
 QUATERNION_NORM_TOLERANCE = 1e-3
@@ -219,14 +220,11 @@ def validate_poses_T_cw(T_cw, field: str = "poses") -> np.ndarray:
     T = T.reshape(-1, 4, 4)
     if T.shape[0] == 0:
         return T
-    if np.any(np.abs(T[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])) > 1e-9):
+    bad, defect = first_bad_pose(T, 1e-6)
+    if defect == 1:
         raise InvalidInput(field, "last row of a pose must be [0, 0, 0, 1]")
-    R = T[:, :3, :3]
-    err = np.abs(np.einsum("bij,bkj->bik", R, R) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(R)
-    bad = np.flatnonzero((err > 1e-6) | (np.abs(det - 1.0) > 1e-6))
-    if bad.size:
-        raise InvalidInput(f"{field}[{bad[0]}]", "rotation block is not orthonormal with determinant +1")
+    if defect == 2:
+        raise InvalidInput(f"{field}[{bad}]", "rotation block is not orthonormal with determinant +1")
     return T
 
 

@@ -46,30 +46,46 @@ class GradedParams:
             raise InvalidInput("graded", "widths must be positive")
 
 
-def _normalized_logistic(x: np.ndarray, centre: float, width: float, top: float | None) -> np.ndarray:
-    """The logistic s((x − c)/w) = ½ + ½·tanh((x − c)/2w), shifted and scaled to 0 at x = 0 and 1 at ``top``
-    (at +∞ when None), clipped to [0, 1]; evaluated in place on one temporary, as it runs once per visible pair."""
+def logistic_coefficients(centre: float, width: float, top: float | None) -> np.ndarray:
+    """The normalised logistic's constants ``(centre, 1/(2·width), scale, offset)``: the curve is
+    ``clip(scale·tanh((x − centre)/(2·width)) − offset, 0, 1)``, with ``scale`` and ``offset`` chosen so that
+    it is 0 at x = 0 and 1 at ``top`` (at +∞ when None). ``(4,) float64``."""
     zero = np.tanh((0.0 - centre) / (2.0 * width))
     one = 1.0 if top is None else np.tanh((top - centre) / (2.0 * width))
+    scale = 1.0 / (one - zero)  # (tanh − zero) / (one − zero) = scale·tanh − offset
+    return np.array([centre, 1.0 / (2.0 * width), scale, zero * scale])
+
+
+def detect_coefficients(params: GradedParams) -> np.ndarray:
+    """:func:`logistic_coefficients` of d(E)."""
+    return logistic_coefficients(params.irradiance_threshold, params.irradiance_width, None)
+
+
+def view_coefficients(params: GradedParams) -> np.ndarray:
+    """:func:`logistic_coefficients` of v(cos θ_view)."""
+    return logistic_coefficients(params.view_threshold, params.view_width, 1.0)
+
+
+def _normalized_logistic(x: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
+    """The logistic s((x − c)/w) = ½ + ½·tanh((x − c)/2w), shifted and scaled by :func:`logistic_coefficients`,
+    clipped to [0, 1]; evaluated in place on one temporary."""
+    centre, inv_2w, scale, offset = coefficients
     t = np.subtract(x, centre, dtype=np.float64)
-    t *= 1.0 / (2.0 * width)
+    t *= inv_2w
     np.tanh(t, out=t)
-    # (tanh − zero) / (one − zero) = scale·tanh + offset
-    scale = 1.0 / (one - zero)
     t *= scale
-    t -= zero * scale
+    t -= offset
     return np.clip(t, 0.0, 1.0, out=t)
 
 
 def detectability(irradiance: np.ndarray, params: GradedParams = GradedParams()) -> np.ndarray:
     """d(E): 0 in the dark, 1 in bright light, smooth around the threshold; ``(N,)`` → ``(N,)``."""
-    return _normalized_logistic(np.asarray(irradiance, dtype=np.float64), params.irradiance_threshold,
-                                params.irradiance_width, None)  # fmt: skip
+    return _normalized_logistic(np.asarray(irradiance, dtype=np.float64), detect_coefficients(params))
 
 
 def view_weight(cos_view: np.ndarray, params: GradedParams = GradedParams()) -> np.ndarray:
     """v(cos θ_view): 0 at grazing view, 1 seen face-on; ``(N,)`` → ``(N,)``."""
-    return _normalized_logistic(np.clip(cos_view, 0.0, 1.0), params.view_threshold, params.view_width, 1.0)
+    return _normalized_logistic(np.clip(cos_view, 0.0, 1.0), view_coefficients(params))
 
 
 def facing_light(normals: np.ndarray, points: np.ndarray, directions: np.ndarray, positions) -> np.ndarray:

@@ -28,10 +28,11 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from lidia_core import kernels
 from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, as_finite_array, camera_centers, frozen, validate_poses_T_cw
 from lidia_core.information import (
@@ -53,13 +54,15 @@ from lidia_core.lights import (
 )
 from lidia_core.photometry import (
     GradedParams,
+    detect_coefficients,
     detectability,
     facing_light,
     irradiance_from_facing,
+    view_coefficients,
     view_weight,
     world_irradiance_table,
 )
-from lidia_core.raycast import Scene, blas_single_threaded
+from lidia_core.raycast import Scene, thread_pool, worker_count
 
 #: A function returning the (L,) bool illumination mask of a world-fixed light; the service passes a cached one.
 MaskProvider = Callable[[Light], np.ndarray]
@@ -72,6 +75,13 @@ PIPELINE_DEPTH = 2
 
 #: Smallest chunk the planner cuts work into (pairs) when it splits a batch for the pipeline.
 MIN_CHUNK_PAIRS = 1 << 15
+
+#: Whether scoring takes the compiled path (:mod:`lidia_core.kernels`) where it applies; the NumPy path computes
+#: the same and covers every case (tests compare the two).
+USE_KERNELS = True
+
+#: Smallest chunk of the compiled path, which runs whole chunks as tasks on the pool (two per core).
+MIN_TASK_PAIRS = 1 << 12
 
 
 @dataclass(frozen=True, eq=False)
@@ -181,30 +191,70 @@ class _Job:
     world_detectability: np.ndarray | None = None
     #: (L,) float64: ‖X‖² of each landmark (the trace under the world perturbation)
     sq_norms: np.ndarray | None = None
+    #: fx, fy, cx, cy, width, height of the camera, (6,) float64
+    intrinsics: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    #: the surface epsilon in the scene's normalised frame
+    eps32: np.float32 = np.float32(0.0)
+    #: whether :func:`_score_chunk_fused` applies (trace metric; camera-mounted lights all headlamps)
+    fused: bool = False
+    #: the headlamps among the mounted lights, with their half-angles' cosines and intensities
+    lamps: tuple[Light, ...] = ()
+    lamp_cos: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lamp_intensity: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: logistic_coefficients of the graded model's two curves
+    detect_curve: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    view_curve: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
-def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int):
-    """The field-of-view pairs of a chunk (poses T_cw, landmarks l0:l1), their occlusion query already running."""
-    in_view = fov_mask(job.points[l0:l1], T_cw, job.camera)
-    pose_idx, lm_idx = np.nonzero(in_view)
-    if l0:
-        lm_idx += l0
+def _is_headlamp(light: Light) -> bool:
+    """A camera-mounted spotlight at the optical centre: its segment to a P_geo landmark is the viewing one."""
+    return isinstance(light, Spotlight) and light.frame == "camera" and not np.any(light.position)
+
+
+_NO_RAYS = np.zeros((0, 3), dtype=np.float32)
+
+
+def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, here: bool = False):
+    """The field-of-view pairs of a chunk (poses T_cw, landmarks l0:l1), their occlusion query already running
+    on the pool (``here``: already answered, on this thread).
+
+    Pairs come pose-major, as ``np.nonzero(fov_mask(...))`` gives them; a landmark at a camera centre is dropped.
+    """
+    n = T_cw.shape[0]
     centers = camera_centers(T_cw)
-    occluded = None
-    if job.scene is not None:
-        rays = job.scene.pair_rays(job.points32, job.scene.normalized(centers), lm_idx, pose_idx)
-        occluded = job.scene.submit_normalized(*rays)
-    return pose_idx, lm_idx, np.count_nonzero(in_view, axis=1), centers, occluded
+    size = n * (l1 - l0)
+    pose_idx, lm_idx = np.empty(size, np.int64), np.empty(size, np.int64)
+    n_fov = np.empty(n, np.int64)
+    scene = job.scene
+    if scene is not None:
+        origins, directions = np.empty((size, 3), np.float32), np.empty((size, 3), np.float32)
+        tfar, ends32, points32 = np.empty(size, np.float32), scene.normalized(centers), job.points32
+    else:
+        origins = directions = points32 = _NO_RAYS
+        tfar, ends32 = _NO_RAYS[:, 0], np.zeros((n, 3), np.float32)
+    k = kernels.fov_pairs(job.points, l0, l1, T_cw, job.intrinsics, centers, points32, ends32, job.eps32,
+                          scene is not None, pose_idx, lm_idx, origins, directions, tfar, n_fov)  # fmt: skip
+    if scene is None:
+        occluded = None
+    elif here:
+        hit = scene.run_normalized(origins[:k], directions[:k], tfar[:k], threads=1)
+        occluded = lambda: hit  # noqa: E731
+    else:
+        occluded = scene.submit_normalized(origins[:k], directions[:k], tfar[:k])
+    return pose_idx[:k], lm_idx[:k], n_fov, centers, occluded
 
 
-def _chunk_plan(n_poses: int, n_landmarks: int, chunk_pairs: int) -> list[tuple[int, int, int, int]]:
+def _chunk_plan(
+    n_poses: int, n_landmarks: int, chunk_pairs: int, min_pairs: int = MIN_CHUNK_PAIRS, parts: int = 4
+) -> list[tuple[int, int, int, int]]:
     """Chunks ``(pose a, pose b, landmark l0, landmark l1)`` of at most ``chunk_pairs`` pairs each.
 
-    Work of more than ``4 · MIN_CHUNK_PAIRS`` pairs is cut into at least four chunks, so that the pipeline has
-    something to overlap even for one pose against a large map; chunks span whole poses when a pose fits.
+    Work of more than ``parts · min_pairs`` pairs is cut into at least ``parts`` chunks, so that the pipeline
+    (or the pool) has something to overlap even for one pose against a large map; chunks span whole poses when
+    a pose fits.
     """
     total = n_poses * n_landmarks
-    size = max(1, min(int(chunk_pairs), max(MIN_CHUNK_PAIRS, -(-total // 4))))
+    size = max(1, min(int(chunk_pairs), max(min_pairs, -(-total // parts))))
     if size >= n_landmarks:
         per = size // n_landmarks
         return [(a, min(a + per, n_poses), 0, n_landmarks) for a in range(0, n_poses, per)]
@@ -212,6 +262,8 @@ def _chunk_plan(n_poses: int, n_landmarks: int, chunk_pairs: int) -> list[tuple[
 
 
 def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
+    if job.fused:
+        return _score_chunk_fused(job, T_cw, prepared)
     n = T_cw.shape[0]
     pose_idx, lm_idx, n_fov, centers, occluded = prepared
     n_rays = 0
@@ -318,6 +370,53 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     }
 
 
+_EMPTY_BOOL = np.zeros(0, dtype=bool)
+_EMPTY_VECTORS = np.zeros((0, 3))
+_EMPTY = np.zeros(0)
+
+
+def _fused_task(job: _Job, T_cw: np.ndarray, l0: int, l1: int) -> dict:
+    """One chunk of the fused path, start to end, on the thread that runs it."""
+    return _score_chunk_fused(job, T_cw, _prepare_chunk(job, T_cw, l0, l1, here=True))
+
+
+def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
+    """:func:`_score_chunk` in one compiled pass (:func:`lidia_core.kernels.accumulate_trace`): the trace metric
+    with world-fixed lights and headlamps, the common case."""
+    n = T_cw.shape[0]
+    pose_idx, lm_idx, n_fov, centers, occluded = prepared
+    hit = _EMPTY_BOOL if occluded is None else occluded()
+    k = int(lm_idx.size)
+    if job.lamps:
+        lamp_axes = np.ascontiguousarray(np.stack([mounted_light_in_world(lamp, T_cw)[0] for lamp in job.lamps], 1))
+    else:
+        lamp_axes = np.zeros((n, 0, 3))
+    sums = np.zeros((3, n))
+    n_geo, n_lidia = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    selected = np.empty(k, dtype=bool)
+    graded = job.graded is not None
+    kernels.accumulate_trace(
+        k, hit, occluded is not None, pose_idx, lm_idx, job.points, centers, job.sq_norms,
+        job.perturbation == "world", 1.0 / job.sigma**2, job.lit_world, lamp_axes, job.lamp_cos,
+        job.lamp_intensity, graded, job.normals if graded else _EMPTY_VECTORS,
+        job.world_irradiance if graded else _EMPTY, job.world_detectability if graded else _EMPTY,
+        job.detect_curve, job.view_curve, sums[0], sums[1], sums[2], n_geo, n_lidia, selected,
+    )  # fmt: skip
+    ids = None
+    if job.include_ids:
+        ids = np.split(job.ids[lm_idx[selected]], np.cumsum(n_lidia)[:-1])
+    return {
+        "fif": sums[0],
+        "lidia": sums[1],
+        "graded": sums[2] if graded else None,
+        "n_fov": n_fov,
+        "n_geo": n_geo,
+        "n_lidia": n_lidia,
+        "ids": ids,
+        "n_rays": k if occluded is not None else 0,
+    }
+
+
 def _points32(landmarks: LandmarkMap, scene: Scene | None) -> np.ndarray | None:
     """The landmarks in the scene's normalised float32 frame, ``(L, 3)``; computed once per (map, mesh)."""
     if scene is None:
@@ -351,7 +450,6 @@ def world_light_union(
     return lit
 
 
-@blas_single_threaded
 def score(
     landmarks: LandmarkMap,
     scene: Scene | None,
@@ -397,6 +495,8 @@ def score(
             raise InvalidInput("normals", "the graded model needs the map's mesh")
     elif graded is not None:
         raise InvalidInput("graded", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
+    mounted = tuple(light for light in lights if light.frame == "camera")
+    lamps = tuple(light for light in mounted if _is_headlamp(light))
     world_masks = _world_masks(landmarks, scene, world_lights, light_masks)
     lit_world = np.zeros(len(landmarks), dtype=bool)
     for mask in world_masks:
@@ -412,7 +512,7 @@ def score(
         camera=camera,
         points32=_points32(landmarks, scene),
         lit_world=lit_world,
-        mounted=tuple(light for light in lights if light.frame == "camera"),
+        mounted=mounted,
         shadow_len=shadow_length(landmarks, scene),
         metric=metric,
         perturbation=perturbation,
@@ -422,6 +522,14 @@ def score(
         world_irradiance=table.ravel() if table is not None else None,
         world_detectability=detectability(table, graded).ravel() if table is not None else None,
         sq_norms=landmarks.sq_norms,
+        intrinsics=np.array([camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height], float),
+        eps32=np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0.0),
+        fused=USE_KERNELS and metric == "trace" and len(lamps) == len(mounted),
+        lamps=lamps,
+        lamp_cos=np.array([light.cos_half_angle for light in lamps], dtype=np.float64),
+        lamp_intensity=np.array([light.intensity for light in lamps], dtype=np.float64),
+        detect_curve=detect_coefficients(graded) if normals is not None else np.zeros(4),
+        view_curve=view_coefficients(graded) if normals is not None else np.zeros(4),
     )
     B = T.shape[0]
     shape = (B,) if metric == "trace" else (B, 6, 6)
@@ -431,8 +539,10 @@ def score(
     n_rays = 0
 
     def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
+        add(a, b, _score_chunk(job, T_chunk, prepared))
+
+    def add(a: int, b: int, part: dict) -> None:
         nonlocal n_rays
-        part = _score_chunk(job, T_chunk, prepared)
         for key in ("fif", "lidia", "graded"):
             if part[key] is not None:
                 sums[key][a:b] += part[key]
@@ -443,16 +553,31 @@ def score(
                 ids[a + i].append(chunk_ids)
         n_rays += part["n_rays"]
 
-    # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares the
-    # next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has rays
-    # to cast while this thread works. NumPy work stays on one thread (no contention for the interpreter).
-    in_flight = deque()
-    for a, b, l0, l1 in _chunk_plan(B, len(landmarks), chunk_pairs):
-        in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
-        if len(in_flight) > PIPELINE_DEPTH:
+    if job.fused:
+        # Every stage of a chunk is compiled code or Embree, none holds the interpreter: each chunk is one task
+        # on the pool (a small call runs here). Results are added in chunk order, so they do not depend on timing.
+        workers = worker_count()
+        plan = _chunk_plan(B, len(landmarks), chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
+        if len(plan) == 1 or workers == 1:
+            for a, b, l0, l1 in plan:
+                finish(a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1, here=True))
+        else:
+            pool = thread_pool()
+            tasks = [(a, b, pool.submit(_fused_task, job, T[a:b], l0, l1)) for a, b, l0, l1 in plan]
+            for a, b, task in tasks:
+                add(a, b, task.result())
+    else:
+        # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares
+        # the next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has
+        # rays to cast while this thread works. NumPy work stays on one thread (no contention for the
+        # interpreter).
+        in_flight = deque()
+        for a, b, l0, l1 in _chunk_plan(B, len(landmarks), chunk_pairs):
+            in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
+            if len(in_flight) > PIPELINE_DEPTH:
+                finish(*in_flight.popleft())
+        while in_flight:
             finish(*in_flight.popleft())
-    while in_flight:
-        finish(*in_flight.popleft())
 
     def quality(key: str) -> np.ndarray:
         return sums[key] if metric == "trace" else fim_metric(sums[key], metric)

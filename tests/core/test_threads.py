@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from threadpoolctl import ThreadpoolController
 
-from lidia_core import score
+from lidia_core import best_view
 from lidia_core.raycast import blas_single_threaded, single_threaded_blas
 
 
@@ -55,21 +55,21 @@ def test_limit_inside_and_restored_after_nested_and_concurrent_bodies(two_blas_t
     assert set(blas_threads()) == {2}
 
 
-def test_score_runs_with_one_blas_thread_and_restores(two_blas_threads, monkeypatch):
+def test_best_view_runs_with_one_blas_thread_and_restores(two_blas_threads, monkeypatch):
     seen = []
-    import lidia_core.quality as quality
+    import lidia_core.viewpoint as viewpoint
 
-    original = quality.fov_mask
+    original = viewpoint.fov_mask_relative32  # the sweep's matrix product, one per chunk of orientations
 
     def spy(*args):
         seen.append(blas_threads())
         return original(*args)
 
-    monkeypatch.setattr(quality, "fov_mask", spy)
-    from lidia_core.demo import demo_ring, demo_scene
+    monkeypatch.setattr(viewpoint, "fov_mask_relative32", spy)
+    from lidia_core.demo import demo_scene
 
     demo = demo_scene(200)
-    score(demo.landmarks, demo.scene, demo.camera, demo_ring(4))
+    best_view(demo.landmarks, demo.scene, demo.camera, np.array([12.0, 0.0, 3.0]), n_directions=50)
     assert seen and all(set(s) == {1} for s in seen)
     assert set(blas_threads()) == {2}
 

@@ -1,0 +1,208 @@
+"""Compiled per-pair kernels of :func:`lidia_core.quality.score` (numba, ahead of Embree and after it).
+
+Frames and units: world frame, metres, float64, except the ray arrays, which are in the scene's normalised
+float32 frame (:meth:`lidia_core.raycast.Scene.normalized`).
+
+Scoring does a few dozen floating-point operations per (pose, landmark) pair around one Embree ray. As NumPy
+array expressions those cost about 40 ns a pair on one core (gathers, temporaries, several passes over memory),
+a third to a half of Embree's own time per ray; fused into one loop they cost a few. Two kernels:
+
+- :func:`fov_pairs` walks a chunk's (pose, landmark) pairs once: the field-of-view test of eq. (20), and for
+  each pair inside it the occlusion ray (landmark → camera, the first epsilon skipped) and its indices;
+- :func:`accumulate_trace` takes Embree's answers and sums, per pose, the FIM trace over P_geo (FIF), over
+  P_LIDIA, and weighted by the graded model, with the counts.
+
+Both release the GIL, so Embree's pool threads run beside them. Each is a literal transcription of the NumPy
+expressions it replaces (:func:`lidia_core.quality.fov_mask`, :meth:`lidia_core.raycast.Scene.pair_rays`,
+:func:`lidia_core.information.trace_from_offsets`, :func:`lidia_core.photometry.detectability` and
+:func:`~lidia_core.photometry.view_weight`); ``tests/core/test_kernels.py`` holds them to it. They are compiled
+on first use and cached on disk by numba (``NUMBA_CACHE_DIR`` moves the cache).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(nogil=True, cache=True)
+def fov_pairs(points, l0, l1, T_cw, intrinsics, centers, points32, ends32, eps, with_rays, pose_out, lm_out,
+              origins, directions, tfar, n_fov):  # fmt: skip
+    """P_FoV pairs of poses × landmarks ``l0:l1``, in pose-major order, and their occlusion rays.
+
+    The field of view is the four half-spaces ``n_k·(X − C) ≥ 0`` of :func:`lidia_core.quality.fov_normals`
+    (u ≥ 0, u ≤ W, v ≥ 0, v ≤ H multiplied through by the depth).
+
+    points      : (L, 3) float64, world
+    T_cw        : (B, 4, 4) float64; intrinsics : (6,) float64, fx, fy, cx, cy, width, height
+    centers     : (B, 3) float64, the camera centres (a landmark at the centre itself is dropped)
+    points32    : (L, 3) float32, the landmarks in the normalised frame; ends32 : (B, 3) float32, the centres
+    eps         : float32, the surface epsilon in the normalised frame (skipped at the landmark end)
+    with_rays   : whether to write origins, directions and tfar (no scene: nothing to cast)
+    pose_out, lm_out : (N,) int64, out: the pairs' pose (0…B−1) and landmark (l0…l1−1) indices
+    origins, directions : (N, 3) float32, out; tfar : (N,) float32, out (as :meth:`Scene.pair_rays`)
+    n_fov       : (B,) int64, out: |P_FoV| of each pose within the chunk
+    returns     : the number of pairs written
+    """
+    k = 0
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    tiny = np.float32(1e-30)
+    fx, fy, px, py, width, height = (
+        intrinsics[0],
+        intrinsics[1],
+        intrinsics[2],
+        intrinsics[3],
+        intrinsics[4],
+        intrinsics[5],
+    )
+    p = np.empty((4, 4))
+    for b in range(T_cw.shape[0]):
+        cx, cy, cz = centers[b, 0], centers[b, 1], centers[b, 2]
+        for i in range(3):
+            r1, r2, r3 = T_cw[b, 0, i], T_cw[b, 1, i], T_cw[b, 2, i]
+            p[0, i] = fx * r1 + px * r3
+            p[1, i] = (width - px) * r3 - fx * r1
+            p[2, i] = fy * r2 + py * r3
+            p[3, i] = (height - py) * r3 - fy * r2
+        for j in range(4):
+            p[j, 3] = -(p[j, 0] * cx + p[j, 1] * cy + p[j, 2] * cz)
+        ex, ey, ez = ends32[b, 0], ends32[b, 1], ends32[b, 2]
+        count = 0
+        for m in range(l0, l1):
+            x, y, z = points[m, 0], points[m, 1], points[m, 2]
+            if p[0, 0] * x + p[0, 1] * y + p[0, 2] * z + p[0, 3] < 0.0:
+                continue
+            if p[1, 0] * x + p[1, 1] * y + p[1, 2] * z + p[1, 3] < 0.0:
+                continue
+            if p[2, 0] * x + p[2, 1] * y + p[2, 2] * z + p[2, 3] < 0.0:
+                continue
+            if p[3, 0] * x + p[3, 1] * y + p[3, 2] * z + p[3, 3] < 0.0:
+                continue
+            if x == cx and y == cy and z == cz:  # at the optical centre: no bearing, not in view
+                continue
+            count += 1
+            pose_out[k] = b
+            lm_out[k] = m
+            if with_rays:
+                ox, oy, oz = points32[m, 0], points32[m, 1], points32[m, 2]
+                dx, dy, dz = ex - ox, ey - oy, ez - oz
+                length = np.float32(math.sqrt(dx * dx + dy * dy + dz * dz))
+                skip = eps / max(length, tiny)
+                origins[k, 0] = ox + dx * skip
+                origins[k, 1] = oy + dy * skip
+                origins[k, 2] = oz + dz * skip
+                directions[k, 0] = dx
+                directions[k, 1] = dy
+                directions[k, 2] = dz
+                tfar[k] = max(one - skip, zero)
+            k += 1
+        n_fov[b] = count
+    return k
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _tanh(a):
+    """tanh through one exp, ``(1 − e)/(1 + e)`` with ``e = exp(−2|a|)`` and a's sign: within 3e-16 of libm's
+    tanh (absolute; the curves only use it so) at a third of its cost."""
+    e = math.exp(-2.0 * abs(a))
+    t = (1.0 - e) / (1.0 + e)
+    return t if a >= 0.0 else -t
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _curve(x, curve):
+    """The normalised logistic of :func:`lidia_core.photometry._normalized_logistic`: ``curve`` holds its centre,
+    1/(2·width), scale and offset; ``clip(scale·tanh((x − centre)/(2·width)) − offset, 0, 1)``."""
+    t = _tanh((x - curve[0]) * curve[1]) * curve[2] - curve[3]
+    return min(max(t, 0.0), 1.0)
+
+
+@njit(nogil=True, cache=True)
+def accumulate_trace(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq_norms, world_perturbation,
+                     inv_sigma2, lit_world, lamp_axes, lamp_cos, lamp_intensity, graded, normals, irradiance,
+                     detect_table, detect_curve, view_curve, fif, lidia, graded_sum, n_geo, n_lidia, selected):  # fmt: skip
+    """Per-pose sums over the first ``n`` pairs of :func:`fov_pairs`, after Embree.
+
+    occluded    : (N,) bool, Embree's answer per pair (read only when ``use_occlusion``)
+    points      : (L, 3) float64; centers : (B, 3) float64; sq_norms : (L,) float64, ‖X‖²
+    world_perturbation : the paper's perturbation (trace ``(2 + ‖X‖² + (X·u)²)/d²``), else the camera frame's
+                  (``2/d² + 2``); inv_sigma2 : σ⁻²
+    lit_world   : (L,) bool, ⋃ P_illum of the world-fixed lights
+    lamp_axes   : (B, H, 3) float64, the axes of H headlamps (spotlights at the optical centre) at each pose;
+                  lamp_cos : (H,) cosines of their half-angles; lamp_intensity : (H,)
+    graded      : whether to weight by the graded model; then normals : (L, 3) float64 unit;
+                  irradiance : (2L,) float64, the world lights' irradiance per landmark and side (``2l`` as
+                  stored, ``2l + 1`` flipped); detect_table : (2L,) float64, its detectability (used when
+                  no headlamp adds to it); detect_curve, view_curve : (4,) float64, see :func:`_curve`
+    fif, lidia, graded_sum : (B,) float64, added to; n_geo, n_lidia : (B,) int64, added to
+    selected    : (N,) bool, out: whether each pair is in P_LIDIA (for the landmark ids)
+    """
+    n_lamps = lamp_cos.shape[0]
+    for k in range(n):
+        if use_occlusion and occluded[k]:
+            selected[k] = False
+            continue
+        b = pose_idx[k]
+        m = lm_idx[k]
+        x, y, z = points[m, 0], points[m, 1], points[m, 2]
+        vx, vy, vz = x - centers[b, 0], y - centers[b, 1], z - centers[b, 2]
+        d2 = vx * vx + vy * vy + vz * vz
+        if world_perturbation:
+            pu = x * vx + y * vy + z * vz
+            info = ((pu * pu / d2 + sq_norms[m] + 2.0) / d2) * inv_sigma2
+        else:
+            info = (2.0 / d2 + 2.0) * inv_sigma2
+        lit = lit_world[m]
+        cos_view = 0.0
+        side = 0
+        if graded:
+            nv = normals[m, 0] * vx + normals[m, 1] * vy + normals[m, 2] * vz  # > 0: seen from behind
+            side = 1 if nv > 0.0 else 0
+            cos_view = abs(nv) / math.sqrt(d2)
+        energy = irradiance[2 * m + side] if graded and n_lamps else 0.0
+        if n_lamps:
+            d = math.sqrt(d2)
+            for h in range(n_lamps):
+                along = vx * lamp_axes[b, h, 0] + vy * lamp_axes[b, h, 1] + vz * lamp_axes[b, h, 2]
+                if along >= lamp_cos[h] * d:
+                    lit = True
+                    energy += lamp_intensity[h] * cos_view / d2
+        n_geo[b] += 1
+        fif[b] += info
+        if lit:
+            n_lidia[b] += 1
+            lidia[b] += info
+        selected[k] = lit
+        if graded:
+            detect = _curve(energy, detect_curve) if n_lamps else detect_table[2 * m + side]
+            weight = detect * _curve(min(max(cos_view, 0.0), 1.0), view_curve)
+            graded_sum[b] += info * weight
+
+
+@njit(nogil=True, cache=True)
+def first_bad_pose(T, tolerance):
+    """The first pose whose last row is not ``[0, 0, 0, 1]`` (within 1e-9) or whose rotation block is not
+    orthonormal with determinant +1 (``|R·Rᵀ − I|`` and ``|det R − 1|`` within ``tolerance``).
+
+    T       : (B, 4, 4) float64, finite
+    returns : (index, 1 for the last row or 2 for the rotation), or (−1, 0) when every pose is fine
+    """
+    for b in range(T.shape[0]):
+        if abs(T[b, 3, 0]) > 1e-9 or abs(T[b, 3, 1]) > 1e-9 or abs(T[b, 3, 2]) > 1e-9 or abs(T[b, 3, 3] - 1.0) > 1e-9:
+            return b, 1
+        for i in range(3):
+            for k in range(3):
+                dot = T[b, i, 0] * T[b, k, 0] + T[b, i, 1] * T[b, k, 1] + T[b, i, 2] * T[b, k, 2]
+                if abs(dot - (1.0 if i == k else 0.0)) > tolerance:
+                    return b, 2
+        det = (
+            T[b, 0, 0] * (T[b, 1, 1] * T[b, 2, 2] - T[b, 1, 2] * T[b, 2, 1])
+            - T[b, 0, 1] * (T[b, 1, 0] * T[b, 2, 2] - T[b, 1, 2] * T[b, 2, 0])
+            + T[b, 0, 2] * (T[b, 1, 0] * T[b, 2, 1] - T[b, 1, 1] * T[b, 2, 0])
+        )
+        if abs(det - 1.0) > tolerance:
+            return b, 2
+    return -1, 0

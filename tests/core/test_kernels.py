@@ -1,0 +1,139 @@
+"""The compiled kernels against the NumPy expressions they transcribe, and score() through them against score()
+on its NumPy path (``quality.USE_KERNELS = False``), case by case."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lidia_core import Camera, LandmarkMap, Spotlight, Sun, quality, score
+from lidia_core.demo import demo_map, demo_ring
+from lidia_core.geometry import camera_centers, look_at_T_cw
+from lidia_core.kernels import _curve, _tanh, first_bad_pose, fov_pairs
+from lidia_core.photometry import GradedParams, detect_coefficients, detectability, view_coefficients, view_weight
+from lidia_core.quality import fov_mask
+
+CAMERA = Camera(500.0, 500.0, 320.0, 240.0, 640, 480)
+
+
+@pytest.fixture(scope="module")
+def demo():
+    """The built-in demo map: landmarks, mesh, camera and the landmarks' normals."""
+    return demo_map()
+
+
+def random_poses(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    centers = rng.normal(size=(n, 3)) * 9.0
+    targets = rng.normal(size=(n, 3)) * 2.0
+    return look_at_T_cw(centers, targets)
+
+
+def run_fov_pairs(points, T, scene=None):
+    n = T.shape[0] * points.shape[0]
+    pose, lm_idx = np.empty(n, np.int64), np.empty(n, np.int64)
+    o, d, tfar = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, np.float32)
+    n_fov = np.empty(T.shape[0], np.int64)
+    centers = camera_centers(T)
+    intrinsics = np.array([CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy, CAMERA.width, CAMERA.height], float)
+    p32 = scene.normalized(points) if scene is not None else np.zeros((0, 3), np.float32)
+    e32 = scene.normalized(centers) if scene is not None else np.zeros((T.shape[0], 3), np.float32)
+    eps = np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0)
+    k = fov_pairs(points, 0, points.shape[0], T, intrinsics, centers, p32, e32, eps, scene is not None, pose,
+                  lm_idx, o, d, tfar, n_fov)  # fmt: skip
+    return pose[:k], lm_idx[:k], n_fov, (o[:k], d[:k], tfar[:k])
+
+
+def test_fov_pairs_are_the_nonzero_pairs_of_fov_mask_and_their_rays_those_of_pair_rays(demo):
+    T = random_poses(40, seed=3)
+    points = demo.landmarks.points
+    pose, lm_idx, n_fov, (o, d, tfar) = run_fov_pairs(points, T, demo.scene)
+    want_pose, want_lm = np.nonzero(fov_mask(points, T, CAMERA))
+    assert want_pose.size > 1000  # the poses see the object
+    np.testing.assert_array_equal(pose, want_pose)
+    np.testing.assert_array_equal(lm_idx, want_lm)
+    np.testing.assert_array_equal(n_fov, np.bincount(want_pose, minlength=T.shape[0]))
+    scene = demo.scene
+    o_ref, d_ref, t_ref = scene.pair_rays(scene.normalized(points), scene.normalized(camera_centers(T)), want_lm,
+                                          want_pose)  # fmt: skip
+    np.testing.assert_allclose(o, o_ref, rtol=0, atol=2e-7)
+    np.testing.assert_allclose(d, d_ref, rtol=0, atol=2e-7)
+    np.testing.assert_allclose(tfar, t_ref, rtol=0, atol=2e-7)
+
+
+def test_fov_pairs_drops_a_landmark_at_the_optical_centre_and_points_behind():
+    T = look_at_T_cw([[0.0, 0.0, -5.0]], [0.0, 0.0, 0.0])
+    points = np.array([[0.0, 0.0, -5.0], [0.0, 0.0, 0.0], [0.0, 0.0, -9.0], [0.1, 0.1, 1.0]])
+    pose, lm_idx, n_fov, _ = run_fov_pairs(points, T)
+    assert lm_idx.tolist() == [1, 3] and pose.tolist() == [0, 0] and n_fov.tolist() == [2]
+
+
+def test_tanh_and_the_curves_match_numpy():
+    x = np.concatenate([np.linspace(-30, 30, 20001), np.linspace(-1e-9, 1e-9, 101), [0.0, 700.0, -700.0]])
+    got = np.array([_tanh(v) for v in x])
+    np.testing.assert_allclose(got, np.tanh(x), rtol=0, atol=3e-16)
+    params = GradedParams()
+    energy = np.linspace(0.0, 3.0, 301)
+    cos_view = np.linspace(0.0, 1.0, 101)
+    np.testing.assert_allclose([_curve(e, detect_coefficients(params)) for e in energy],
+                               detectability(energy, params), rtol=0, atol=1e-15)  # fmt: skip
+    np.testing.assert_allclose([_curve(c, view_coefficients(params)) for c in cos_view],
+                               view_weight(cos_view, params), rtol=0, atol=1e-15)  # fmt: skip
+
+
+def test_first_bad_pose_finds_the_defects_validate_poses_reports():
+    T = random_poses(5, seed=1)
+    assert first_bad_pose(T, 1e-6) == (-1, 0)
+    bad_row = T.copy()
+    bad_row[3, 3, 2] = 1e-6
+    assert first_bad_pose(bad_row, 1e-6) == (3, 1)
+    scaled = T.copy()
+    scaled[2, :3, :3] *= 1.0 + 2e-6
+    assert first_bad_pose(scaled, 1e-6) == (2, 2)
+    mirrored = T.copy()
+    mirrored[4, :3, 0] *= -1.0  # orthonormal, determinant −1
+    assert first_bad_pose(mirrored, 1e-6) == (4, 2)
+
+
+HEADLAMP = Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 25.0, frame="camera", intensity=40.0)
+SUN = Sun((-1.0, 0.2, -0.3))
+CASES = {
+    "no light": dict(lights=[]),
+    "sun": dict(lights=[SUN]),
+    "headlamp": dict(lights=[HEADLAMP]),
+    "sun + two headlamps": dict(
+        lights=[SUN, HEADLAMP, Spotlight.from_degrees((0, 0, 0), (0.3, 0, 1), 10.0, frame="camera")]
+    ),
+    "graded, sun": dict(lights=[SUN], graded=True),
+    "graded, sun + headlamp": dict(lights=[SUN, HEADLAMP], graded=True),
+    "graded, headlamp, tuned curves": dict(lights=[HEADLAMP], graded=GradedParams(0.1, 0.05, 0.4, 0.1)),
+    "camera perturbation, σ = 0.01": dict(lights=[SUN], perturbation="camera", sigma=0.01),
+    "no mesh": dict(lights=[SUN], scene=None),
+    "split within a pose": dict(lights=[SUN, HEADLAMP], graded=True, chunk_pairs=257),
+}
+
+
+@pytest.mark.parametrize("case", CASES, ids=list(CASES))
+def test_score_through_the_kernels_equals_its_numpy_path(demo, case, monkeypatch):
+    spec = dict(CASES[case])
+    landmarks = demo.landmarks
+    if "sigma" in spec:
+        landmarks = LandmarkMap(landmarks.points, landmarks.ids, sigma=spec.pop("sigma"))
+    scene = spec.pop("scene", demo.scene)
+    graded = spec.pop("graded", None)
+    kwargs = dict(include_landmark_ids=True, **spec)
+    if graded is not None:
+        kwargs["normals"] = demo.normals
+        kwargs["graded"] = graded if isinstance(graded, GradedParams) else None
+    T = np.concatenate([demo_ring(12), random_poses(12, seed=5)])
+    fast = score(landmarks, scene, demo.camera, T, **kwargs)
+    monkeypatch.setattr(quality, "USE_KERNELS", False)
+    slow = score(landmarks, scene, demo.camera, T, **kwargs)
+    assert fast.n_geo.sum() > 0 and (graded is None or fast.graded.max() > 0)
+    for key in ("n_fov", "n_geo", "n_lidia"):
+        np.testing.assert_array_equal(getattr(fast, key), getattr(slow, key), err_msg=key)
+    for key in ("fif", "lidia") + (("graded",) if graded is not None else ()):
+        np.testing.assert_allclose(getattr(fast, key), getattr(slow, key), rtol=1e-12, atol=0, err_msg=key)
+    for a, b in zip(fast.lidia_ids, slow.lidia_ids):
+        np.testing.assert_array_equal(a, b)
+    assert fast.n_rays == slow.n_rays
