@@ -9,8 +9,8 @@ a third to a half of Embree's own time per ray; fused into one loop they cost a 
 
 - :func:`fov_pairs` walks a chunk's (pose, landmark) pairs once: the field-of-view test of eq. (20), and for
   each pair inside it the occlusion ray (landmark → camera, the first epsilon skipped) and its indices;
-- :func:`accumulate_trace` takes Embree's answers and sums, per pose, the FIM trace over P_geo (FIF), over
-  P_LIDIA, and weighted by the graded model, with the counts.
+- :func:`accumulate` takes Embree's answers and sums, per pose, the FIM (its trace, or the 6 × 6 matrix for
+  the other metrics) over P_geo (FIF), over P_LIDIA, and weighted by the graded model, with the counts.
 
 Both release the GIL, so Embree's pool threads run beside them. Each is a literal transcription of the NumPy
 expressions it replaces (:func:`lidia_core.quality.fov_mask`, :meth:`lidia_core.raycast.Scene.pair_rays`,
@@ -120,16 +120,44 @@ def _curve(x, curve):
     return min(max(t, 0.0), 1.0)
 
 
+@njit(nogil=True, cache=True, inline="always")
+def _pair_fim(F, px, py, pz, vx, vy, vz, d2, scale):
+    """F ← scale/d² · AᵀPA of :mod:`lidia_core.information` for lever arm p and offset v = X − C:
+    ``[[I, −[p]×], [[p]×, ‖p‖²I − ppᵀ]] − q qᵀ`` with ``q = (u, p × u)``, ``u = v/‖v‖``. F : (6, 6) float64."""
+    d = math.sqrt(d2)
+    ux, uy, uz = vx / d, vy / d, vz / d
+    q0, q1, q2 = ux, uy, uz
+    q3, q4, q5 = py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux
+    pp = px * px + py * py + pz * pz
+    w = scale / d2
+    # M: identity, the cross-product blocks, ‖p‖²I − ppᵀ
+    F[0, 0] = F[1, 1] = F[2, 2] = 1.0
+    F[0, 1] = F[0, 2] = F[1, 0] = F[1, 2] = F[2, 0] = F[2, 1] = 0.0
+    F[0, 3], F[0, 4], F[0, 5] = 0.0, pz, -py  # −[p]×
+    F[1, 3], F[1, 4], F[1, 5] = -pz, 0.0, px
+    F[2, 3], F[2, 4], F[2, 5] = py, -px, 0.0
+    for i in range(3):
+        for j in range(3):
+            F[3 + j, i] = F[i, 3 + j]  # [p]× = (−[p]×)ᵀ
+    F[3, 3], F[3, 4], F[3, 5] = pp - px * px, -px * py, -px * pz
+    F[4, 3], F[4, 4], F[4, 5] = -py * px, pp - py * py, -py * pz
+    F[5, 3], F[5, 4], F[5, 5] = -pz * px, -pz * py, pp - pz * pz
+    q = (q0, q1, q2, q3, q4, q5)
+    for i in range(6):
+        for j in range(6):
+            F[i, j] = (F[i, j] - q[i] * q[j]) * w
+
+
 @njit(nogil=True, cache=True)
-def accumulate_trace(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq_norms, world_perturbation,
-                     inv_sigma2, lit_world, lamp_axes, lamp_cos, lamp_intensity, graded, normals, irradiance,
-                     detect_table, detect_curve, view_curve, fif, lidia, graded_sum, n_geo, n_lidia, selected):  # fmt: skip
+def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq_norms, world_perturbation,
+               inv_sigma2, lit_world, lamp_axes, lamp_cos, lamp_intensity, graded, normals, irradiance,
+               detect_table, detect_curve, view_curve, full, sums, fims, n_geo, n_lidia, selected):  # fmt: skip
     """Per-pose sums over the first ``n`` pairs of :func:`fov_pairs`, after Embree.
 
     occluded    : (N,) bool, Embree's answer per pair (read only when ``use_occlusion``)
     points      : (L, 3) float64; centers : (B, 3) float64; sq_norms : (L,) float64, ‖X‖²
-    world_perturbation : the paper's perturbation (trace ``(2 + ‖X‖² + (X·u)²)/d²``), else the camera frame's
-                  (``2/d² + 2``); inv_sigma2 : σ⁻²
+    world_perturbation : the paper's perturbation (lever arm X; trace ``(2 + ‖X‖² + (X·u)²)/d²``), else the
+                  camera frame's (lever arm X − C; trace ``2/d² + 2``); inv_sigma2 : σ⁻²
     lit_world   : (L,) bool, ⋃ P_illum of the world-fixed lights
     lamp_axes   : (B, H, 3) float64, the axes of H headlamps (spotlights at the optical centre) at each pose;
                   lamp_cos : (H,) cosines of their half-angles; lamp_intensity : (H,)
@@ -137,10 +165,13 @@ def accumulate_trace(n, occluded, use_occlusion, pose_idx, lm_idx, points, cente
                   irradiance : (2L,) float64, the world lights' irradiance per landmark and side (``2l`` as
                   stored, ``2l + 1`` flipped); detect_table : (2L,) float64, its detectability (used when
                   no headlamp adds to it); detect_curve, view_curve : (4,) float64, see :func:`_curve`
-    fif, lidia, graded_sum : (B,) float64, added to; n_geo, n_lidia : (B,) int64, added to
+    full        : sum the 6 × 6 FIMs into ``fims`` (3, B, 6, 6), else their traces into ``sums`` (3, B); the
+                  three rows are FIF (P_geo), LIDIA (P_LIDIA) and graded; both are added to
+    n_geo, n_lidia : (B,) int64, added to
     selected    : (N,) bool, out: whether each pair is in P_LIDIA (for the landmark ids)
     """
     n_lamps = lamp_cos.shape[0]
+    F = np.empty((6, 6))
     for k in range(n):
         if use_occlusion and occluded[k]:
             selected[k] = False
@@ -150,7 +181,13 @@ def accumulate_trace(n, occluded, use_occlusion, pose_idx, lm_idx, points, cente
         x, y, z = points[m, 0], points[m, 1], points[m, 2]
         vx, vy, vz = x - centers[b, 0], y - centers[b, 1], z - centers[b, 2]
         d2 = vx * vx + vy * vy + vz * vz
-        if world_perturbation:
+        info = 0.0
+        if full:
+            if world_perturbation:
+                _pair_fim(F, x, y, z, vx, vy, vz, d2, inv_sigma2)
+            else:
+                _pair_fim(F, vx, vy, vz, vx, vy, vz, d2, inv_sigma2)
+        elif world_perturbation:
             pu = x * vx + y * vy + z * vz
             info = ((pu * pu / d2 + sq_norms[m] + 2.0) / d2) * inv_sigma2
         else:
@@ -170,16 +207,28 @@ def accumulate_trace(n, occluded, use_occlusion, pose_idx, lm_idx, points, cente
                 if along >= lamp_cos[h] * d:
                     lit = True
                     energy += lamp_intensity[h] * cos_view / d2
-        n_geo[b] += 1
-        fif[b] += info
-        if lit:
-            n_lidia[b] += 1
-            lidia[b] += info
-        selected[k] = lit
+        weight = 0.0
         if graded:
             detect = _curve(energy, detect_curve) if n_lamps else detect_table[2 * m + side]
             weight = detect * _curve(min(max(cos_view, 0.0), 1.0), view_curve)
-            graded_sum[b] += info * weight
+        n_geo[b] += 1
+        selected[k] = lit
+        if lit:
+            n_lidia[b] += 1
+        if full:
+            for i in range(6):
+                for j in range(6):
+                    fims[0, b, i, j] += F[i, j]
+                    if lit:
+                        fims[1, b, i, j] += F[i, j]
+                    if graded:
+                        fims[2, b, i, j] += F[i, j] * weight
+        else:
+            sums[0, b] += info
+            if lit:
+                sums[1, b] += info
+            if graded:
+                sums[2, b] += info * weight
 
 
 @njit(nogil=True, cache=True)

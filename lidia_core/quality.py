@@ -195,7 +195,7 @@ class _Job:
     intrinsics: np.ndarray = field(default_factory=lambda: np.zeros(6))
     #: the surface epsilon in the scene's normalised frame
     eps32: np.float32 = np.float32(0.0)
-    #: whether :func:`_score_chunk_fused` applies (trace metric; camera-mounted lights all headlamps)
+    #: whether :func:`_score_chunk_fused` applies (the camera-mounted lights are all headlamps)
     fused: bool = False
     #: the headlamps among the mounted lights, with their half-angles' cosines and intensities
     lamps: tuple[Light, ...] = ()
@@ -373,6 +373,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
 _EMPTY_BOOL = np.zeros(0, dtype=bool)
 _EMPTY_VECTORS = np.zeros((0, 3))
 _EMPTY = np.zeros(0)
+_NO_FIMS = np.zeros((3, 0, 6, 6))
 
 
 def _fused_task(job: _Job, T_cw: np.ndarray, l0: int, l1: int) -> dict:
@@ -381,8 +382,8 @@ def _fused_task(job: _Job, T_cw: np.ndarray, l0: int, l1: int) -> dict:
 
 
 def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
-    """:func:`_score_chunk` in one compiled pass (:func:`lidia_core.kernels.accumulate_trace`): the trace metric
-    with world-fixed lights and headlamps, the common case."""
+    """:func:`_score_chunk` in one compiled pass (:func:`lidia_core.kernels.accumulate`): every metric, with
+    world-fixed lights and headlamps (other camera-mounted lights take the NumPy path)."""
     n = T_cw.shape[0]
     pose_idx, lm_idx, n_fov, centers, occluded = prepared
     hit = _EMPTY_BOOL if occluded is None else occluded()
@@ -391,17 +392,21 @@ def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         lamp_axes = np.ascontiguousarray(np.stack([mounted_light_in_world(lamp, T_cw)[0] for lamp in job.lamps], 1))
     else:
         lamp_axes = np.zeros((n, 0, 3))
+    full = job.metric != "trace"
     sums = np.zeros((3, n))
+    fims = np.zeros((3, n, 6, 6)) if full else _NO_FIMS
     n_geo, n_lidia = np.zeros(n, np.int64), np.zeros(n, np.int64)
     selected = np.empty(k, dtype=bool)
     graded = job.graded is not None
-    kernels.accumulate_trace(
+    kernels.accumulate(
         k, hit, occluded is not None, pose_idx, lm_idx, job.points, centers, job.sq_norms,
         job.perturbation == "world", 1.0 / job.sigma**2, job.lit_world, lamp_axes, job.lamp_cos,
         job.lamp_intensity, graded, job.normals if graded else _EMPTY_VECTORS,
         job.world_irradiance if graded else _EMPTY, job.world_detectability if graded else _EMPTY,
-        job.detect_curve, job.view_curve, sums[0], sums[1], sums[2], n_geo, n_lidia, selected,
+        job.detect_curve, job.view_curve, full, sums, fims, n_geo, n_lidia, selected,
     )  # fmt: skip
+    if full:
+        sums = fims
     ids = None
     if job.include_ids:
         ids = np.split(job.ids[lm_idx[selected]], np.cumsum(n_lidia)[:-1])
@@ -524,7 +529,7 @@ def score(
         sq_norms=landmarks.sq_norms,
         intrinsics=np.array([camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height], float),
         eps32=np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0.0),
-        fused=USE_KERNELS and metric == "trace" and len(lamps) == len(mounted),
+        fused=USE_KERNELS and len(lamps) == len(mounted),
         lamps=lamps,
         lamp_cos=np.array([light.cos_half_angle for light in lamps], dtype=np.float64),
         lamp_intensity=np.array([light.intensity for light in lamps], dtype=np.float64),

@@ -9,7 +9,8 @@ import pytest
 from lidia_core import Camera, LandmarkMap, Spotlight, Sun, quality, score
 from lidia_core.demo import demo_map, demo_ring
 from lidia_core.geometry import camera_centers, look_at_T_cw
-from lidia_core.kernels import _curve, _tanh, first_bad_pose, fov_pairs
+from lidia_core.information import pair_fim
+from lidia_core.kernels import _curve, _pair_fim, _tanh, first_bad_pose, fov_pairs
 from lidia_core.photometry import GradedParams, detect_coefficients, detectability, view_coefficients, view_weight
 from lidia_core.quality import fov_mask
 
@@ -81,6 +82,19 @@ def test_tanh_and_the_curves_match_numpy():
                                view_weight(cos_view, params), rtol=0, atol=1e-15)  # fmt: skip
 
 
+@pytest.mark.parametrize("perturbation", ["world", "camera"])
+def test_pair_fim_kernel_is_pair_fim(perturbation):
+    rng = np.random.default_rng(7)
+    points, centers = rng.normal(size=(50, 3)) * 3.0, rng.normal(size=(50, 3)) * 8.0
+    want = pair_fim(points, centers, 0.5, perturbation)
+    F = np.empty((6, 6))
+    for X, C, W in zip(points, centers, want):
+        v = X - C
+        p = X if perturbation == "world" else v
+        _pair_fim(F, *p, *v, float(v @ v), 1.0 / 0.5**2)
+        np.testing.assert_allclose(F, W, rtol=1e-12, atol=1e-12 * np.abs(W).max())
+
+
 def test_first_bad_pose_finds_the_defects_validate_poses_reports():
     T = random_poses(5, seed=1)
     assert first_bad_pose(T, 1e-6) == (-1, 0)
@@ -110,6 +124,9 @@ CASES = {
     "camera perturbation, σ = 0.01": dict(lights=[SUN], perturbation="camera", sigma=0.01),
     "no mesh": dict(lights=[SUN], scene=None),
     "split within a pose": dict(lights=[SUN, HEADLAMP], graded=True, chunk_pairs=257),
+    "logdet, graded, sun + headlamp": dict(lights=[SUN, HEADLAMP], graded=True, metric="logdet"),
+    "min_eig, camera perturbation": dict(lights=[SUN], metric="min_eig", perturbation="camera"),
+    "logdet, split within a pose": dict(lights=[HEADLAMP], metric="logdet", chunk_pairs=300),
 }
 
 
@@ -132,8 +149,9 @@ def test_score_through_the_kernels_equals_its_numpy_path(demo, case, monkeypatch
     assert fast.n_geo.sum() > 0 and (graded is None or fast.graded.max() > 0)
     for key in ("n_fov", "n_geo", "n_lidia"):
         np.testing.assert_array_equal(getattr(fast, key), getattr(slow, key), err_msg=key)
+    tolerance = 1e-12 if spec.get("metric", "trace") == "trace" else 1e-9  # eigenvalues of sums in two orders
     for key in ("fif", "lidia") + (("graded",) if graded is not None else ()):
-        np.testing.assert_allclose(getattr(fast, key), getattr(slow, key), rtol=1e-12, atol=0, err_msg=key)
+        np.testing.assert_allclose(getattr(fast, key), getattr(slow, key), rtol=tolerance, atol=0, err_msg=key)
     for a, b in zip(fast.lidia_ids, slow.lidia_ids):
         np.testing.assert_array_equal(a, b)
     assert fast.n_rays == slow.n_rays
