@@ -216,11 +216,19 @@ def validate_poses_T_cw(T_cw, field: str = "poses") -> np.ndarray:
     Accepts ``(4, 4)`` or ``(B, 4, 4)``. The rotation block must be orthonormal with determinant +1 (within
     1e-6) and the last row ``[0, 0, 0, 1]``.
     """
-    T = as_finite_array(T_cw, field, (None, 4, 4) if np.ndim(T_cw) == 3 else (4, 4))
+    try:
+        T = np.asarray(T_cw, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput(field, f"not a numeric array ({exc})") from None
+    if T.ndim not in (2, 3) or T.shape[-2:] != (4, 4):
+        want = "(N, 4, 4)" if T.ndim == 3 else "(4, 4)"
+        raise InvalidInput(field, f"expected shape {want}, got {T.shape}")
     T = T.reshape(-1, 4, 4)
     if T.shape[0] == 0:
         return T
     bad, defect = first_bad_pose(T, 1e-6)
+    if defect == 3:
+        raise InvalidInput(field, "contains NaN or infinite values")
     if defect == 1:
         raise InvalidInput(field, "last row of a pose must be [0, 0, 0, 1]")
     if defect == 2:

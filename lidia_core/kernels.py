@@ -28,7 +28,7 @@ from numba import njit
 
 
 @njit(nogil=True, cache=True)
-def fov_pairs(points, l0, l1, T_cw, intrinsics, centers, points32, ends32, eps, with_rays, pose_out, lm_out,
+def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays, centers, pose_out, lm_out,
               origins, directions, tfar, n_fov):  # fmt: skip
     """P_FoV pairs of poses × landmarks ``l0:l1``, in pose-major order, and their occlusion rays.
 
@@ -37,10 +37,11 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, centers, points32, ends32, eps, 
 
     points      : (L, 3) float64, world
     T_cw        : (B, 4, 4) float64; intrinsics : (6,) float64, fx, fy, cx, cy, width, height
-    centers     : (B, 3) float64, the camera centres (a landmark at the centre itself is dropped)
-    points32    : (L, 3) float32, the landmarks in the normalised frame; ends32 : (B, 3) float32, the centres
+    frame       : (4,) float64, the normalised frame: the scene's centre and diameter
+    points32    : (L, 3) float32, the landmarks in the normalised frame
     eps         : float32, the surface epsilon in the normalised frame (skipped at the landmark end)
     with_rays   : whether to write origins, directions and tfar (no scene: nothing to cast)
+    centers     : (B, 3) float64, out: the camera centres ``C = −R_cwᵀ t_cw`` (a landmark at a centre is dropped)
     pose_out, lm_out : (N,) int64, out: the pairs' pose (0…B−1) and landmark (l0…l1−1) indices
     origins, directions : (N, 3) float32, out; tfar : (N,) float32, out (as :meth:`Scene.pair_rays`)
     n_fov       : (B,) int64, out: |P_FoV| of each pose within the chunk
@@ -60,6 +61,10 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, centers, points32, ends32, eps, 
     )
     p = np.empty((4, 4))
     for b in range(T_cw.shape[0]):
+        for i in range(3):
+            centers[b, i] = -(
+                T_cw[b, 0, i] * T_cw[b, 0, 3] + T_cw[b, 1, i] * T_cw[b, 1, 3] + T_cw[b, 2, i] * T_cw[b, 2, 3]
+            )
         cx, cy, cz = centers[b, 0], centers[b, 1], centers[b, 2]
         for i in range(3):
             r1, r2, r3 = T_cw[b, 0, i], T_cw[b, 1, i], T_cw[b, 2, i]
@@ -69,7 +74,9 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, centers, points32, ends32, eps, 
             p[3, i] = (height - py) * r3 - fy * r2
         for j in range(4):
             p[j, 3] = -(p[j, 0] * cx + p[j, 1] * cy + p[j, 2] * cz)
-        ex, ey, ez = ends32[b, 0], ends32[b, 1], ends32[b, 2]
+        ex = np.float32((cx - frame[0]) / frame[3])
+        ey = np.float32((cy - frame[1]) / frame[3])
+        ez = np.float32((cz - frame[2]) / frame[3])
         count = 0
         for m in range(l0, l1):
             x, y, z = points[m, 0], points[m, 1], points[m, 2]
@@ -236,9 +243,15 @@ def first_bad_pose(T, tolerance):
     """The first pose whose last row is not ``[0, 0, 0, 1]`` (within 1e-9) or whose rotation block is not
     orthonormal with determinant +1 (``|R·Rᵀ − I|`` and ``|det R − 1|`` within ``tolerance``).
 
-    T       : (B, 4, 4) float64, finite
-    returns : (index, 1 for the last row or 2 for the rotation), or (−1, 0) when every pose is fine
+    T       : (B, 4, 4) float64
+    returns : (index, 1 for the last row, 2 for the rotation, 3 for a NaN or infinity anywhere in the batch, which
+              is looked for first), or (−1, 0) when every pose is fine
     """
+    for b in range(T.shape[0]):
+        for i in range(4):
+            for j in range(4):
+                if not math.isfinite(T[b, i, j]):
+                    return b, 3
     for b in range(T.shape[0]):
         if abs(T[b, 3, 0]) > 1e-9 or abs(T[b, 3, 1]) > 1e-9 or abs(T[b, 3, 2]) > 1e-9 or abs(T[b, 3, 3] - 1.0) > 1e-9:
             return b, 1

@@ -193,6 +193,8 @@ class _Job:
     sq_norms: np.ndarray | None = None
     #: fx, fy, cx, cy, width, height of the camera, (6,) float64
     intrinsics: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    #: the scene's normalised frame (its centre and diameter), (4,) float64
+    frame: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
     #: the surface epsilon in the scene's normalised frame
     eps32: np.float32 = np.float32(0.0)
     #: whether :func:`_score_chunk_fused` applies (the camera-mounted lights are all headlamps)
@@ -221,19 +223,18 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, here: bool = F
     Pairs come pose-major, as ``np.nonzero(fov_mask(...))`` gives them; a landmark at a camera centre is dropped.
     """
     n = T_cw.shape[0]
-    centers = camera_centers(T_cw)
     size = n * (l1 - l0)
     pose_idx, lm_idx = np.empty(size, np.int64), np.empty(size, np.int64)
-    n_fov = np.empty(n, np.int64)
+    centers, n_fov = np.empty((n, 3)), np.empty(n, np.int64)
     scene = job.scene
     if scene is not None:
         origins, directions = np.empty((size, 3), np.float32), np.empty((size, 3), np.float32)
-        tfar, ends32, points32 = np.empty(size, np.float32), scene.normalized(centers), job.points32
+        tfar, points32 = np.empty(size, np.float32), job.points32
     else:
         origins = directions = points32 = _NO_RAYS
-        tfar, ends32 = _NO_RAYS[:, 0], np.zeros((n, 3), np.float32)
-    k = kernels.fov_pairs(job.points, l0, l1, T_cw, job.intrinsics, centers, points32, ends32, job.eps32,
-                          scene is not None, pose_idx, lm_idx, origins, directions, tfar, n_fov)  # fmt: skip
+        tfar = _NO_RAYS[:, 0]
+    k = kernels.fov_pairs(job.points, l0, l1, T_cw, job.intrinsics, job.frame, points32, job.eps32,
+                          scene is not None, centers, pose_idx, lm_idx, origins, directions, tfar, n_fov)  # fmt: skip
     if scene is None:
         occluded = None
     elif here:
@@ -422,6 +423,15 @@ def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     }
 
 
+def _shadow_length(landmarks: LandmarkMap, scene: Scene | None) -> float:
+    """:func:`lidia_core.lights.shadow_length` of the map and its mesh, computed once per (map, mesh)."""
+    key = ("shadow_length", None if scene is None else scene.checksum)
+    length = landmarks.derived.get(key)
+    if length is None:
+        length = landmarks.derived.setdefault(key, shadow_length(landmarks, scene))
+    return length
+
+
 def _points32(landmarks: LandmarkMap, scene: Scene | None) -> np.ndarray | None:
     """The landmarks in the scene's normalised float32 frame, ``(L, 3)``; computed once per (map, mesh)."""
     if scene is None:
@@ -518,7 +528,7 @@ def score(
         points32=_points32(landmarks, scene),
         lit_world=lit_world,
         mounted=mounted,
-        shadow_len=shadow_length(landmarks, scene),
+        shadow_len=_shadow_length(landmarks, scene),
         metric=metric,
         perturbation=perturbation,
         include_ids=include_landmark_ids,
@@ -528,6 +538,7 @@ def score(
         world_detectability=detectability(table, graded).ravel() if table is not None else None,
         sq_norms=landmarks.sq_norms,
         intrinsics=np.array([camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height], float),
+        frame=np.append(scene.center, scene.diameter) if scene is not None else np.array([0.0, 0.0, 0.0, 1.0]),
         eps32=np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0.0),
         fused=USE_KERNELS and len(lamps) == len(mounted),
         lamps=lamps,

@@ -34,14 +34,14 @@ def run_fov_pairs(points, T, scene=None):
     n = T.shape[0] * points.shape[0]
     pose, lm_idx = np.empty(n, np.int64), np.empty(n, np.int64)
     o, d, tfar = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, np.float32)
-    n_fov = np.empty(T.shape[0], np.int64)
-    centers = camera_centers(T)
+    n_fov, centers = np.empty(T.shape[0], np.int64), np.empty((T.shape[0], 3))
     intrinsics = np.array([CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy, CAMERA.width, CAMERA.height], float)
+    frame = np.append(scene.center, scene.diameter) if scene is not None else np.array([0.0, 0, 0, 1])
     p32 = scene.normalized(points) if scene is not None else np.zeros((0, 3), np.float32)
-    e32 = scene.normalized(centers) if scene is not None else np.zeros((T.shape[0], 3), np.float32)
     eps = np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0)
-    k = fov_pairs(points, 0, points.shape[0], T, intrinsics, centers, p32, e32, eps, scene is not None, pose,
+    k = fov_pairs(points, 0, points.shape[0], T, intrinsics, frame, p32, eps, scene is not None, centers, pose,
                   lm_idx, o, d, tfar, n_fov)  # fmt: skip
+    np.testing.assert_allclose(centers, camera_centers(T), rtol=0, atol=1e-12)
     return pose[:k], lm_idx[:k], n_fov, (o[:k], d[:k], tfar[:k])
 
 
@@ -107,6 +107,9 @@ def test_first_bad_pose_finds_the_defects_validate_poses_reports():
     mirrored = T.copy()
     mirrored[4, :3, 0] *= -1.0  # orthonormal, determinant −1
     assert first_bad_pose(mirrored, 1e-6) == (4, 2)
+    not_finite = mirrored.copy()
+    not_finite[1, 0, 3] = np.nan  # looked for before any other defect
+    assert first_bad_pose(not_finite, 1e-6) == (1, 3)
 
 
 HEADLAMP = Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 25.0, frame="camera", intensity=40.0)
