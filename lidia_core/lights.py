@@ -206,6 +206,32 @@ def illumination_cache_key(landmarks: LandmarkMap, scene: Scene | None, light: L
     return h.hexdigest()
 
 
+def normalized_points(landmarks: LandmarkMap, scene: Scene | None) -> np.ndarray | None:
+    """The landmarks in the scene's normalised float32 frame (:meth:`Scene.normalized`), ``(L, 3)``, read-only;
+    computed once per (map, mesh) and kept with the map. None without a mesh."""
+    if scene is None:
+        return None
+    key = ("points32", scene.checksum)
+    points32 = landmarks.derived.get(key)
+    if points32 is None:
+        points32 = landmarks.derived.setdefault(key, frozen(scene.normalized(landmarks.points)))
+    return points32
+
+
+def _sun_lit_map(landmarks: LandmarkMap, scene: Scene, sun: Sun, threads: int | None) -> np.ndarray:
+    """:func:`sun_lit` for every landmark under one sun, from the map's normalised points: the ray from X towards
+    −ℓ_d over D_X, its first epsilon skipped, is ``(X − c)/D + (ε/D)·(−ℓ_d)`` along ``(D_X/D)·(−ℓ_d)`` for
+    t ∈ [0, 1 − ε/D_X] (c, D: the scene's centre and diameter)."""
+    points32 = normalized_points(landmarks, scene)
+    length = shadow_length(landmarks, scene)
+    towards = -sun.direction
+    origins = points32 + (towards * (scene.surface_epsilon / scene.diameter)).astype(np.float32)
+    directions = np.empty_like(points32)
+    directions[:] = (towards * (length / scene.diameter)).astype(np.float32)
+    tfar = np.full(points32.shape[0], max(1.0 - scene.surface_epsilon / length, 0.0), dtype=np.float32)
+    return ~scene.run_normalized(origins, directions, tfar, threads=threads)
+
+
 def illumination_mask(
     landmarks: LandmarkMap, scene: Scene | None, light: Light, threads: int | None = None
 ) -> np.ndarray:
@@ -216,7 +242,9 @@ def illumination_mask(
     if light.frame != "world":
         raise InvalidInput("light.frame", "a camera-mounted light has no pose-independent mask")
     points = landmarks.points
-    if isinstance(light, Sun):
+    if isinstance(light, Sun) and scene is not None:
+        mask = _sun_lit_map(landmarks, scene, light, threads)
+    elif isinstance(light, Sun):
         mask = sun_lit(points, light.direction, scene, shadow_length(landmarks, scene), threads=threads)
     else:
         mask = spot_lit(points, light.position, light.direction, light.cos_half_angle, scene, threads=threads)

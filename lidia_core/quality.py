@@ -34,7 +34,7 @@ import numpy as np
 
 from lidia_core import kernels
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import Camera, as_finite_array, camera_centers, frozen, validate_poses_T_cw
+from lidia_core.geometry import Camera, as_finite_array, camera_centers, validate_poses_T_cw
 from lidia_core.information import (
     check_metric,
     check_perturbation,
@@ -50,6 +50,7 @@ from lidia_core.lights import (
     illumination_mask,
     lit_by_mounted_light,
     mounted_light_in_world,
+    normalized_points,
     shadow_length,
 )
 from lidia_core.photometry import (
@@ -432,17 +433,6 @@ def _shadow_length(landmarks: LandmarkMap, scene: Scene | None) -> float:
     return length
 
 
-def _points32(landmarks: LandmarkMap, scene: Scene | None) -> np.ndarray | None:
-    """The landmarks in the scene's normalised float32 frame, ``(L, 3)``; computed once per (map, mesh)."""
-    if scene is None:
-        return None
-    key = ("points32", scene.checksum)
-    points32 = landmarks.derived.get(key)
-    if points32 is None:
-        points32 = landmarks.derived.setdefault(key, frozen(scene.normalized(landmarks.points)))
-    return points32
-
-
 def _world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None) -> tuple:
     """P_illum of each world-fixed light as an ``(L,) bool`` mask; ``masks`` supplies cached ones."""
     out = []
@@ -525,7 +515,7 @@ def score(
         sigma=landmarks.sigma,
         scene=scene,
         camera=camera,
-        points32=_points32(landmarks, scene),
+        points32=normalized_points(landmarks, scene),
         lit_world=lit_world,
         mounted=mounted,
         shadow_len=_shadow_length(landmarks, scene),

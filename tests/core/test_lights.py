@@ -126,3 +126,15 @@ def test_bad_light_raises_invalid_input_naming_the_field(make, field):
 
 def test_spotlight_accepts_exactly_180_degrees():
     assert Spotlight.from_degrees((0, 0, 0), (0, 0, 1), 180.0).half_angle == pytest.approx(np.pi)
+
+
+def test_sun_mask_from_the_maps_normalised_points_equals_the_generic_segment_test():
+    from lidia_core.demo import demo_scene, demo_suns
+    from lidia_core.lights import illumination_mask, shadow_length, sun_lit
+
+    demo = demo_scene()
+    for sun in demo_suns().values():
+        fast = illumination_mask(demo.landmarks, demo.scene, sun)
+        generic = sun_lit(demo.landmarks.points, sun.direction, demo.scene, shadow_length(demo.landmarks, demo.scene))
+        assert 0 < fast.sum() < fast.size
+        np.testing.assert_array_equal(fast, generic)
