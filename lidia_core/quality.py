@@ -251,12 +251,13 @@ def _chunk_plan(
 ) -> list[tuple[int, int, int, int]]:
     """Chunks ``(pose a, pose b, landmark l0, landmark l1)`` of at most ``chunk_pairs`` pairs each.
 
-    Work of more than ``parts · min_pairs`` pairs is cut into at least ``parts`` chunks, so that the pipeline
+    Work of ``k · min_pairs`` pairs or more is cut into at least ``min(k, parts)`` chunks, so that the pipeline
     (or the pool) has something to overlap even for one pose against a large map; chunks span whole poses when
     a pose fits.
     """
     total = n_poses * n_landmarks
-    size = max(1, min(int(chunk_pairs), max(min_pairs, -(-total // parts))))
+    n_chunks = max(1, -(-total // max(1, int(chunk_pairs))), min(parts, total // min_pairs))
+    size = max(1, -(-total // n_chunks))  # chunks of equal size, so that the pool's threads finish together
     if size >= n_landmarks:
         per = size // n_landmarks
         return [(a, min(a + per, n_poses), 0, n_landmarks) for a in range(0, n_poses, per)]
