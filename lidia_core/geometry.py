@@ -13,6 +13,7 @@ Frames and units
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -74,6 +75,11 @@ class Camera:
     cy: float
     width: int
     height: int
+
+    @cached_property
+    def intrinsics(self) -> np.ndarray:
+        """``(fx, fy, cx, cy, width, height)``, ``(6,) float64``, read-only."""
+        return frozen(np.array([self.fx, self.fy, self.cx, self.cy, self.width, self.height], dtype=np.float64))
 
     def __post_init__(self) -> None:
         for name in ("fx", "fy", "cx", "cy"):

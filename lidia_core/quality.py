@@ -19,9 +19,14 @@ irradiance and its detectability are tabulated once per call for both sides of e
 pair only looks up the side its camera sees.
 
 Work is done in chunks of pose–landmark pairs (bounded memory; a chunk spans whole poses, or part of one pose's
-landmarks for a large map) as a pipeline: Embree answers two chunks' rays on every core while the calling thread
-prepares the next chunk and finishes the oldest one; NumPy's BLAS runs on one thread meanwhile. No Python loop
-runs over landmarks or poses.
+landmarks for a large map). No Python loop runs over landmarks or poses. Two paths compute the same:
+
+- the compiled one (:mod:`lidia_core.kernels`), for world-fixed lights and headlamps under every metric: one
+  kernel finds a chunk's field-of-view pairs and writes their rays, Embree casts them, a second kernel sums the
+  information. None of it holds the interpreter, so each chunk is a task on the pool, one per core at a time;
+- the NumPy one, for camera-mounted lights away from the optical centre (they cast rays of their own per pair):
+  a pipeline in which Embree answers two chunks' rays on every core while the calling thread finishes the oldest
+  chunk in NumPy.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ import numpy as np
 
 from lidia_core import kernels
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import Camera, as_finite_array, camera_centers, validate_poses_T_cw
+from lidia_core.geometry import Camera, as_finite_array, camera_centers, frozen, validate_poses_T_cw
 from lidia_core.information import (
     check_metric,
     check_perturbation,
@@ -170,7 +175,7 @@ def fov_mask_relative32(offsets32: np.ndarray, T_cw: np.ndarray, camera: Camera)
     return _min_over_planes(S) >= 0
 
 
-@dataclass(frozen=True)
+@dataclass(eq=False, slots=True)
 class _Job:
     points: np.ndarray
     ids: np.ndarray
@@ -376,6 +381,8 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
 _EMPTY_BOOL = np.zeros(0, dtype=bool)
 _EMPTY_VECTORS = np.zeros((0, 3))
 _EMPTY = np.zeros(0)
+_NO_FRAME = frozen(np.array([0.0, 0.0, 0.0, 1.0]))
+_NO_CURVE = frozen(np.zeros(4))
 _NO_FIMS = np.zeros((3, 0, 6, 6))
 
 
@@ -528,63 +535,63 @@ def score(
         world_irradiance=table.ravel() if table is not None else None,
         world_detectability=detectability(table, graded).ravel() if table is not None else None,
         sq_norms=landmarks.sq_norms,
-        intrinsics=np.array([camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height], float),
-        frame=np.append(scene.center, scene.diameter) if scene is not None else np.array([0.0, 0.0, 0.0, 1.0]),
+        intrinsics=camera.intrinsics,
+        frame=scene.frame if scene is not None else _NO_FRAME,
         eps32=np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0.0),
         fused=USE_KERNELS and len(lamps) == len(mounted),
         lamps=lamps,
         lamp_cos=np.array([light.cos_half_angle for light in lamps], dtype=np.float64),
         lamp_intensity=np.array([light.intensity for light in lamps], dtype=np.float64),
-        detect_curve=detect_coefficients(graded) if normals is not None else np.zeros(4),
-        view_curve=view_coefficients(graded) if normals is not None else np.zeros(4),
+        detect_curve=detect_coefficients(graded) if normals is not None else _NO_CURVE,
+        view_curve=view_coefficients(graded) if normals is not None else _NO_CURVE,
     )
     B = T.shape[0]
-    shape = (B,) if metric == "trace" else (B, 6, 6)
-    sums = {key: np.zeros(shape) for key in ("fif", "lidia", "graded")}
-    counts = {key: np.zeros(B, dtype=np.int64) for key in ("n_fov", "n_geo", "n_lidia")}
-    ids = [[] for _ in range(B)] if include_landmark_ids else None
-    n_rays = 0
-
-    def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
-        add(a, b, _score_chunk(job, T_chunk, prepared))
-
-    def add(a: int, b: int, part: dict) -> None:
-        nonlocal n_rays
-        for key in ("fif", "lidia", "graded"):
-            if part[key] is not None:
-                sums[key][a:b] += part[key]
-        for key in counts:
-            counts[key][a:b] += part[key]
-        if ids is not None:
-            for i, chunk_ids in enumerate(part["ids"]):
-                ids[a + i].append(chunk_ids)
-        n_rays += part["n_rays"]
-
+    parts = []  # (pose a, pose b, the chunk's results), in chunk order
     if job.fused:
         # Every stage of a chunk is compiled code or Embree, none holds the interpreter: each chunk is one task
         # on the pool (a small call runs here). Results are added in chunk order, so they do not depend on timing.
         workers = worker_count()
         plan = _chunk_plan(B, len(landmarks), chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
         if len(plan) == 1 or workers == 1:
-            for a, b, l0, l1 in plan:
-                finish(a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1, here=True))
+            parts = [(a, b, _fused_task(job, T[a:b], l0, l1)) for a, b, l0, l1 in plan]
         else:
             pool = thread_pool()
             tasks = [(a, b, pool.submit(_fused_task, job, T[a:b], l0, l1)) for a, b, l0, l1 in plan]
-            for a, b, task in tasks:
-                add(a, b, task.result())
+            parts = [(a, b, task.result()) for a, b, task in tasks]
     else:
         # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares
         # the next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has
         # rays to cast while this thread works. NumPy work stays on one thread (no contention for the
         # interpreter).
         in_flight = deque()
+
+        def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
+            parts.append((a, b, _score_chunk(job, T_chunk, prepared)))
+
         for a, b, l0, l1 in _chunk_plan(B, len(landmarks), chunk_pairs):
             in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
             if len(in_flight) > PIPELINE_DEPTH:
                 finish(*in_flight.popleft())
         while in_flight:
             finish(*in_flight.popleft())
+
+    keys = ("fif", "lidia", "graded", "n_fov", "n_geo", "n_lidia")
+    if len(parts) == 1:  # one chunk of every pose (B ≥ 1) or an empty batch
+        sums = parts[0][2]
+        ids = [[chunk] for chunk in sums["ids"]] if include_landmark_ids else None
+    else:
+        shape = (B,) if metric == "trace" else (B, 6, 6)
+        sums = {key: np.zeros(shape) if key[0] != "n" else np.zeros(B, dtype=np.int64) for key in keys}
+        ids = [[] for _ in range(B)] if include_landmark_ids else None
+        for a, b, part in parts:
+            for key in keys:
+                if part[key] is not None:
+                    sums[key][a:b] += part[key]
+            if ids is not None:
+                for i, chunk_ids in enumerate(part["ids"]):
+                    ids[a + i].append(chunk_ids)
+    n_rays = sum(part["n_rays"] for _, _, part in parts)
+    counts = sums
 
     def quality(key: str) -> np.ndarray:
         return sums[key] if metric == "trace" else fim_metric(sums[key], metric)

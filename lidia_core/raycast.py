@@ -190,6 +190,11 @@ class Scene:
         return h.hexdigest()
 
     @cached_property
+    def frame(self) -> np.ndarray:
+        """The normalised frame of the ray caster: its centre and diameter, ``(4,) float64``, read-only."""
+        return frozen(np.append(self.center, self.diameter))
+
+    @cached_property
     def bounds(self) -> np.ndarray:
         """Axis-aligned bounding box ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``, ``(2, 3) float64``."""
         return frozen(np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)]))
