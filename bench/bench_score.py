@@ -13,7 +13,8 @@ What is measured
    poses/s, rays/s, tracemalloc peak and peak RSS of the call, and the ratio of its time to the *raw Embree
    time* of the same rays: :meth:`Scene.run_normalized`, with the same threading (every core), on exactly the
    ray arrays that ``score()`` hands to Embree (captured by wrapping ``Scene.run_normalized`` in this process).
-   ``score()`` also computes the sun mask (L rays), so the raw time includes those; a second ratio uses a
+   The raw time is the faster of casting those arrays call by call, each split over the cores, or spreading
+   the calls over the thread pool one thread each. ``score()`` also computes the sun mask (L rays), so the raw time includes those; a second ratio uses a
    precomputed (cached) sun mask, as the service does, against the occlusion rays alone. As an independent
    check the rays are rebuilt from their definition (``fov_mask`` + ``np.nonzero``, pairs at distance 0
    dropped, ``Scene.segment_rays``): their count must equal ``ScoreResult.n_rays`` and their ``n_geo`` match.
@@ -65,7 +66,10 @@ MESH_MAX_EDGE = {"~10k": 0.3, "~100k+": 0.08}
 #: Radius of the sphere the cameras sit on, metres, and the standard deviation of the look-target jitter.
 POSE_RADIUS = 14.0
 TARGET_JITTER = 1.5
-SUN = Sun((-1.0, 0.0, 0.0))
+#: Oblique to every face of the (axis-aligned) spacecraft: a sun along an axis grazes four faces of each box, and
+#: rays tangent to a face are answered either way by different intersectors (the reference's n_lidia then differed
+#: from score()'s in up to 90 % of the poses, by up to 21 landmarks; with this sun they agree everywhere).
+SUN = Sun((-1.0, 0.35, -0.25))
 
 #: Targets from the issue.
 TARGET_RATIO = 1.5
@@ -392,8 +396,13 @@ def bench_score_case(
     def raw(calls) -> Callable[[], list[np.ndarray]]:
         return lambda: [scene.run_normalized(*c) for c in calls]
 
-    t_raw_occ = best_time(raw(occ_calls), budget)[0]
-    t_raw_sun = best_time(raw(sun_calls), budget)[0]
+    def raw_spread(calls) -> Callable[[], list[np.ndarray]]:
+        return lambda: list(thread_pool().map(lambda c: scene.run_normalized(*c, threads=1), calls))
+
+    # Raw Embree on every core, the faster of two ways: call by call, each split over the cores, or the calls
+    # spread over the pool, one thread each (as score() runs its chunks).
+    t_raw_occ = min(best_time(raw(occ_calls), budget)[0], best_time(raw_spread(occ_calls), budget)[0])
+    t_raw_sun = min(best_time(raw(sun_calls), budget)[0], best_time(raw_spread(sun_calls), budget)[0])
     occ_calls.clear()
     release_memory()
 
@@ -726,7 +735,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"- scene: demo spacecraft subdivided (trimesh.remesh.subdivide_to_size); landmarks sampled on its "
         f"surface; cameras on a sphere of radius {POSE_RADIUS:g} m looking at the centre jittered by "
-        f"N(0, {TARGET_JITTER:g} m); one sun, travelling along -x; camera {camera.width}×{camera.height}, "
+        f"N(0, {TARGET_JITTER:g} m); one sun, travelling along {np.round(SUN.direction, 3).tolist()}; camera {camera.width}×{camera.height}, "
         f"f = {camera.fx:g} px; metric trace"
     )
     print("- times: best of the runs shown (time.perf_counter), after building the Embree scene (Scene.warm())")
@@ -763,8 +772,9 @@ def main(argv: list[str] | None = None) -> int:
         "(fov_mask + np.nonzero, d > 0, Scene.segment_rays) gave the same count and the same per-pose n_geo."
     )
     print(
-        "- raw embree: Scene.run_normalized (threads=None: every core) on the captured arrays, call by call, "
-        "plus the L sun-mask rays score() casts; ratio = score / raw. 'ratio, cached sun': score() with a "
+        "- raw embree: Scene.run_normalized on the captured arrays, on every core, the faster of two ways: call "
+        "by call with each call split over the cores (threads=None), or the calls spread over the thread pool, "
+        "one thread each (as score() runs its chunks); plus the L sun-mask rays score() casts; ratio = score / raw. 'ratio, cached sun': score() with a "
         "precomputed sun mask (light_masks=...) / raw time of the occlusion rays alone (timed for "
         f"B <= {CACHED_SUN_MAX_POSES})."
     )
@@ -856,15 +866,18 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "Reference: a Python loop over poses; project, then trimesh.ray.ray_pyembree.RayMeshIntersector "
         "(intersects_id, first hit with location) camera → landmark, occluded if the hit is nearer than "
-        "d − ε; then intersects_first landmark → sun for the unoccluded ones.\n"
+        "d − ε; then intersects_first landmark → sun for the unoccluded ones. 'ceiling': the reference's time "
+        "over the raw Embree time per pose of score()'s own rays (B = 1000 row of the first table), the most any "
+        "method casting one ray per field-of-view pair could gain.\n"
     )
     score_per_pose_b1000 = {(r.faces, r.n_landmarks): r.t_score / r.n_poses for r in rows if r.n_poses == 1000}
+    raw_per_pose_b1000 = {(r.faces, r.n_landmarks): r.t_raw / r.n_poses for r in rows if r.n_poses == 1000}
     print(
         "| faces | L | reference ms/pose | score ms/pose, same poses | speed-up | score ms/pose at B = 1000 | "
-        "speed-up | reference in Embree | n_geo equal | n_geo within 1% | n_lidia equal | n_lidia within 1% | "
+        "speed-up | ceiling | reference in Embree | n_geo equal | n_geo within 1% | n_lidia equal | n_lidia within 1% | "
         "max FIF rel. diff |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     speedups = []
     for mesh, scene in meshes.values():
         intersector = RayMeshIntersector(mesh)
@@ -882,6 +895,8 @@ def main(argv: list[str] | None = None) -> int:
             speedups.append(t_ref / t_score)
             b1000 = score_per_pose_b1000.get((scene.n_faces, n_landmarks))
             b1000_txt = f"{b1000 * 1e3:.3f} | {t_ref / b1000:,.0f}×" if b1000 else "– | –"
+            raw1000 = raw_per_pose_b1000.get((scene.n_faces, n_landmarks))
+            b1000_txt += f" | {t_ref / raw1000:,.0f}×" if raw1000 else " | –"
             if b1000:
                 speedups[-1] = max(speedups[-1], t_ref / b1000)
             equal = np.mean(ref_geo == res.n_geo)

@@ -31,6 +31,7 @@ landmarks for a large map). No Python loop runs over landmarks or poses. Two pat
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -386,6 +387,29 @@ _NO_CURVE = frozen(np.zeros(4))
 _NO_FIMS = np.zeros((3, 0, 6, 6))
 
 
+def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int) -> list[dict]:
+    """:func:`_fused_task` for every chunk of ``plan``, on the calling thread and ``workers − 1`` pool threads,
+    each taking the next chunk not yet taken; results in plan order."""
+    results: list[dict | None] = [None] * len(plan)
+    taken = itertools.count()  # next() on it is atomic under the GIL
+
+    def work() -> None:
+        for i in iter(taken.__next__, None):
+            if i >= len(plan):
+                return
+            a, b, l0, l1 = plan[i]
+            results[i] = _fused_task(job, T[a:b], l0, l1)
+
+    helpers = [thread_pool().submit(work) for _ in range(min(workers, len(plan)) - 1)]
+    try:
+        work()
+    finally:
+        for helper in helpers:
+            if not helper.cancel():  # one that has not started has nothing left to take
+                helper.result()
+    return results
+
+
 def _fused_task(job: _Job, T_cw: np.ndarray, l0: int, l1: int) -> dict:
     """One chunk of the fused path, start to end, on the thread that runs it."""
     return _score_chunk_fused(job, T_cw, _prepare_chunk(job, T_cw, l0, l1, here=True))
@@ -552,12 +576,8 @@ def score(
         # on the pool (a small call runs here). Results are added in chunk order, so they do not depend on timing.
         workers = worker_count()
         plan = _chunk_plan(B, len(landmarks), chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
-        if len(plan) == 1 or workers == 1:
-            parts = [(a, b, _fused_task(job, T[a:b], l0, l1)) for a, b, l0, l1 in plan]
-        else:
-            pool = thread_pool()
-            tasks = [(a, b, pool.submit(_fused_task, job, T[a:b], l0, l1)) for a, b, l0, l1 in plan]
-            parts = [(a, b, task.result()) for a, b, task in tasks]
+        results = _run_chunks(job, T, plan, workers)
+        parts = [(a, b, part) for (a, b, _, _), part in zip(plan, results)]
     else:
         # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares
         # the next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has
