@@ -16,7 +16,8 @@ Both release the GIL, so Embree's pool threads run beside them. Each is a litera
 expressions it replaces (:func:`lidia_core.quality.fov_mask`, :meth:`lidia_core.raycast.Scene.pair_rays`,
 :func:`lidia_core.information.trace_from_offsets`, :func:`lidia_core.photometry.detectability` and
 :func:`~lidia_core.photometry.view_weight`); ``tests/core/test_kernels.py`` holds them to it. They are compiled
-on first use and cached on disk by numba (``NUMBA_CACHE_DIR`` moves the cache).
+on first use (about a second) and cached on disk by numba, beside this file or in the user's cache directory
+(``NUMBA_CACHE_DIR`` moves it); later processes load them in a fraction of that.
 """
 
 from __future__ import annotations
@@ -27,7 +28,20 @@ import numpy as np
 from numba import njit
 
 
-@njit(nogil=True, cache=True)
+def _compiled(**options):
+    """``numba.njit(nogil=True, cache=True, **options)``; where no cache location is writable (a read-only
+    install without a home directory), numba refuses to cache and the kernel is compiled in memory instead."""
+
+    def wrap(fn):
+        try:
+            return njit(nogil=True, cache=True, **options)(fn)
+        except RuntimeError:  # "cannot cache function …: no locator available"
+            return njit(nogil=True, **options)(fn)
+
+    return wrap
+
+
+@_compiled()
 def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays, centers, pose_out, lm_out,
               origins, directions, tfar, n_fov):  # fmt: skip
     """P_FoV pairs of poses × landmarks ``l0:l1``, in pose-major order, and their occlusion rays.
@@ -110,7 +124,7 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays,
     return k
 
 
-@njit(nogil=True, cache=True, inline="always")
+@_compiled(inline="always")
 def _tanh(a):
     """tanh through one exp, ``(1 − e)/(1 + e)`` with ``e = exp(−2|a|)`` and a's sign: within 3e-16 of libm's
     tanh (absolute; the curves only use it so) at a third of its cost."""
@@ -119,7 +133,7 @@ def _tanh(a):
     return t if a >= 0.0 else -t
 
 
-@njit(nogil=True, cache=True, inline="always")
+@_compiled(inline="always")
 def _curve(x, curve):
     """The normalised logistic of :func:`lidia_core.photometry._normalized_logistic`: ``curve`` holds its centre,
     1/(2·width), scale and offset; ``clip(scale·tanh((x − centre)/(2·width)) − offset, 0, 1)``."""
@@ -127,7 +141,7 @@ def _curve(x, curve):
     return min(max(t, 0.0), 1.0)
 
 
-@njit(nogil=True, cache=True, inline="always")
+@_compiled(inline="always")
 def _pair_fim(F, px, py, pz, vx, vy, vz, d2, scale):
     """F ← scale/d² · AᵀPA of :mod:`lidia_core.information` for lever arm p and offset v = X − C:
     ``[[I, −[p]×], [[p]×, ‖p‖²I − ppᵀ]] − q qᵀ`` with ``q = (u, p × u)``, ``u = v/‖v‖``. F : (6, 6) float64."""
@@ -155,7 +169,7 @@ def _pair_fim(F, px, py, pz, vx, vy, vz, d2, scale):
             F[i, j] = (F[i, j] - q[i] * q[j]) * w
 
 
-@njit(nogil=True, cache=True)
+@_compiled()
 def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq_norms, world_perturbation,
                inv_sigma2, lit_world, lamp_axes, lamp_cos, lamp_intensity, graded, normals, irradiance,
                detect_table, detect_curve, view_curve, full, sums, fims, n_geo, n_lidia, selected):  # fmt: skip
@@ -238,7 +252,7 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
                 sums[2, b] += info * weight
 
 
-@njit(nogil=True, cache=True)
+@_compiled()
 def first_bad_pose(T, tolerance):
     """The first pose whose last row is not ``[0, 0, 0, 1]`` (within 1e-9) or whose rotation block is not
     orthonormal with determinant +1 (``|R·Rᵀ − I|`` and ``|det R − 1|`` within ``tolerance``).

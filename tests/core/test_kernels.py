@@ -158,3 +158,17 @@ def test_score_through_the_kernels_equals_its_numpy_path(demo, case, monkeypatch
     for a, b in zip(fast.lidia_ids, slow.lidia_ids):
         np.testing.assert_array_equal(a, b)
     assert fast.n_rays == slow.n_rays
+
+
+def test_kernels_compile_without_a_writable_cache_location(monkeypatch):
+    import numba.core.caching as caching
+
+    from lidia_core.kernels import _compiled
+
+    monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])  # as if no directory were writable
+
+    @_compiled()
+    def twice(x):
+        return 2.0 * x
+
+    assert twice(1.5) == 3.0
