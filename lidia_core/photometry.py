@@ -49,11 +49,13 @@ class GradedParams:
 def logistic_coefficients(centre: float, width: float, top: float | None) -> np.ndarray:
     """The normalised logistic's constants ``(centre, 1/(2·width), scale, offset)``: the curve is
     ``clip(scale·tanh((x − centre)/(2·width)) − offset, 0, 1)``, with ``scale`` and ``offset`` chosen so that
-    it is 0 at x = 0 and 1 at ``top`` (at +∞ when None). ``(4,) float64``."""
+    it is 0 at x = 0 and 1 at ``top`` (at +∞ when None). ``(4,) float64``, read-only."""
     zero = np.tanh((0.0 - centre) / (2.0 * width))
     one = 1.0 if top is None else np.tanh((top - centre) / (2.0 * width))
     scale = 1.0 / (one - zero)  # (tanh − zero) / (one − zero) = scale·tanh − offset
-    return np.array([centre, 1.0 / (2.0 * width), scale, zero * scale])
+    coefficients = np.array([centre, 1.0 / (2.0 * width), scale, zero * scale])
+    coefficients.setflags(write=False)
+    return coefficients
 
 
 def detect_coefficients(params: GradedParams) -> np.ndarray:

@@ -52,6 +52,7 @@ from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import (
     Light,
     Spotlight,
+    Sun,
     check_lights,
     illumination_mask,
     lit_by_mounted_light,
@@ -221,6 +222,7 @@ def _is_headlamp(light: Light) -> bool:
 
 
 _NO_RAYS = np.zeros((0, 3), dtype=np.float32)
+_NO_POINTS32 = frozen(_NO_RAYS)  # read-only, as a map's normalised points are (one compiled signature)
 
 
 def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, here: bool = False):
@@ -238,8 +240,8 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, here: bool = F
         origins, directions = np.empty((size, 3), np.float32), np.empty((size, 3), np.float32)
         tfar, points32 = np.empty(size, np.float32), job.points32
     else:
-        origins = directions = points32 = _NO_RAYS
-        tfar = _NO_RAYS[:, 0]
+        origins = directions = _NO_RAYS
+        tfar, points32 = _NO_RAYS[:, 0], _NO_POINTS32
     k = kernels.fov_pairs(job.points, l0, l1, T_cw, job.intrinsics, job.frame, points32, job.eps32,
                           scene is not None, centers, pose_idx, lm_idx, origins, directions, tfar, n_fov)  # fmt: skip
     if scene is None:
@@ -629,3 +631,22 @@ def score(
         occlusion_modelled=scene is not None,
         n_rays=int(n_rays),
     )
+
+
+def compile_kernels() -> None:
+    """Compile :mod:`lidia_core.kernels` for the argument types :func:`score` passes them (or load them from
+    numba's disk cache), on a four-landmark scene: a server calls this at start so that its first request does
+    not wait a few seconds for the compiler."""
+    from lidia_core.geometry import look_at_T_cw
+
+    scene = Scene(np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]]),
+                  np.array([[0, 1, 2], [0, 2, 3]]))  # fmt: skip
+    landmarks = LandmarkMap(np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.2, 0.0], [0.0, 0.0, -1.0]]))
+    normals = np.tile([0.0, 0.0, 1.0], (4, 1))
+    camera = Camera(100.0, 100.0, 50.0, 50.0, 100, 100)
+    T = look_at_T_cw([[0.3, 0.2, 4.0]], [0.0, 0.0, 0.0])
+    lights = [Sun((0.0, 0.2, -1.0)), Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 40.0, frame="camera")]
+    for metric in ("trace", "logdet"):
+        score(landmarks, scene, camera, T, lights, metric=metric, include_landmark_ids=True)
+        score(landmarks, scene, camera, T, lights, metric=metric, normals=normals)
+        score(landmarks, None, camera, T, lights[:1], metric=metric)

@@ -13,6 +13,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from lidia_core import __version__
 from lidia_core.errors import LidiaError, TooLarge
+from lidia_core.quality import compile_kernels
 from lidia_service.engine import Engine
 from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for
 from lidia_service.rest import POSE_CONVENTIONS, router
@@ -87,6 +88,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     async def lifespan(app: FastAPI):
         eng = engine or Engine(settings)
         app.state.engine = eng
+        compile_kernels()  # the scoring kernels, compiled or loaded from disk now rather than on the first request
         zenoh_side = None
         if settings.zenoh:
             from lidia_service.zenoh_api import ZenohService

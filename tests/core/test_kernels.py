@@ -172,3 +172,19 @@ def test_kernels_compile_without_a_writable_cache_location(monkeypatch):
         return 2.0 * x
 
     assert twice(1.5) == 3.0
+
+
+def test_compile_kernels_leaves_one_signature_per_kernel_for_every_kind_of_call(demo):
+    from lidia_core import kernels
+    from lidia_core.quality import compile_kernels
+
+    compile_kernels()
+    compiled = {name: set(getattr(kernels, name).signatures) for name in ("fov_pairs", "accumulate")}
+    T = demo_ring(6)
+    lamp = Spotlight.from_degrees((0, 0, 0), (0, 0, 1), 30.0, frame="camera")
+    for kwargs in (dict(), dict(normals=demo.normals), dict(metric="min_eig"), dict(normals=demo.normals,
+                   include_landmark_ids=True)):  # fmt: skip
+        score(demo.landmarks, demo.scene, demo.camera, T, [SUN, lamp], **kwargs)
+    score(demo.landmarks, None, demo.camera, T, [SUN])
+    # Nothing new was compiled: the calls a service makes find their kernels ready.
+    assert {name: set(getattr(kernels, name).signatures) for name in compiled} == compiled
