@@ -12,8 +12,8 @@ a third to a half of Embree's own time per ray; fused into one loop they cost a 
 - :func:`accumulate` takes Embree's answers and sums, per pose, the FIM (its trace, or the 6 × 6 matrix for
   the other metrics) over P_geo (FIF), over P_LIDIA, and weighted by the graded model, with the counts.
 
-Both release the GIL, so Embree's pool threads run beside them. Each is a literal transcription of the NumPy
-expressions it replaces (:func:`lidia_core.quality.fov_mask`, :meth:`lidia_core.raycast.Scene.pair_rays`,
+Both release the GIL, so chunks run on every core at once. Each is a literal transcription of the NumPy
+expressions it replaces (:func:`lidia_core.quality.fov_mask`, :meth:`lidia_core.raycast.Scene.segment_rays`,
 :func:`lidia_core.information.trace_from_offsets`, :func:`lidia_core.photometry.detectability` and
 :func:`~lidia_core.photometry.view_weight`); ``tests/core/test_kernels.py`` holds them to it. They are compiled
 on first use (about a second) and cached on disk by numba, beside this file or in the user's cache directory
@@ -57,7 +57,7 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays,
     with_rays   : whether to write origins, directions and tfar (no scene: nothing to cast)
     centers     : (B, 3) float64, out: the camera centres ``C = −R_cwᵀ t_cw`` (a landmark at a centre is dropped)
     pose_out, lm_out : (N,) int64, out: the pairs' pose (0…B−1) and landmark (l0…l1−1) indices
-    origins, directions : (N, 3) float32, out; tfar : (N,) float32, out (as :meth:`Scene.pair_rays`)
+    origins, directions : (N, 3) float32, out; tfar : (N,) float32, out (as :meth:`Scene.segment_rays`)
     n_fov       : (B,) int64, out: |P_FoV| of each pose within the chunk
     returns     : the number of pairs written
     """

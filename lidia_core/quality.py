@@ -512,7 +512,8 @@ def score(
     metric    : "trace" (the paper's), "logdet" or "min_eig"; perturbation : "world" (paper) or "camera"
     normals   : (L, 3) float64 unit surface normals of the landmarks (from ingest): adds the graded model
                 (:mod:`lidia_core.photometry`) with ``graded`` parameters (default :class:`GradedParams`)
-    chunk_pairs : the most (pose, landmark) pairs held at once (memory bound; results do not depend on it)
+    chunk_pairs : the most (pose, landmark) pairs a chunk holds, one chunk per core in flight (a memory bound;
+                  results depend on it only through the order of floating-point sums)
     returns   : :class:`ScoreResult`, poses in input order
     """
     if not isinstance(landmarks, LandmarkMap):

@@ -319,24 +319,6 @@ class Scene:
         ]
         return lambda: np.concatenate([f.result() for f in futures]) != -1 if futures else np.zeros(0, dtype=bool)
 
-    def pair_rays(self, starts32, ends32, start_idx, end_idx):
-        """Normalised float32 rays for index pairs into two point sets already in the normalised frame: the fast
-        path of scoring. Ray k goes from ``starts32[start_idx[k]]`` (a landmark, where float32 is precise) towards
-        ``ends32[end_idx[k]]`` (a camera), skipping the first epsilon; no float64 temporaries.
-
-        starts32 : (L, 3) float32 (from :meth:`normalized`); ends32 : (B, 3) float32
-        returns  : origins (P, 3) float32, directions (P, 3) float32, tfar (P,) float32
-        """
-        origins = np.take(starts32, start_idx, axis=0)
-        directions = np.take(ends32, end_idx, axis=0)
-        directions -= origins
-        length = np.sqrt(np.einsum("ij,ij->i", directions, directions))
-        eps = np.float32(self.surface_epsilon / self.diameter)
-        skip = eps / np.maximum(length, np.float32(1e-30))
-        origins += directions * skip[:, None]
-        tfar = np.maximum(np.float32(1.0) - skip, np.float32(0.0))
-        return origins, directions, tfar
-
     def segment_rays(self, starts: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Normalised float32 rays for segments from ``starts`` to ``ends``, skipping the first epsilon.
 

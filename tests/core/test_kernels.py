@@ -8,7 +8,7 @@ import pytest
 
 from lidia_core import Camera, LandmarkMap, Spotlight, Sun, quality, score
 from lidia_core.demo import demo_map, demo_ring
-from lidia_core.geometry import camera_centers, look_at_T_cw
+from lidia_core.geometry import camera_centers, frozen, look_at_T_cw
 from lidia_core.information import pair_fim
 from lidia_core.kernels import _curve, _pair_fim, _tanh, first_bad_pose, fov_pairs
 from lidia_core.photometry import GradedParams, detect_coefficients, detectability, view_coefficients, view_weight
@@ -37,7 +37,7 @@ def run_fov_pairs(points, T, scene=None):
     n_fov, centers = np.empty(T.shape[0], np.int64), np.empty((T.shape[0], 3))
     intrinsics = np.array([CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy, CAMERA.width, CAMERA.height], float)
     frame = np.append(scene.center, scene.diameter) if scene is not None else np.array([0.0, 0, 0, 1])
-    p32 = scene.normalized(points) if scene is not None else np.zeros((0, 3), np.float32)
+    p32 = frozen(scene.normalized(points)) if scene is not None else frozen(np.zeros((0, 3), np.float32))
     eps = np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0)
     k = fov_pairs(points, 0, points.shape[0], T, intrinsics, frame, p32, eps, scene is not None, centers, pose,
                   lm_idx, o, d, tfar, n_fov)  # fmt: skip
@@ -45,7 +45,7 @@ def run_fov_pairs(points, T, scene=None):
     return pose[:k], lm_idx[:k], n_fov, (o[:k], d[:k], tfar[:k])
 
 
-def test_fov_pairs_are_the_nonzero_pairs_of_fov_mask_and_their_rays_those_of_pair_rays(demo):
+def test_fov_pairs_are_the_nonzero_pairs_of_fov_mask_and_their_rays_the_segments_to_the_cameras(demo):
     T = random_poses(40, seed=3)
     points = demo.landmarks.points
     pose, lm_idx, n_fov, (o, d, tfar) = run_fov_pairs(points, T, demo.scene)
@@ -54,12 +54,11 @@ def test_fov_pairs_are_the_nonzero_pairs_of_fov_mask_and_their_rays_those_of_pai
     np.testing.assert_array_equal(pose, want_pose)
     np.testing.assert_array_equal(lm_idx, want_lm)
     np.testing.assert_array_equal(n_fov, np.bincount(want_pose, minlength=T.shape[0]))
-    scene = demo.scene
-    o_ref, d_ref, t_ref = scene.pair_rays(scene.normalized(points), scene.normalized(camera_centers(T)), want_lm,
-                                          want_pose)  # fmt: skip
-    np.testing.assert_allclose(o, o_ref, rtol=0, atol=2e-7)
-    np.testing.assert_allclose(d, d_ref, rtol=0, atol=2e-7)
-    np.testing.assert_allclose(tfar, t_ref, rtol=0, atol=2e-7)
+    # The rays of the definition: landmark → camera centre, float64, first epsilon skipped (Scene.segment_rays).
+    o_ref, d_ref, t_ref = demo.scene.segment_rays(points[want_lm], camera_centers(T)[want_pose])
+    np.testing.assert_allclose(o, o_ref, rtol=0, atol=3e-7)
+    np.testing.assert_allclose(d, d_ref, rtol=0, atol=3e-7)
+    np.testing.assert_allclose(tfar, t_ref, rtol=0, atol=3e-7)
 
 
 def test_fov_pairs_drops_a_landmark_at_the_optical_centre_and_points_behind():
