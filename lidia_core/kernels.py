@@ -102,7 +102,8 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays,
                 continue
             if p[3, 0] * x + p[3, 1] * y + p[3, 2] * z + p[3, 3] < 0.0:
                 continue
-            if x == cx and y == cy and z == cz:  # at the optical centre: no bearing, not in view
+            ox, oy, oz = x - cx, y - cy, z - cz
+            if ox * ox + oy * oy + oz * oz == 0.0:  # at the optical centre (d² = 0): no bearing, not in view
                 continue
             count += 1
             pose_out[k] = b

@@ -187,3 +187,14 @@ def test_compile_kernels_leaves_one_signature_per_kernel_for_every_kind_of_call(
     score(demo.landmarks, None, demo.camera, T, [SUN])
     # Nothing new was compiled: the calls a service makes find their kernels ready.
     assert {name: set(getattr(kernels, name).signatures) for name in compiled} == compiled
+
+
+def test_a_landmark_whose_squared_distance_underflows_is_at_the_centre_as_on_the_numpy_path(monkeypatch):
+    T = look_at_T_cw([[0.0, 0.0, -5.0]], [0.0, 0.0, 0.0])
+    C = camera_centers(T)[0]
+    points = np.array([C + [1e-170, 0.0, 0.0], [0.1, 0.1, 1.0]])  # d = 1e-170: d² underflows to 0
+    fast = score(LandmarkMap(points), None, CAMERA, T, [])
+    monkeypatch.setattr(quality, "USE_KERNELS", False)
+    slow = score(LandmarkMap(points), None, CAMERA, T, [])
+    assert fast.n_fov.tolist() == slow.n_fov.tolist() == [1]
+    assert np.isfinite(fast.fif).all() and fast.fif[0] == pytest.approx(slow.fif[0], rel=1e-12)
