@@ -198,3 +198,25 @@ def test_a_landmark_whose_squared_distance_underflows_is_at_the_centre_as_on_the
     slow = score(LandmarkMap(points), None, CAMERA, T, [])
     assert fast.n_fov.tolist() == slow.n_fov.tolist() == [1]
     assert np.isfinite(fast.fif).all() and fast.fif[0] == pytest.approx(slow.fif[0], rel=1e-12)
+
+
+def test_concurrent_calls_sharing_the_pool_give_the_sequential_results(demo):
+    # A server scores several requests at once: each call's chunks run on its own thread and the shared pool.
+    from concurrent.futures import ThreadPoolExecutor
+
+    lamp = Spotlight.from_degrees((0, 0, 0), (0, 0, 1), 30.0, frame="camera", intensity=30.0)
+    jobs = [(random_poses(30, seed=s), [SUN] if s % 2 else [SUN, lamp]) for s in range(8)]
+
+    def run(job):
+        T, lights = job
+        return score(demo.landmarks, demo.scene, demo.camera, T, lights, normals=demo.normals, chunk_pairs=4096,
+                     include_landmark_ids=True)  # fmt: skip
+
+    sequential = [run(job) for job in jobs]
+    with ThreadPoolExecutor(max_workers=4) as clients:
+        concurrent = list(clients.map(run, jobs))
+    for a, b in zip(sequential, concurrent):
+        for key in ("lidia", "fif", "graded", "n_fov", "n_geo", "n_lidia"):
+            np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+        assert all(np.array_equal(x, y) for x, y in zip(a.lidia_ids, b.lidia_ids))
+        assert a.n_geo.sum() > 0
