@@ -133,12 +133,21 @@ def check_lights(lights) -> tuple[Light, ...]:
 def shadow_length(points: np.ndarray | LandmarkMap, scene: Scene | None) -> float:
     """D_X of eq. (25): the diagonal of the box holding the mesh and the landmarks, metres.
 
-    points : (L, 3) float64, or a :class:`LandmarkMap` (its cached bounds are used)
+    points : (L, 3) float64, or a :class:`LandmarkMap` (the length is then computed once per (map, mesh))
     """
     if isinstance(points, LandmarkMap):
-        lo, hi = points.bounds
-    else:
-        lo, hi = points.min(axis=0), points.max(axis=0)
+        key = ("shadow_length", None if scene is None else scene.checksum)
+        length = points.derived.get(key)
+        if length is None:
+            lo, hi = points.bounds
+            length = points.derived.setdefault(key, _box_diagonal(lo, hi, scene))
+        return length
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    return _box_diagonal(lo, hi, scene)
+
+
+def _box_diagonal(lo: np.ndarray, hi: np.ndarray, scene: Scene | None) -> float:
+    """The diagonal of the box holding ``[lo, hi]`` and the mesh, plus the surface epsilon, metres."""
     if scene is not None:
         b = scene.bounds
         lo, hi = np.minimum(lo, b[0]), np.maximum(hi, b[1])

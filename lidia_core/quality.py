@@ -458,15 +458,6 @@ def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     }
 
 
-def _shadow_length(landmarks: LandmarkMap, scene: Scene | None) -> float:
-    """:func:`lidia_core.lights.shadow_length` of the map and its mesh, computed once per (map, mesh)."""
-    key = ("shadow_length", None if scene is None else scene.checksum)
-    length = landmarks.derived.get(key)
-    if length is None:
-        length = landmarks.derived.setdefault(key, shadow_length(landmarks, scene))
-    return length
-
-
 def _world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None) -> tuple:
     """P_illum of each world-fixed light as an ``(L,) bool`` mask; ``masks`` supplies cached ones."""
     out = []
@@ -553,7 +544,7 @@ def score(
         points32=normalized_points(landmarks, scene),
         lit_world=lit_world,
         mounted=mounted,
-        shadow_len=_shadow_length(landmarks, scene),
+        shadow_len=shadow_length(landmarks, scene),
         metric=metric,
         perturbation=perturbation,
         include_ids=include_landmark_ids,
