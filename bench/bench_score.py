@@ -78,6 +78,9 @@ TARGET_SPEEDUP = 100.0
 TARGET_GRADED_RATIO = 1.2
 #: Largest batch for which score() is also timed with a cached sun mask.
 CACHED_SUN_MAX_POSES = 100
+#: Most timed repetitions per measurement of the score() table (within the time budget): sub-millisecond calls
+#: need many for a stable best time.
+SCORE_MAX_REPS = 200
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -379,10 +382,10 @@ def bench_score_case(
     release_memory()
     rss_before = rss_mib()
     reset_peak_rss()
-    t_score, reps, result = best_time(run, budget)
+    t_score, reps, result = best_time(run, budget, SCORE_MAX_REPS)
     peak_rss = peak_rss_mib()
     # The L sun rays are at most 1% of the rays beyond B = 100: the cached-mask variant is timed up to there.
-    t_cached = best_time(run_cached, budget)[0] if T.shape[0] <= CACHED_SUN_MAX_POSES else None
+    t_cached = best_time(run_cached, budget, SCORE_MAX_REPS)[0] if T.shape[0] <= CACHED_SUN_MAX_POSES else None
     traced = traced_peak(run) / 2**20
 
     # The exact arrays score() hands to Embree: the sun mask's (a call with a cached mask casts none of them)
@@ -401,8 +404,11 @@ def bench_score_case(
 
     # Raw Embree on every core, the faster of two ways: call by call, each split over the cores, or the calls
     # spread over the pool, one thread each (as score() runs its chunks).
-    t_raw_occ = min(best_time(raw(occ_calls), budget)[0], best_time(raw_spread(occ_calls), budget)[0])
-    t_raw_sun = min(best_time(raw(sun_calls), budget)[0], best_time(raw_spread(sun_calls), budget)[0])
+    def best(fn) -> float:
+        return best_time(fn, budget, SCORE_MAX_REPS)[0]
+
+    t_raw_occ = min(best(raw(occ_calls)), best(raw_spread(occ_calls)))
+    t_raw_sun = min(best(raw(sun_calls)), best(raw_spread(sun_calls)))
     occ_calls.clear()
     release_memory()
 
