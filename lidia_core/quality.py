@@ -566,8 +566,9 @@ def score(
     B = T.shape[0]
     parts = []  # (pose a, pose b, the chunk's results), in chunk order
     if job.fused:
-        # Every stage of a chunk is compiled code or Embree, none holds the interpreter: each chunk is one task
-        # on the pool (a small call runs here). Results are added in chunk order, so they do not depend on timing.
+        # Every stage of a chunk is compiled code or Embree, none holds the interpreter: this thread and the pool's
+        # other threads take chunks in turn, start to end. Results are added in chunk order, so they do not depend
+        # on timing.
         workers = worker_count()
         plan = _chunk_plan(B, len(landmarks), chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
         results = _run_chunks(job, T, plan, workers)
@@ -590,7 +591,7 @@ def score(
             finish(*in_flight.popleft())
 
     keys = ("fif", "lidia", "graded", "n_fov", "n_geo", "n_lidia")
-    if len(parts) == 1:  # one chunk of every pose (B ≥ 1) or an empty batch
+    if len(parts) == 1:  # one chunk holds every pose and landmark: its sums are the results
         sums = parts[0][2]
         ids = [[chunk] for chunk in sums["ids"]] if include_landmark_ids else None
     else:
@@ -605,7 +606,6 @@ def score(
                 for i, chunk_ids in enumerate(part["ids"]):
                     ids[a + i].append(chunk_ids)
     n_rays = sum(part["n_rays"] for _, _, part in parts)
-    counts = sums
 
     def quality(key: str) -> np.ndarray:
         return sums[key] if metric == "trace" else fim_metric(sums[key], metric)
@@ -614,9 +614,9 @@ def score(
         lidia=quality("lidia"),
         fif=quality("fif"),
         graded=quality("graded") if job.graded is not None else None,
-        n_fov=counts["n_fov"],
-        n_geo=counts["n_geo"],
-        n_lidia=counts["n_lidia"],
+        n_fov=sums["n_fov"],
+        n_geo=sums["n_geo"],
+        n_lidia=sums["n_lidia"],
         lidia_ids=None if ids is None else [np.concatenate(p) if p else np.zeros(0, np.int64) for p in ids],
         metric=metric,
         perturbation=perturbation,
