@@ -392,6 +392,8 @@ _NO_FIMS = np.zeros((3, 0, 6, 6))
 def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int) -> list[dict]:
     """:func:`_fused_task` for every chunk of ``plan``, on the calling thread and ``workers − 1`` pool threads,
     each taking the next chunk not yet taken; results in plan order."""
+    if len(plan) == 1 or workers == 1:
+        return [_fused_task(job, T[a:b], l0, l1) for a, b, l0, l1 in plan]
     results: list[dict | None] = [None] * len(plan)
     taken = itertools.count()  # next() on it is atomic under the GIL
 
@@ -558,8 +560,8 @@ def score(
         eps32=np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0.0),
         fused=USE_KERNELS and len(lamps) == len(mounted),
         lamps=lamps,
-        lamp_cos=np.array([light.cos_half_angle for light in lamps], dtype=np.float64),
-        lamp_intensity=np.array([light.intensity for light in lamps], dtype=np.float64),
+        lamp_cos=np.array([light.cos_half_angle for light in lamps], dtype=np.float64) if lamps else _EMPTY,
+        lamp_intensity=np.array([light.intensity for light in lamps], dtype=np.float64) if lamps else _EMPTY,
         detect_curve=detect_coefficients(graded) if normals is not None else _NO_CURVE,
         view_curve=view_coefficients(graded) if normals is not None else _NO_CURVE,
     )
