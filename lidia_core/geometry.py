@@ -220,7 +220,8 @@ def validate_poses_T_cw(T_cw, field: str = "poses") -> np.ndarray:
     """Check a batch of world-to-camera transforms and return it as ``(B, 4, 4) float64``.
 
     Accepts ``(4, 4)`` or ``(B, 4, 4)``. The rotation block must be orthonormal with determinant +1 (within
-    1e-6) and the last row ``[0, 0, 0, 1]``.
+    1e-6) and the last row ``[0, 0, 0, 1]``. The result is C-contiguous and writable (a copy where the input
+    is not).
     """
     try:
         T = np.asarray(T_cw, dtype=np.float64)
@@ -230,6 +231,8 @@ def validate_poses_T_cw(T_cw, field: str = "poses") -> np.ndarray:
         want = "(N, 4, 4)" if T.ndim == 3 else "(4, 4)"
         raise InvalidInput(field, f"expected shape {want}, got {T.shape}")
     T = T.reshape(-1, 4, 4)
+    if not (T.flags.c_contiguous and T.flags.writeable):
+        T = np.array(T, order="C")  # one memory layout for the compiled kernels (one compiled version)
     if T.shape[0] == 0:
         return T
     bad, defect = first_bad_pose(T, 1e-6)

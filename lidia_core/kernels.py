@@ -41,6 +41,54 @@ def _compiled(**options):
     return wrap
 
 
+@_compiled(inline="always")
+def _pose_planes(T_cw, b, intrinsics, p, centers):
+    """Pose b's camera centre ``C = −R_cwᵀ t_cw`` into ``centers[b]`` and its four field-of-view half-spaces
+    ``n_k·X + c_k ≥ 0`` into p (4, 4): the rows of :func:`lidia_core.quality.fov_normals` with ``c_k = −n_k·C``."""
+    fx, fy, px, py, width, height = (
+        intrinsics[0],
+        intrinsics[1],
+        intrinsics[2],
+        intrinsics[3],
+        intrinsics[4],
+        intrinsics[5],
+    )
+    for i in range(3):
+        centers[b, i] = -(T_cw[b, 0, i] * T_cw[b, 0, 3] + T_cw[b, 1, i] * T_cw[b, 1, 3] + T_cw[b, 2, i] * T_cw[b, 2, 3])
+    for i in range(3):
+        r1, r2, r3 = T_cw[b, 0, i], T_cw[b, 1, i], T_cw[b, 2, i]
+        p[0, i] = fx * r1 + px * r3
+        p[1, i] = (width - px) * r3 - fx * r1
+        p[2, i] = fy * r2 + py * r3
+        p[3, i] = (height - py) * r3 - fy * r2
+    for j in range(4):
+        p[j, 3] = -(p[j, 0] * centers[b, 0] + p[j, 1] * centers[b, 1] + p[j, 2] * centers[b, 2])
+
+
+@_compiled(inline="always")
+def _in_view(p, x, y, z):
+    """Whether (x, y, z) lies in the four half-spaces p (4, 4) of :func:`_pose_planes` (borders included)."""
+    for j in range(4):
+        if p[j, 0] * x + p[j, 1] * y + p[j, 2] * z + p[j, 3] < 0.0:
+            return False
+    return True
+
+
+@_compiled()
+def fov_mask(points, T_cw, intrinsics, out):
+    """P_FoV of eq. (20) as a mask: ``out[b, l]`` for pose b and landmark l, with the arithmetic of
+    :func:`fov_pairs` (so both agree on the image border). A landmark at the camera centre counts as inside.
+
+    points : (L, 3) float64; T_cw : (B, 4, 4) float64; intrinsics : (6,) float64; out : (B, L) bool, out
+    """
+    p = np.empty((4, 4))
+    centers = np.empty((T_cw.shape[0], 3))
+    for b in range(T_cw.shape[0]):
+        _pose_planes(T_cw, b, intrinsics, p, centers)
+        for m in range(points.shape[0]):
+            out[b, m] = _in_view(p, points[m, 0], points[m, 1], points[m, 2])
+
+
 @_compiled()
 def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays, centers, pose_out, lm_out,
               origins, directions, tfar, n_fov):  # fmt: skip
@@ -65,42 +113,17 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays,
     one = np.float32(1.0)
     zero = np.float32(0.0)
     tiny = np.float32(1e-30)
-    fx, fy, px, py, width, height = (
-        intrinsics[0],
-        intrinsics[1],
-        intrinsics[2],
-        intrinsics[3],
-        intrinsics[4],
-        intrinsics[5],
-    )
     p = np.empty((4, 4))
     for b in range(T_cw.shape[0]):
-        for i in range(3):
-            centers[b, i] = -(
-                T_cw[b, 0, i] * T_cw[b, 0, 3] + T_cw[b, 1, i] * T_cw[b, 1, 3] + T_cw[b, 2, i] * T_cw[b, 2, 3]
-            )
+        _pose_planes(T_cw, b, intrinsics, p, centers)
         cx, cy, cz = centers[b, 0], centers[b, 1], centers[b, 2]
-        for i in range(3):
-            r1, r2, r3 = T_cw[b, 0, i], T_cw[b, 1, i], T_cw[b, 2, i]
-            p[0, i] = fx * r1 + px * r3
-            p[1, i] = (width - px) * r3 - fx * r1
-            p[2, i] = fy * r2 + py * r3
-            p[3, i] = (height - py) * r3 - fy * r2
-        for j in range(4):
-            p[j, 3] = -(p[j, 0] * cx + p[j, 1] * cy + p[j, 2] * cz)
         ex = np.float32((cx - frame[0]) / frame[3])
         ey = np.float32((cy - frame[1]) / frame[3])
         ez = np.float32((cz - frame[2]) / frame[3])
         count = 0
         for m in range(l0, l1):
             x, y, z = points[m, 0], points[m, 1], points[m, 2]
-            if p[0, 0] * x + p[0, 1] * y + p[0, 2] * z + p[0, 3] < 0.0:
-                continue
-            if p[1, 0] * x + p[1, 1] * y + p[1, 2] * z + p[1, 3] < 0.0:
-                continue
-            if p[2, 0] * x + p[2, 1] * y + p[2, 2] * z + p[2, 3] < 0.0:
-                continue
-            if p[3, 0] * x + p[3, 1] * y + p[3, 2] * z + p[3, 3] < 0.0:
+            if not _in_view(p, x, y, z):
                 continue
             ox, oy, oz = x - cx, y - cy, z - cz
             if ox * ox + oy * oy + oz * oz == 0.0:  # at the optical centre (d² = 0): no bearing, not in view
@@ -226,7 +249,7 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
             d = math.sqrt(d2)
             for h in range(n_lamps):
                 along = vx * lamp_axes[b, h, 0] + vy * lamp_axes[b, h, 1] + vz * lamp_axes[b, h, 2]
-                if along >= lamp_cos[h] * d:
+                if lamp_cos[h] <= -1.0 or along >= lamp_cos[h] * d:  # θ = π: every direction
                     lit = True
                     energy += lamp_intensity[h] * cos_view / d2
         weight = 0.0

@@ -180,6 +180,8 @@ def spot_cone(points: np.ndarray, positions: np.ndarray, axes: np.ndarray, cos_h
     """
     v = points - positions
     norm = np.sqrt(np.einsum("ij,ij->i", v, v))
+    if cos_half_angle <= -1.0:  # θ = π lights every direction (exactly antiparallel points would round either way)
+        return norm > 0
     cos = np.einsum("ij,ij->i", v, np.broadcast_to(axes, v.shape))
     return (norm > 0) & (cos >= cos_half_angle * norm)
 

@@ -40,7 +40,7 @@ import numpy as np
 
 from lidia_core import kernels
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import Camera, as_finite_array, camera_centers, frozen, validate_poses_T_cw
+from lidia_core.geometry import Camera, as_finite_array, frozen, validate_poses_T_cw
 from lidia_core.information import (
     check_metric,
     check_perturbation,
@@ -151,19 +151,18 @@ def _min_over_planes(S: np.ndarray) -> np.ndarray:
 
 
 def fov_mask(points: np.ndarray, T_cw: np.ndarray, camera: Camera) -> np.ndarray:
-    """P_FoV of eq. (20) for each pose, in float64 (exact up to rounding at the image border).
+    """P_FoV of eq. (20) for each pose, in float64, with the very arithmetic :func:`score` uses
+    (:func:`lidia_core.kernels.fov_mask`), so the two agree on points on the image border.
 
     points  : (L, 3) float64, world
     T_cw    : (B, 4, 4) float64
     returns : (B, L) bool; a landmark at the camera centre itself counts as inside (callers drop d = 0)
     """
-    normals = fov_normals(T_cw, camera)  # (B, 4, 3)
-    C = camera_centers(T_cw)
-    planes = np.concatenate([normals, -np.einsum("bki,bi->bk", normals, C)[..., None]], axis=2)
-    planes = np.ascontiguousarray(planes.transpose(1, 0, 2)).reshape(-1, 4)  # (4B, 4), plane-major
-    Xh = np.concatenate([points, np.ones((points.shape[0], 1))], axis=1)
-    S = (planes @ Xh.T).reshape(4, T_cw.shape[0], points.shape[0])
-    return _min_over_planes(S) >= 0
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    T_cw = np.ascontiguousarray(T_cw, dtype=np.float64)
+    out = np.empty((T_cw.shape[0], points.shape[0]), dtype=bool)
+    kernels.fov_mask(points, T_cw, camera.intrinsics, out)
+    return out
 
 
 def fov_mask_relative32(offsets32: np.ndarray, T_cw: np.ndarray, camera: Camera) -> np.ndarray:
@@ -199,6 +198,8 @@ class _Job:
     world_detectability: np.ndarray | None = None
     #: (L,) float64: ‖X‖² of each landmark (the trace under the world perturbation)
     sq_norms: np.ndarray | None = None
+    #: σ⁻² (infinite when σ² underflows)
+    inv_sigma2: float = 1.0
     #: fx, fy, cx, cy, width, height of the camera, (6,) float64
     intrinsics: np.ndarray = field(default_factory=lambda: np.zeros(6))
     #: the scene's normalised frame (its centre and diameter), (4,) float64
@@ -214,6 +215,12 @@ class _Job:
     #: logistic_coefficients of the graded model's two curves
     detect_curve: np.ndarray = field(default_factory=lambda: np.zeros(0))
     view_curve: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def _inv_square(sigma: float) -> float:
+    """σ⁻² in floating point, inf where σ² underflows (as NumPy's division on the other path gives)."""
+    with np.errstate(over="ignore", divide="ignore"):
+        return float(np.float64(1.0) / np.float64(sigma) ** 2)
 
 
 def _is_headlamp(light: Light) -> bool:
@@ -272,6 +279,13 @@ def _chunk_plan(
     return [(b, b + 1, l0, min(l0 + size, n_landmarks)) for b in range(n_poses) for l0 in range(0, n_landmarks, size)]
 
 
+def _in_cone(along: np.ndarray, d: np.ndarray, cos_half_angle: float) -> np.ndarray:
+    """Eq. (23) from ``along = (X − P)·a`` and ``d = ‖X − P‖``: ``along ≥ cos θ · d``; every point when θ = π."""
+    if cos_half_angle <= -1.0:
+        return np.ones(along.shape, dtype=bool)
+    return along >= cos_half_angle * d
+
+
 def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     if job.fused:
         return _score_chunk_fused(job, T_cw, prepared)
@@ -313,10 +327,10 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
             if job.graded is None:  # binary LIDIA needs only the pairs no light reaches yet
                 pending = np.flatnonzero(~lit)
                 along = np.einsum("ij,ij->i", v[pending], np.take(directions, geo_pose[pending], axis=0))
-                lit[pending[along >= light.cos_half_angle * np.sqrt(d2[pending])]] = True
+                lit[pending[_in_cone(along, np.sqrt(d2[pending]), light.cos_half_angle)]] = True
             else:
-                inside = np.einsum("ij,ij->i", v, np.take(directions, geo_pose, axis=0))
-                inside = inside >= light.cos_half_angle * np.sqrt(d2)
+                along = np.einsum("ij,ij->i", v, np.take(directions, geo_pose, axis=0))
+                inside = _in_cone(along, np.sqrt(d2), light.cos_half_angle)
                 lit |= inside
                 irradiance += np.where(inside, light.intensity * cos_view / d2, 0.0)
             continue
@@ -396,13 +410,18 @@ def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int) -> list[dict
         return [_fused_task(job, T[a:b], l0, l1) for a, b, l0, l1 in plan]
     results: list[dict | None] = [None] * len(plan)
     taken = itertools.count()  # next() on it is atomic under the GIL
+    failed = []  # set by the first chunk that raises: the others stop taking work
 
     def work() -> None:
         for i in iter(taken.__next__, None):
-            if i >= len(plan):
+            if i >= len(plan) or failed:
                 return
             a, b, l0, l1 = plan[i]
-            results[i] = _fused_task(job, T[a:b], l0, l1)
+            try:
+                results[i] = _fused_task(job, T[a:b], l0, l1)
+            except BaseException:
+                failed.append(i)
+                raise
 
     helpers = [thread_pool().submit(work) for _ in range(min(workers, len(plan)) - 1)]
     try:
@@ -438,7 +457,7 @@ def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     graded = job.graded is not None
     kernels.accumulate(
         k, hit, occluded is not None, pose_idx, lm_idx, job.points, centers, job.sq_norms,
-        job.perturbation == "world", 1.0 / job.sigma**2, job.lit_world, lamp_axes, job.lamp_cos,
+        job.perturbation == "world", job.inv_sigma2, job.lit_world, lamp_axes, job.lamp_cos,
         job.lamp_intensity, graded, job.normals if graded else _EMPTY_VECTORS,
         job.world_irradiance if graded else _EMPTY, job.world_detectability if graded else _EMPTY,
         job.detect_curve, job.view_curve, full, sums, fims, n_geo, n_lidia, selected,
@@ -555,6 +574,7 @@ def score(
         world_irradiance=table.ravel() if table is not None else None,
         world_detectability=detectability(table, graded).ravel() if table is not None else None,
         sq_norms=landmarks.sq_norms,
+        inv_sigma2=_inv_square(landmarks.sigma),
         intrinsics=camera.intrinsics,
         frame=scene.frame if scene is not None else _NO_FRAME,
         eps32=np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0.0),

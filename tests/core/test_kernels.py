@@ -220,3 +220,84 @@ def test_concurrent_calls_sharing_the_pool_give_the_sequential_results(demo):
             np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
         assert all(np.array_equal(x, y) for x, y in zip(a.lidia_ids, b.lidia_ids))
         assert a.n_geo.sum() > 0
+
+
+@pytest.mark.parametrize("use_kernels", [True, False])
+def test_a_180_degree_headlamp_lights_the_landmark_straight_behind_it(use_kernels, monkeypatch):
+    # θ = π lights every direction; a landmark exactly opposite the axis sits on the rounding edge of
+    # along ≥ cos θ · d, and must not depend on how the dot product rounds.
+    monkeypatch.setattr(quality, "USE_KERNELS", use_kernels)
+    rng = np.random.default_rng(11)
+    centers = rng.normal(size=(400, 3)) * 7.0
+    T = look_at_T_cw(centers, rng.normal(size=(400, 3)))
+    axis_world = -T[:, 2, :3]  # the lamp points backwards; each pose's landmark lies on its optical axis
+    backwards = Spotlight.from_degrees((0, 0, 0), (0, 0, -1), 180.0, frame="camera")
+    for b in range(0, 400, 40):
+        landmark = LandmarkMap((centers[b] - 3.7 * axis_world[b])[None])
+        r = score(landmark, None, CAMERA, T[b : b + 1], [backwards])
+        assert (r.n_geo[0], r.n_lidia[0]) == (1, 1)
+
+
+def test_a_180_degree_world_spotlight_lights_every_unoccluded_landmark():
+    from lidia_core.lights import spot_cone
+
+    rng = np.random.default_rng(5)
+    position, axis = np.array([0.3, -0.2, 0.1]), np.array([0.0, 0.0, 1.0])
+    points = position - rng.uniform(0.1, 9.0, size=(5000, 1)) * axis  # straight behind it
+    assert spot_cone(points, position, axis, Spotlight.from_degrees(position, axis, 180.0).cos_half_angle).all()
+
+
+@pytest.mark.parametrize("use_kernels", [True, False])
+def test_a_tiny_sigma_gives_infinite_information_on_both_paths(use_kernels, monkeypatch):
+    monkeypatch.setattr(quality, "USE_KERNELS", use_kernels)
+    T = look_at_T_cw([[0.0, 0.0, -5.0]], [0.0, 0.0, 0.0])
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        r = score(LandmarkMap(np.array([[0.1, 0.1, 1.0]]), sigma=1e-170), None, CAMERA, T, [])
+    assert r.n_geo[0] == 1 and np.isinf(r.fif[0])
+
+
+def test_fov_mask_and_score_agree_on_the_image_border():
+    # Landmarks placed on the border of each pose's image: the two must count the same ones in view.
+    rng = np.random.default_rng(2)
+    T = random_poses(60, seed=9)
+    C = camera_centers(T)
+    u = np.where(rng.random(60) < 0.5, 0.0, float(CAMERA.width))
+    v = rng.uniform(0.0, CAMERA.height, 60)
+    rays_c = np.stack([(u - CAMERA.cx) / CAMERA.fx, (v - CAMERA.cy) / CAMERA.fy, np.ones(60)], axis=1)
+    points = C + np.einsum("bji,bj->bi", T[:, :3, :3], rays_c * rng.uniform(2.0, 9.0, (60, 1)))
+    landmarks = LandmarkMap(points)
+    r = score(landmarks, None, CAMERA, T, [])
+    np.testing.assert_array_equal(r.n_fov, fov_mask(landmarks.points, T, CAMERA).sum(axis=1))
+
+
+def test_a_failing_chunk_stops_the_others_taking_work(demo, monkeypatch):
+    calls = []
+    real = quality._fused_task
+
+    def first_fails(job, T_cw, l0, l1):
+        calls.append(l0)
+        if len(calls) == 1:
+            raise RuntimeError("chunk failed")
+        return real(job, T_cw, l0, l1)
+
+    monkeypatch.setattr(quality, "_fused_task", first_fails)
+    T = random_poses(200, seed=1)
+    with pytest.raises(RuntimeError, match="chunk failed"):
+        score(demo.landmarks, demo.scene, demo.camera, T, [SUN], chunk_pairs=3000)
+    n_chunks = len(quality._chunk_plan(200, len(demo.landmarks), 3000, quality.MIN_TASK_PAIRS, 4))
+    assert n_chunks > 100 and len(calls) <= 4  # the chunks already taken, not every chunk
+
+
+def test_read_only_and_fortran_ordered_poses_compile_nothing_new(demo):
+    from lidia_core import kernels
+    from lidia_core.quality import compile_kernels
+
+    compile_kernels()
+    score(demo.landmarks, demo.scene, demo.camera, demo_ring(3), [SUN])
+    before = {name: len(getattr(kernels, name).signatures) for name in ("fov_pairs", "first_bad_pose")}
+    T = demo_ring(3)
+    read_only = T.copy()
+    read_only.setflags(write=False)
+    for poses in (read_only, np.asfortranarray(T)):
+        score(demo.landmarks, demo.scene, demo.camera, poses, [SUN])
+    assert {name: len(getattr(kernels, name).signatures) for name in before} == before
