@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -79,6 +80,14 @@ class LandmarkMap:
 
     @cached_property
     def derived(self) -> dict:
-        """Per-map cache of arrays derived from the points for a given scene (e.g. its normalised float32 copy),
-        filled by the scoring code; keyed by what they depend on."""
+        """Per-map cache of values derived from the points for a given scene (e.g. its normalised float32 copy),
+        filled through :meth:`cached`; keyed by what they depend on."""
         return {}
+
+    def cached(self, key, compute: Callable[[], object]):
+        """``derived[key]``, computed by ``compute()`` the first time (concurrent first callers may both compute;
+        one result is kept)."""
+        value = self.derived.get(key)
+        if value is None:
+            value = self.derived.setdefault(key, compute())
+        return value

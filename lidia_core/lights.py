@@ -137,11 +137,7 @@ def shadow_length(points: np.ndarray | LandmarkMap, scene: Scene | None) -> floa
     """
     if isinstance(points, LandmarkMap):
         key = ("shadow_length", None if scene is None else scene.checksum)
-        length = points.derived.get(key)
-        if length is None:
-            lo, hi = points.bounds
-            length = points.derived.setdefault(key, _box_diagonal(lo, hi, scene))
-        return length
+        return points.cached(key, lambda: _box_diagonal(*points.bounds, scene))
     lo, hi = points.min(axis=0), points.max(axis=0)
     return _box_diagonal(lo, hi, scene)
 
@@ -222,11 +218,7 @@ def normalized_points(landmarks: LandmarkMap, scene: Scene | None) -> np.ndarray
     computed once per (map, mesh) and kept with the map. None without a mesh."""
     if scene is None:
         return None
-    key = ("points32", scene.checksum)
-    points32 = landmarks.derived.get(key)
-    if points32 is None:
-        points32 = landmarks.derived.setdefault(key, frozen(scene.normalized(landmarks.points)))
-    return points32
+    return landmarks.cached(("points32", scene.checksum), lambda: frozen(scene.normalized(landmarks.points)))
 
 
 def _sun_lit_map(landmarks: LandmarkMap, scene: Scene, sun: Sun, threads: int | None) -> np.ndarray:

@@ -300,13 +300,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         geo_lm, geo_pose = lm_idx, pose_idx
     X = np.take(job.points, geo_lm, axis=0)
     v = X - np.take(centers, geo_pose, axis=0)  # X − C, pair by pair
-    d2 = np.einsum("ij,ij->i", v, v)
-    # A landmark at the optical centre has no bearing: neither in view nor informative.
-    at_center = np.flatnonzero(d2 == 0)
-    if at_center.size:
-        n_fov -= np.bincount(geo_pose[at_center], minlength=n)
-        geo_lm, geo_pose = np.delete(geo_lm, at_center), np.delete(geo_pose, at_center)
-        X, v, d2 = np.delete(X, at_center, axis=0), np.delete(v, at_center, axis=0), np.delete(d2, at_center)
+    d2 = np.einsum("ij,ij->i", v, v)  # > 0: _prepare_chunk dropped the landmarks at a camera centre
     lit = np.take(job.lit_world, geo_lm)
     graded_weights = None
     if job.graded is not None:
@@ -321,7 +315,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
             irradiance = np.take(job.world_irradiance, side)
     for light in job.mounted:
         directions, positions = mounted_light_in_world(light, T_cw)
-        if isinstance(light, Spotlight) and not np.any(light.position):
+        if _is_headlamp(light):
             # A lamp at the optical centre: light → landmark is the viewing segment (free on P_geo), r = d, and
             # the face turned to the camera is turned to the lamp (cos θ_inc = cos θ_view). No ray, no temporaries.
             if job.graded is None:  # binary LIDIA needs only the pairs no light reaches yet
@@ -572,7 +566,8 @@ def score(
         normals=normals,
         graded=graded if normals is not None else None,
         world_irradiance=table.ravel() if table is not None else None,
-        world_detectability=detectability(table, graded).ravel() if table is not None else None,
+        # d(E) of the world lights alone; with camera-mounted lights E is only known per pair
+        world_detectability=detectability(table, graded).ravel() if table is not None and not mounted else _EMPTY,
         sq_norms=landmarks.sq_norms,
         inv_sigma2=_inv_square(landmarks.sigma),
         intrinsics=camera.intrinsics,
