@@ -79,6 +79,24 @@ class LandmarkMap:
         return frozen(np.einsum("ij,ij->i", self.points, self.points))
 
     @cached_property
+    def spatial_order(self) -> np.ndarray:
+        """A permutation of the landmarks along a Z-order (Morton) curve over their bounding cube, ``(L,) int64``,
+        read-only: landmarks near one another in space come near one another in it (ties keep map order).
+
+        Rays cast from consecutive landmarks are then coherent: Embree answers a pose's occlusion rays in this
+        order 1.2–1.5× faster than in an arbitrary one (``bench/bench_score.py``), with the same answers.
+        """
+        return frozen(np.argsort(morton_codes(self.points), kind="stable"))
+
+    @cached_property
+    def spatially_ordered(self) -> LandmarkMap:
+        """This map with its landmarks (points and ids) in :attr:`spatial_order`; ``self`` if already so."""
+        order = self.spatial_order
+        if np.array_equal(order, np.arange(order.size)):
+            return self
+        return LandmarkMap(points=self.points[order], ids=self.ids[order], sigma=self.sigma)
+
+    @cached_property
     def derived(self) -> dict:
         """Per-map cache of values derived from the points for a given scene (e.g. its normalised float32 copy),
         filled through :meth:`cached`; keyed by what they depend on."""
@@ -91,3 +109,33 @@ class LandmarkMap:
         if value is None:
             value = self.derived.setdefault(key, compute())
         return value
+
+
+#: Bits per axis of :func:`morton_codes` (3 × 21 = 63 bits in a uint64).
+MORTON_BITS = 21
+
+
+def _spread_bits(x: np.ndarray) -> np.ndarray:
+    """Bits 0…20 of each uint64 moved to bits 0, 3, 6, …, 60."""
+    x = x & np.uint64(0x1FFFFF)
+    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):  # fmt: skip
+        x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+    return x
+
+
+def morton_codes(points: np.ndarray) -> np.ndarray:
+    """Z-order (Morton) codes of points quantised on a 2²¹-cell grid over their bounding cube.
+
+    points  : (L, 3) float64, finite
+    returns : (L,) uint64; bits 3k, 3k + 1, 3k + 2 hold bit k of the x, y, z cell indices
+    """
+    lo = points.min(axis=0)
+    extent = float(np.max(points.max(axis=0) - lo))
+    scale = ((1 << MORTON_BITS) - 1) / extent if extent > 0 else 0.0
+    cells = np.clip(np.floor((points - lo) * scale), 0, (1 << MORTON_BITS) - 1).astype(np.uint64)
+    return (
+        _spread_bits(cells[:, 0])
+        | (_spread_bits(cells[:, 1]) << np.uint64(1))
+        | (_spread_bits(cells[:, 2]) << np.uint64(2))
+    )

@@ -244,13 +244,20 @@ def illumination_mask(
     """
     if light.frame != "world":
         raise InvalidInput("light.frame", "a camera-mounted light has no pose-independent mask")
-    points = landmarks.points
+    # Cast in the map's spatial order (coherent rays), answer in map order.
+    ordered = landmarks.spatially_ordered
+    points = ordered.points
     if isinstance(light, Sun) and scene is not None:
-        mask = _sun_lit_map(landmarks, scene, light, threads)
+        lit = _sun_lit_map(ordered, scene, light, threads)
     elif isinstance(light, Sun):
-        mask = sun_lit(points, light.direction, scene, shadow_length(landmarks, scene), threads=threads)
+        lit = sun_lit(points, light.direction, scene, shadow_length(ordered, scene), threads=threads)
     else:
-        mask = spot_lit(points, light.position, light.direction, light.cos_half_angle, scene, threads=threads)
+        lit = spot_lit(points, light.position, light.direction, light.cos_half_angle, scene, threads=threads)
+    if ordered is landmarks:
+        mask = lit
+    else:
+        mask = np.empty_like(lit)
+        mask[landmarks.spatial_order] = lit
     mask.setflags(write=False)
     return mask
 

@@ -374,9 +374,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         lidia = summed_fim_by_pose(X[lidia_sel], C[lidia_sel], geo_pose[lidia_sel], n, job.sigma, job.perturbation)
         if graded_weights is not None:
             graded = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation, graded_weights)
-    ids = None
-    if job.include_ids:
-        ids = np.split(job.ids[geo_lm[lidia_sel]], np.cumsum(n_lidia)[:-1])
+    index = geo_lm[lidia_sel] if job.include_ids else None  # P_LIDIA, pose-major, indices into job.points
     return {
         "lidia": lidia,
         "fif": fif,
@@ -384,7 +382,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         "n_fov": n_fov,
         "n_geo": n_geo,
         "n_lidia": n_lidia,
-        "ids": ids,
+        "index": index,
         "n_rays": n_rays,
     }
 
@@ -458,9 +456,7 @@ def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     )  # fmt: skip
     if full:
         sums = fims
-    ids = None
-    if job.include_ids:
-        ids = np.split(job.ids[lm_idx[selected]], np.cumsum(n_lidia)[:-1])
+    index = lm_idx[selected] if job.include_ids else None  # P_LIDIA, pose-major, indices into job.points
     return {
         "fif": sums[0],
         "lidia": sums[1],
@@ -468,7 +464,7 @@ def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         "n_fov": n_fov,
         "n_geo": n_geo,
         "n_lidia": n_lidia,
-        "ids": ids,
+        "index": index,
         "n_rays": k if occluded is not None else 0,
     }
 
@@ -543,20 +539,25 @@ def score(
         raise InvalidInput("graded", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
     mounted = tuple(light for light in lights if light.frame == "camera")
     lamps = tuple(light for light in mounted if _is_headlamp(light))
+    # The work runs over the landmarks in spatial order (coherent rays: Embree answers them faster); the
+    # masks, which may come from a cache, and the normals are in map order, and are permuted alike.
+    ordered = landmarks.spatially_ordered
+    order = None if ordered is landmarks else landmarks.spatial_order
     world_masks = _world_masks(landmarks, scene, world_lights, light_masks)
+    if order is not None:
+        world_masks = tuple(np.take(mask, order) for mask in world_masks)
+        normals = None if normals is None else np.take(normals, order, axis=0)
     lit_world = np.zeros(len(landmarks), dtype=bool)
     for mask in world_masks:
         lit_world |= mask
-    table = (
-        world_irradiance_table(world_lights, world_masks, landmarks.points, normals) if normals is not None else None
-    )
+    table = world_irradiance_table(world_lights, world_masks, ordered.points, normals) if normals is not None else None
     job = _Job(
-        points=landmarks.points,
-        ids=landmarks.ids,
+        points=ordered.points,
+        ids=ordered.ids,
         sigma=landmarks.sigma,
         scene=scene,
         camera=camera,
-        points32=normalized_points(landmarks, scene),
+        points32=normalized_points(ordered, scene),
         lit_world=lit_world,
         mounted=mounted,
         shadow_len=shadow_length(landmarks, scene),
@@ -568,7 +569,7 @@ def score(
         world_irradiance=table.ravel() if table is not None else None,
         # d(E) of the world lights alone; with camera-mounted lights E is only known per pair
         world_detectability=detectability(table, graded).ravel() if table is not None and not mounted else _EMPTY,
-        sq_norms=landmarks.sq_norms,
+        sq_norms=ordered.sq_norms,
         inv_sigma2=_inv_square(landmarks.sigma),
         intrinsics=camera.intrinsics,
         frame=scene.frame if scene is not None else _NO_FRAME,
@@ -610,19 +611,15 @@ def score(
     keys = ("fif", "lidia", "graded", "n_fov", "n_geo", "n_lidia")
     if len(parts) == 1:  # one chunk holds every pose and landmark: its sums are the results
         sums = parts[0][2]
-        ids = [[chunk] for chunk in sums["ids"]] if include_landmark_ids else None
     else:
         shape = (B,) if metric == "trace" else (B, 6, 6)
         sums = {key: np.zeros(shape) if key[0] != "n" else np.zeros(B, dtype=np.int64) for key in keys}
-        ids = [[] for _ in range(B)] if include_landmark_ids else None
         for a, b, part in parts:
             for key in keys:
                 if part[key] is not None:
                     sums[key][a:b] += part[key]
-            if ids is not None:
-                for i, chunk_ids in enumerate(part["ids"]):
-                    ids[a + i].append(chunk_ids)
     n_rays = sum(part["n_rays"] for _, _, part in parts)
+    lidia_ids = _ids_by_pose(landmarks, order, parts, sums["n_lidia"]) if include_landmark_ids else None
 
     def quality(key: str) -> np.ndarray:
         return sums[key] if metric == "trace" else fim_metric(sums[key], metric)
@@ -634,12 +631,30 @@ def score(
         n_fov=sums["n_fov"],
         n_geo=sums["n_geo"],
         n_lidia=sums["n_lidia"],
-        lidia_ids=None if ids is None else [np.concatenate(p) if p else np.zeros(0, np.int64) for p in ids],
+        lidia_ids=lidia_ids,
         metric=metric,
         perturbation=perturbation,
         occlusion_modelled=scene is not None,
         n_rays=int(n_rays),
     )
+
+
+def _ids_by_pose(landmarks: LandmarkMap, order: np.ndarray | None, parts: list, n_lidia: np.ndarray) -> list:
+    """The ids of each pose's P_LIDIA in map order, from the chunks' indices into the spatially ordered map
+    (pose-major within each chunk).
+
+    order   : (L,) int64, the map index of each ordered landmark, or None when the map is already ordered
+    n_lidia : (B,) int64, |P_LIDIA| per pose
+    returns : B arrays of int64 ids
+    """
+    if not parts:  # no poses
+        return []
+    poses = np.concatenate([np.repeat(np.arange(a, b), part["n_lidia"]) for a, b, part in parts])
+    index = np.concatenate([part["index"] for _, _, part in parts])
+    if order is not None:
+        index = order[index]
+    index = index[np.lexsort((index, poses))]
+    return np.split(landmarks.ids[index], np.cumsum(n_lidia)[:-1])
 
 
 def compile_kernels() -> None:

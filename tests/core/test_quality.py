@@ -323,3 +323,49 @@ def test_one_map_scored_against_two_meshes_keeps_each_meshs_answer(square_camera
         assert r.fif[0] == fresh.fif[0]
     assert shared.bounds.tolist() == [points.min(axis=0).tolist(), points.max(axis=0).tolist()]
     np.testing.assert_allclose(shared.sq_norms, (points**2).sum(axis=1), rtol=1e-15)
+
+
+@pytest.mark.parametrize("metric", ["trace", "logdet"])
+def test_score_does_not_depend_on_the_maps_order(box_world, metric):
+    # score() works in the map's spatial order; a shuffled map must give the same sets, the same qualities up
+    # to the order of floating-point sums, and each pose's ids in the order of its own map.
+    from lidia_core import illumination_mask
+
+    landmarks, scene, camera, T = box_world
+    lights = [Sun((0.4, -0.3, -1.0)), Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 25.0, frame="camera")]
+    shuffle = np.random.default_rng(11).permutation(len(landmarks))
+    shuffled = LandmarkMap(points=landmarks.points[shuffle], ids=landmarks.ids[shuffle], sigma=landmarks.sigma)
+    assert not np.array_equal(landmarks.spatial_order, np.arange(len(landmarks)))
+    np.testing.assert_array_equal(illumination_mask(shuffled, scene, lights[0]),
+                                  illumination_mask(landmarks, scene, lights[0])[shuffle])  # fmt: skip
+    a = score(landmarks, scene, camera, T, lights, metric=metric, include_landmark_ids=True)
+    b = score(shuffled, scene, camera, T, lights, metric=metric, include_landmark_ids=True, chunk_pairs=300)
+    for name in ("n_fov", "n_geo", "n_lidia"):
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
+    for name in ("lidia", "fif"):
+        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-10)
+    assert a.n_rays == b.n_rays
+    for ids_a, ids_b in zip(a.lidia_ids, b.lidia_ids):
+        assert ids_a.size > 0 and set(ids_a.tolist()) == set(ids_b.tolist())
+        for ids, m in ((ids_a, landmarks), (ids_b, shuffled)):
+            position = {int(i): k for k, i in enumerate(m.ids)}
+            assert np.all(np.diff([position[int(i)] for i in ids]) > 0)  # map order
+
+
+@pytest.mark.parametrize("offset_lamp", [False, True], ids=["compiled path", "numpy path"])
+def test_graded_score_does_not_depend_on_the_maps_order(offset_lamp):
+    # The normals (and the graded tables built from them) must follow the landmarks into spatial order; a lamp
+    # beside the lens takes the NumPy path.
+    from lidia_core.demo import demo_map, demo_ring
+
+    stored = demo_map()
+    landmarks, T = stored.landmarks, demo_ring(4)
+    lamp_at = (0.3, 0.0, 0.0) if offset_lamp else (0.0, 0.0, 0.0)
+    lights = [Sun((-0.6, -0.3, -0.7)), Spotlight.from_degrees(lamp_at, (0, 0, 1), 20.0, frame="camera", intensity=9)]
+    shuffle = np.random.default_rng(12).permutation(len(landmarks))
+    shuffled = LandmarkMap(points=landmarks.points[shuffle], ids=landmarks.ids[shuffle], sigma=landmarks.sigma)
+    a = score(landmarks, stored.scene, stored.camera, T, lights, normals=stored.normals)
+    b = score(shuffled, stored.scene, stored.camera, T, lights, normals=stored.normals[shuffle])
+    np.testing.assert_array_equal(b.n_lidia, a.n_lidia)
+    np.testing.assert_allclose(b.graded, a.graded, rtol=1e-10)
+    assert np.all(a.graded > 0) and np.any(a.graded < a.fif)

@@ -1,0 +1,59 @@
+"""The landmark map's spatial order: a Z-order curve, checked against a bit-by-bit transcription."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lidia_core import LandmarkMap
+from lidia_core.landmarks import MORTON_BITS, morton_codes
+
+
+def interleaved(cells: np.ndarray) -> int:
+    """The Morton code of one (3,) integer cell, bit by bit: bit k of axis a goes to bit 3k + a."""
+    code = 0
+    for k in range(MORTON_BITS):
+        for axis in range(3):
+            code |= ((int(cells[axis]) >> k) & 1) << (3 * k + axis)
+    return code
+
+
+def test_morton_codes_interleave_the_cell_bits():
+    rng = np.random.default_rng(0)
+    top = (1 << MORTON_BITS) - 1
+    cells = rng.integers(0, top + 1, size=(200, 3))
+    cells[:2] = [[0, 0, 0], [top, top, top]]  # the bounding cube's corners pin the grid: cell = point
+    codes = morton_codes(cells.astype(np.float64))
+    assert codes.dtype == np.uint64
+    assert [int(c) for c in codes] == [interleaved(c) for c in cells]
+
+
+def test_morton_codes_of_one_repeated_point_are_zero():
+    assert not np.any(morton_codes(np.tile([1.5, -2.0, 3.0], (4, 1))))
+
+
+def test_spatial_order_is_a_permutation_that_keeps_neighbours_together():
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-10.0, 10.0, size=(5000, 3))
+    landmarks = LandmarkMap(points=points, ids=rng.permutation(5000) + 7)
+    order = landmarks.spatial_order
+    np.testing.assert_array_equal(np.sort(order), np.arange(5000))
+    step = lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).mean()  # noqa: E731
+    # Uniform random points are on average ~10 m apart in map order; a Z-curve steps a fraction of that.
+    assert step(points[order]) < 0.2 * step(points)
+    ordered = landmarks.spatially_ordered
+    np.testing.assert_array_equal(ordered.points, points[order])
+    np.testing.assert_array_equal(ordered.ids, landmarks.ids[order])
+    assert ordered.sigma == landmarks.sigma
+    assert ordered.spatially_ordered is ordered
+
+
+def test_a_map_already_in_spatial_order_is_its_own_ordered_map():
+    landmarks = LandmarkMap(points=np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 1.0]]))
+    assert landmarks.spatially_ordered is landmarks
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_tiny_maps_have_a_spatial_order(n):
+    landmarks = LandmarkMap(points=np.arange(3.0 * n).reshape(n, 3))
+    np.testing.assert_array_equal(np.sort(landmarks.spatial_order), np.arange(n))
