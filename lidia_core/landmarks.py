@@ -96,6 +96,12 @@ class LandmarkMap:
             return self
         return LandmarkMap(points=self.points[order], ids=self.ids[order], sigma=self.sigma)
 
+    @property
+    def nbytes(self) -> int:
+        """Approximate memory of the map once scored against a mesh: its points and ids, its spatially ordered copy
+        (points, ids, ‖X‖², float32 normalised points) and the permutation: about 92 bytes a landmark."""
+        return len(self) * (2 * (24 + 8) + 8 + 12 + 8)
+
     @cached_property
     def derived(self) -> dict:
         """Per-map cache of values derived from the points for a given scene (e.g. its normalised float32 copy),

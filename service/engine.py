@@ -101,7 +101,7 @@ class LRUCache:
 
 
 def _map_nbytes(stored: StoredMap) -> int:
-    n = stored.landmarks.points.nbytes * 2 + stored.landmarks.ids.nbytes
+    n = stored.landmarks.nbytes
     if stored.scene is not None:
         n += stored.scene.nbytes
     if stored.normals is not None:

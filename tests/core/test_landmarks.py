@@ -57,3 +57,19 @@ def test_a_map_already_in_spatial_order_is_its_own_ordered_map():
 def test_tiny_maps_have_a_spatial_order(n):
     landmarks = LandmarkMap(points=np.arange(3.0 * n).reshape(n, 3))
     np.testing.assert_array_equal(np.sort(landmarks.spatial_order), np.arange(n))
+
+
+def test_nbytes_counts_what_scoring_keeps_with_the_map():
+    from lidia_core import Camera, Scene, Sun, look_at_T_cw, score
+    from lidia_core.lights import normalized_points
+
+    rng = np.random.default_rng(2)
+    landmarks = LandmarkMap(points=rng.uniform(-1.0, 1.0, size=(3000, 3)))
+    scene = Scene(np.array([[-5.0, -5, -2], [5, -5, -2], [0, 5, -2]]), np.array([[0, 1, 2]]))
+    camera = Camera(200.0, 200.0, 100.0, 100.0, 200, 200)
+    score(landmarks, scene, camera, look_at_T_cw([[0.0, 0.0, 6.0]], [0.0, 0.0, 0.0]), [Sun((0.0, 0.0, -1.0))])
+    ordered = landmarks.spatially_ordered
+    held = [landmarks.points, landmarks.ids, landmarks.spatial_order, ordered.points, ordered.ids, ordered.sq_norms,
+            normalized_points(ordered, scene)]  # fmt: skip
+    assert ordered is not landmarks and ordered.derived  # the ordered copy carries the float32 points
+    assert landmarks.nbytes == pytest.approx(sum(a.nbytes for a in held), rel=0.05)
