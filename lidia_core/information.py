@@ -24,6 +24,15 @@ Metrics of a summed FIM: ``trace`` (the paper's, additive over landmarks), ``log
 fewer than three landmarks, or of landmarks on one line through the camera, is rank-deficient: ``logdet`` is
 then −inf and ``min_eig`` is 0. Rank deficiency is declared when the smallest eigenvalue is at most 1e-10 of
 the largest.
+
+Moving the lever arms' origin from 0 to a point c maps ``A`` to ``A·N`` with ``N = [[I, [c]×], [0, I]]``
+(det N = 1), so the FIM about c is ``Nᵀ F N``: the same rank and log-determinant, other eigenvalues. Summed about
+the origin, a map a kilometre from it has entries of order ‖X‖² ≈ 1e6 beside ones of order 1, and float64
+loses the log-determinant (it came out −inf). So the full 6 × 6 sums are formed about each pose's camera centre
+(``p = X − C``, the expression of the camera perturbation), where they are well conditioned; ``logdet`` and the
+rank test are taken there, and ``min_eig`` of the world perturbation, which does depend on the origin, from
+``N⁻ᵀ F_C N⁻¹`` (:func:`fim_metric` with ``centers``). The trace needs no such care (it is a sum of per-landmark
+closed forms).
 """
 
 from __future__ import annotations
@@ -168,18 +177,45 @@ def summed_fim_by_pose(
     return out
 
 
-def fim_metric(fim: np.ndarray, metric: str) -> np.ndarray:
+def shift_lever_arms(fim: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """Summed FIMs with lever arms ``p − shift`` re-expressed with lever arms ``p``: ``N⁻ᵀ F N⁻¹`` with
+    ``N⁻¹ = [[I, −[shift]×], [0, I]]`` (the inverse of the change of origin in the module's docstring).
+
+    fim     : (B, 6, 6) float64, summed about ``shift``; shift : (B, 3) or (3,) float64
+    returns : (B, 6, 6) float64, symmetric
+    """
+    shift = np.broadcast_to(shift, (fim.shape[0], 3))
+    n_inv = np.zeros((fim.shape[0], 6, 6))
+    n_inv[:, np.arange(6), np.arange(6)] = 1.0
+    x, y, z = shift[:, 0], shift[:, 1], shift[:, 2]
+    # −[s]× in the translation rows, rotation columns
+    n_inv[:, 0, 4], n_inv[:, 0, 5] = z, -y
+    n_inv[:, 1, 3], n_inv[:, 1, 5] = -z, x
+    n_inv[:, 2, 3], n_inv[:, 2, 4] = y, -x
+    out = np.einsum("bki,bkl,blj->bij", n_inv, fim, n_inv)
+    return (out + out.transpose(0, 2, 1)) / 2.0
+
+
+def fim_metric(fim: np.ndarray, metric: str, centers: np.ndarray | None = None) -> np.ndarray:
     """Scalar metric of summed FIMs.
 
     fim     : (B, 6, 6) float64, symmetric
+    centers : (B, 3) or (3,) float64: ``fim`` is summed about these points (lever arms ``X − C``) and the metric
+              is wanted for lever arms ``X`` (the world perturbation); None: the metric of ``fim`` itself.
+              ``logdet`` and the rank test do not depend on it; ``min_eig`` does
     returns : (B,) float64; rank-deficient sums give −inf (logdet) or 0 (min_eig)
     """
     if metric == "trace":
+        if centers is not None:
+            fim = shift_lever_arms(fim, centers)
         return np.trace(fim, axis1=1, axis2=2)
     eig = np.linalg.eigvalsh(fim) if fim.shape[0] else np.zeros((0, 6))
     top = np.maximum(eig[:, -1], 0.0)
     deficient = eig[:, 0] <= RANK_TOLERANCE * top
     if metric == "min_eig":
+        if centers is not None and fim.shape[0]:
+            # Far from the origin the world FIM is ill-conditioned: its smallest eigenvalue can round below 0.
+            eig = np.maximum(np.linalg.eigvalsh(shift_lever_arms(fim, centers)), 0.0)
         return np.where(deficient, 0.0, eig[:, 0])
     with np.errstate(divide="ignore", invalid="ignore"):
         logdet = np.sum(np.log(np.where(deficient[:, None], 1.0, eig)), axis=1)

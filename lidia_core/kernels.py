@@ -211,7 +211,9 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
                   stored, ``2l + 1`` flipped); detect_table : (2L,) float64, its detectability (used when
                   no headlamp adds to it); detect_curve, view_curve : (4,) float64, see :func:`_curve`
     full        : sum the 6 × 6 FIMs into ``fims`` (3, B, 6, 6), else their traces into ``sums`` (3, B); the
-                  three rows are FIF (P_geo), LIDIA (P_LIDIA) and graded; both are added to
+                  three rows are FIF (P_geo), LIDIA (P_LIDIA) and graded; both are added to. The FIMs are
+                  summed about each pose's camera centre (lever arm X − C) under either perturbation:
+                  :func:`lidia_core.information.fim_metric` takes them back to the world origin
     n_geo, n_lidia : (B,) int64, added to
     selected    : (N,) bool, out: whether each pair is in P_LIDIA (for the landmark ids)
     """
@@ -228,10 +230,7 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
         d2 = vx * vx + vy * vy + vz * vz
         info = 0.0
         if full:
-            if world_perturbation:
-                _pair_fim(F, x, y, z, vx, vy, vz, d2, inv_sigma2)
-            else:
-                _pair_fim(F, vx, vy, vz, vx, vy, vz, d2, inv_sigma2)
+            _pair_fim(F, vx, vy, vz, vx, vy, vz, d2, inv_sigma2)
         elif world_perturbation:
             pu = x * vx + y * vy + z * vz
             info = ((pu * pu / d2 + sq_norms[m] + 2.0) / d2) * inv_sigma2

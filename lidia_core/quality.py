@@ -40,7 +40,7 @@ import numpy as np
 
 from lidia_core import kernels
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import Camera, as_finite_array, frozen, validate_poses_T_cw
+from lidia_core.geometry import Camera, as_finite_array, camera_centers, frozen, validate_poses_T_cw
 from lidia_core.information import (
     check_metric,
     check_perturbation,
@@ -373,11 +373,12 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         if graded_weights is not None:
             graded = np.bincount(geo_pose, weights=info * graded_weights, minlength=n)
     else:
+        # Summed about each camera centre (lever arms X − C; see lidia_core.information), both perturbations.
         C = X - v
-        fif = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation)
-        lidia = summed_fim_by_pose(X[lidia_sel], C[lidia_sel], geo_pose[lidia_sel], n, job.sigma, job.perturbation)
+        fif = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, "camera")
+        lidia = summed_fim_by_pose(X[lidia_sel], C[lidia_sel], geo_pose[lidia_sel], n, job.sigma, "camera")
         if graded_weights is not None:
-            graded = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, job.perturbation, graded_weights)
+            graded = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, "camera", graded_weights)
     index = geo_lm[lidia_sel] if job.include_ids else None  # P_LIDIA, pose-major, indices into job.points
     return {
         "lidia": lidia,
@@ -625,8 +626,11 @@ def score(
     n_rays = sum(part["n_rays"] for _, _, part in parts)
     lidia_ids = _ids_by_pose(landmarks, order, parts, sums["n_lidia"]) if include_landmark_ids else None
 
+    # The 6 × 6 sums are about each camera centre; the world perturbation's are about the world origin.
+    about = camera_centers(T) if metric != "trace" and perturbation == "world" else None
+
     def quality(key: str) -> np.ndarray:
-        return sums[key] if metric == "trace" else fim_metric(sums[key], metric)
+        return sums[key] if metric == "trace" else fim_metric(sums[key], metric, about)
 
     return ScoreResult(
         lidia=quality("lidia"),

@@ -194,7 +194,9 @@ def best_view(
     if metric == "trace":
         info = pair_trace(Xg, C, landmarks.sigma, perturbation)[:, None]
     else:
-        info = pair_fim(Xg, C, landmarks.sigma, perturbation).reshape(-1, 36)
+        # About the position (lever arms X − C), well conditioned wherever the world origin is; to_metric
+        # takes the world perturbation's back to the origin (see lidia_core.information).
+        info = pair_fim(Xg, C, landmarks.sigma, "camera").reshape(-1, 36)
     length = shadow_length(landmarks, scene)
     offsets = Xg - C  # (G, 3) float64, camera → landmark
     use_graded = normals is not None
@@ -287,8 +289,10 @@ def best_view(
             graded_raw[span] = graded_part
         n_rays += cast
 
+    about = C if perturbation == "world" else None
+
     def to_metric(raw):
-        return raw[:, 0] if metric == "trace" else fim_metric(raw.reshape(-1, 6, 6), metric)
+        return raw[:, 0] if metric == "trace" else fim_metric(raw.reshape(-1, 6, 6), metric, about)
 
     fif_q, lidia_q = to_metric(fif_raw), to_metric(lidia_raw)
     graded_q = to_metric(graded_raw) if use_graded else None
@@ -312,7 +316,7 @@ def best_view(
             exact = in_view(T, mask, True)[1] @ info
         else:
             exact = mask.astype(np.float64) @ info
-        quality = float(exact[0, 0]) if metric == "trace" else float(fim_metric(exact.reshape(1, 6, 6), metric)[0])
+        quality = float(exact[0, 0]) if metric == "trace" else float(to_metric(exact)[0])
         best[name] = ViewChoice(
             T_cw=T_all[k],
             direction=dirs[k // roll_list.shape[0]],

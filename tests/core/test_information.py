@@ -23,8 +23,8 @@ import trimesh
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from lidia_core import Camera, LandmarkMap, Scene, score
-from lidia_core.geometry import look_at_T_cw
+from lidia_core import Camera, LandmarkMap, Scene, Sun, score
+from lidia_core.geometry import camera_centers, look_at_T_cw
 from lidia_core.information import fim_metric, pair_fim, pair_trace, sum_by_pose, summed_fim_by_pose
 
 SIGMAS = (1.0, 0.01, 3e-3, 2.5)
@@ -578,3 +578,37 @@ def test_world_trace_changes_and_camera_trace_does_not_for_a_fixed_translation()
     camera = [_score_translated(v, "trace", "camera").fif for v in (np.zeros(3), a)]
     assert np.all(np.abs(world[1] - world[0]) > 1e-3 * world[0])
     np.testing.assert_allclose(camera[1], camera[0], rtol=1e-9)
+
+
+@pytest.mark.parametrize("offset", [1e3, 1e4, 5e6])
+def test_logdet_holds_far_from_the_world_origin(offset):
+    # A map in a UTM-like frame (5e6 m is a northing): summed about the origin, the world FIM has entries of
+    # order ‖X‖² beside ones of order 1 and its log-determinant was lost (−inf from 1 km). It is origin-invariant.
+    a = np.array([offset, -0.5 * offset, 0.1 * offset])
+    for perturbation in ("world", "camera"):
+        base = _score_translated(np.zeros(3), "logdet", perturbation)
+        moved = _score_translated(a, "logdet", perturbation)
+        np.testing.assert_array_equal(moved.n_geo, base.n_geo)
+        np.testing.assert_allclose(moved.fif, base.fif, rtol=0, atol=1e-6)
+
+
+def test_min_eig_of_the_world_perturbation_is_that_of_the_summed_world_fims():
+    # min_eig does depend on the origin under the world perturbation: compare with the literal sum of eq. (14)
+    # FIMs (lever arm X) over the visible set, 30 m from the origin (well conditioned enough for float64).
+    a = np.array([30.0, -20.0, 10.0])
+    V, Fc, P, T = _box_scene()
+    r = _score_translated(a, "min_eig", "world")
+    visible = _score_translated(a, "trace", "camera")
+    np.testing.assert_array_equal(r.n_geo, visible.n_geo)
+    shift = np.eye(4)
+    shift[:3, 3] = -a
+    lm = LandmarkMap(P + a, sigma=SIGMA)
+    ids = score(lm, Scene(V + a, Fc), CAMERA, T @ shift, [Sun((0.0, 0.0, -1.0))], include_landmark_ids=True,
+                light_masks=lambda light: np.ones(len(lm), bool)).lidia_ids  # fmt: skip
+    centers = camera_centers(T @ shift)
+    for b in range(T.shape[0]):
+        X = lm.points[ids[b]]
+        F = sum(paper_fim(T[b] @ shift, x, SIGMA)[0] for x in X)
+        expected = np.linalg.eigvalsh(F)[0]
+        assert np.linalg.norm(centers[b]) > 30.0
+        np.testing.assert_allclose(r.fif[b], expected, rtol=1e-6)

@@ -129,3 +129,19 @@ def test_best_view_graded_equals_score_of_every_orientation(mounted):
     again = score(stored.landmarks, stored.scene, stored.camera, best.T_cw, lights, normals=stored.normals)
     assert again.graded[0] == pytest.approx(best.quality, rel=1e-6)
     assert best.quality == pytest.approx(ref.graded.max(), rel=1e-6)
+
+
+def test_best_view_logdet_is_unchanged_far_from_the_world_origin(demo):
+    # logdet does not depend on where the world origin is; summed about the origin it was −inf from 1 km out.
+    from lidia_core import LandmarkMap
+
+    a = np.array([2.0e3, -1.5e3, 40.0])
+    moved_map = LandmarkMap(demo.landmarks.points + a, sigma=demo.landmarks.sigma)
+    moved_scene = Scene(demo.scene.vertices + a, demo.scene.faces)
+    position = np.array([9.0, -6.0, 3.0])
+    lights = [Sun((-0.6, 0.5, -0.4))]
+    base = best_view(demo.landmarks, demo.scene, demo.camera, position, lights, n_directions=60, metric="logdet")
+    moved = best_view(moved_map, moved_scene, demo.camera, position + a, lights, n_directions=60, metric="logdet")
+    assert np.isfinite(base.lidia).sum() > 30
+    np.testing.assert_allclose(moved.lidia, base.lidia, rtol=0, atol=1e-6)
+    assert moved.best["lidia"].quality == pytest.approx(base.best["lidia"].quality, abs=1e-6)
