@@ -42,6 +42,12 @@ class LandmarkMap:
                     np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw)) and np.all(raw == np.round(raw))
                 ):
                     raise InvalidInput("landmarks.ids", "ids must be integers")
+            limit = float(np.iinfo(np.int64).max)
+            if raw.size and (
+                (np.issubdtype(raw.dtype, np.unsignedinteger) and int(raw.max()) > np.iinfo(np.int64).max)
+                or (np.issubdtype(raw.dtype, np.floating) and not np.all(np.abs(raw) < limit))
+            ):
+                raise InvalidInput("landmarks.ids", "ids must fit in a signed 64-bit integer")
             ids = raw.astype(np.int64)
             if np.unique(ids).size != ids.size:
                 raise InvalidInput("landmarks.ids", "ids must be unique")
@@ -136,10 +142,12 @@ def morton_codes(points: np.ndarray) -> np.ndarray:
     points  : (L, 3) float64, finite
     returns : (L,) uint64; bits 3k, 3k + 1, 3k + 2 hold bit k of the x, y, z cell indices
     """
-    lo = points.min(axis=0)
-    extent = float(np.max(points.max(axis=0) - lo))
-    scale = ((1 << MORTON_BITS) - 1) / extent if extent > 0 else 0.0
-    cells = np.clip(np.floor((points - lo) * scale), 0, (1 << MORTON_BITS) - 1).astype(np.uint64)
+    top = (1 << MORTON_BITS) - 1
+    with np.errstate(invalid="ignore", over="ignore"):
+        span = points - points.min(axis=0)  # inf for spans beyond 1.8e308: those land in the last cell
+        extent = float(np.max(span))
+        unit = span / extent if extent > 0 else np.zeros_like(span)  # in [0, 1] (a subnormal extent included)
+    cells = np.clip(np.floor(np.nan_to_num(unit, nan=1.0) * top), 0, top).astype(np.uint64)
     return (
         _spread_bits(cells[:, 0])
         | (_spread_bits(cells[:, 1]) << np.uint64(1))

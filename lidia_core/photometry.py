@@ -40,10 +40,27 @@ class GradedParams:
     def __post_init__(self) -> None:
         for name in ("irradiance_threshold", "irradiance_width", "view_threshold", "view_width"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and np.isfinite(value)):
+            number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+            if not (number and np.isfinite(value)):
                 raise InvalidInput(f"graded.{name}", f"must be a finite number, got {value!r}")
         if self.irradiance_width <= 0 or self.view_width <= 0:
             raise InvalidInput("graded", "widths must be positive")
+
+
+def unit_normals(normals, n_landmarks: int) -> np.ndarray:
+    """The landmarks' surface normals, checked and scaled to unit length.
+
+    normals : (L, 3) float64, finite, none of length below 1e-12 (a zero normal has no side to face a light)
+    returns : (L, 3) float64 unit; raises InvalidInput naming ``normals`` otherwise
+    """
+    from lidia_core.geometry import as_finite_array
+
+    normals = as_finite_array(normals, "normals", (n_landmarks, 3))
+    norms = np.linalg.norm(normals, axis=1)
+    short = np.flatnonzero(~(norms >= 1e-12))
+    if short.size:
+        raise InvalidInput("normals", f"{short.size} normals of zero length (the first at index {short[0]})")
+    return normals / norms[:, None]
 
 
 def logistic_coefficients(centre: float, width: float, top: float | None) -> np.ndarray:

@@ -40,7 +40,7 @@ import numpy as np
 
 from lidia_core import kernels
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import Camera, as_finite_array, camera_centers, frozen, validate_poses_T_cw
+from lidia_core.geometry import Camera, camera_centers, frozen, validate_poses_T_cw
 from lidia_core.information import (
     check_metric,
     check_perturbation,
@@ -66,6 +66,7 @@ from lidia_core.photometry import (
     detectability,
     facing_light,
     irradiance_from_facing,
+    unit_normals,
     view_coefficients,
     view_weight,
     world_irradiance_table,
@@ -479,9 +480,15 @@ def _world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: Mas
     out = []
     for light in lights:
         if light.frame == "world":
-            mask = masks(light) if masks is not None else illumination_mask(landmarks, scene, light)
-            if mask.shape != (len(landmarks),) or mask.dtype != bool:
-                raise InvalidInput("light_masks", f"mask of shape {mask.shape} does not fit the map")
+            if masks is None:
+                out.append(illumination_mask(landmarks, scene, light))
+                continue
+            mask = masks(light)
+            if not isinstance(mask, np.ndarray) or mask.dtype != bool:
+                kind = f"dtype {mask.dtype}" if isinstance(mask, np.ndarray) else type(mask).__name__
+                raise InvalidInput("light_masks", f"a mask must be a numpy bool array, got {kind}")
+            if mask.shape != (len(landmarks),):
+                raise InvalidInput("light_masks", f"mask of shape {mask.shape} for a map of {len(landmarks)} landmarks")
             out.append(mask)
     return tuple(out)
 
@@ -533,10 +540,11 @@ def score(
     lights = check_lights(lights)
     metric = check_metric(metric)
     perturbation = check_perturbation(perturbation)
+    if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
+        raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
     world_lights = tuple(light for light in lights if light.frame == "world")
     if normals is not None:
-        normals = as_finite_array(normals, "normals", (len(landmarks), 3))
-        normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+        normals = unit_normals(normals, len(landmarks))
         graded = graded or GradedParams()
         if scene is None:
             raise InvalidInput("normals", "the graded model needs the map's mesh")

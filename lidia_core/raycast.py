@@ -100,11 +100,15 @@ def blas_single_threaded(fn: Callable) -> Callable:
 
 
 def clean_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
-    """Validate a triangle mesh and drop its degenerate faces.
+    """Validate a triangle mesh, drop its degenerate faces and the vertices no remaining face uses.
+
+    A face whose area is below 1e-12 of the squared extent of the faces of non-zero area is a sliver or a repeated
+    vertex: it blocks nothing. Vertices are kept only where a remaining face uses them, so that a stray vertex
+    (unreferenced, or only on a dropped face) sets neither the scene's size nor its surface epsilon.
 
     vertices : (V, 3) float64, finite
     faces    : (F, 3) int, indices into vertices
-    returns  : vertices (V, 3) float64, faces (F', 3) int64 with F' >= 1 non-degenerate faces
+    returns  : vertices (V', 3) float64 (those used, in their order), faces (F', 3) int64 into them, F' >= 1
     """
     vertices = as_finite_array(vertices, "mesh.vertices", (None, 3))
     faces_raw = np.asarray(faces)
@@ -119,13 +123,16 @@ def clean_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
         raise InvalidInput("mesh.faces", "face index out of range")
     tri = vertices[faces]
     doubled_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    extent = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
-    # A face whose area is below 1e-12 of the squared extent is a sliver or a repeated vertex: it blocks nothing.
+    spanned = vertices[faces[doubled_area > 0]].reshape(-1, 3)
+    if spanned.shape[0] == 0:
+        raise InvalidInput("mesh", "the mesh has no non-degenerate faces")
+    extent = float(np.linalg.norm(spanned.max(axis=0) - spanned.min(axis=0)))
     keep = doubled_area > 2e-12 * extent**2
     faces = faces[keep]
     if faces.shape[0] == 0:
         raise InvalidInput("mesh", "the mesh has no non-degenerate faces")
-    return vertices, faces
+    used, faces = np.unique(faces, return_inverse=True)
+    return vertices[used], faces.reshape(-1, 3).astype(np.int64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,7 +163,11 @@ class Scene:
         eps = self.surface_epsilon
         if eps is None:
             eps = SURFACE_EPSILON_REL * diameter
-        elif isinstance(eps, bool) or not isinstance(eps, (int, float)) or not (np.isfinite(eps) and eps >= 0):
+        elif (
+            isinstance(eps, bool)
+            or not isinstance(eps, (int, float, np.integer, np.floating))
+            or not (np.isfinite(eps) and eps >= 0)
+        ):
             raise InvalidInput("surface_epsilon", f"must be a non-negative number of metres, got {eps!r}")
         object.__setattr__(self, "vertices", frozen(vertices))
         object.__setattr__(self, "faces", frozen(faces))

@@ -27,6 +27,7 @@ from lidia_core.photometry import (
     detectability,
     facing_light,
     irradiance_from_facing,
+    unit_normals,
     view_weight,
     world_irradiance_table,
 )
@@ -178,6 +179,13 @@ def best_view(
     roll_list = default_rolls(camera) if rolls is None else as_finite_array(rolls, "rolls", (None,))
     if roll_list.shape[0] == 0:
         raise InvalidInput("rolls", "need at least one roll")
+    if normals is not None:
+        if scene is None:
+            raise InvalidInput("normals", "the graded model needs the map's mesh")
+        normals = unit_normals(normals, len(landmarks))
+        graded = graded or GradedParams()
+    elif graded is not None:
+        raise InvalidInput("graded", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
 
     points = landmarks.points
     v = points - C
@@ -201,12 +209,8 @@ def best_view(
     offsets = Xg - C  # (G, 3) float64, camera → landmark
     use_graded = normals is not None
     if use_graded:
-        if scene is None:
-            raise InvalidInput("normals", "the graded model needs the map's mesh")
-        normals = as_finite_array(normals, "normals", (len(landmarks), 3))
-        graded = graded or GradedParams()
         # At one position the world lights' irradiance and the view angle of each landmark are fixed.
-        n_g = normals[g] / np.linalg.norm(normals[g], axis=1, keepdims=True)
+        n_g = normals[g]
         nv = np.einsum("ij,ij->i", n_g, offsets)  # > 0: the camera sees the back of the surface
         back = nv > 0
         view_g = view_weight(np.abs(nv) / np.linalg.norm(offsets, axis=1), graded)

@@ -163,3 +163,11 @@ def test_mounted_light_weights_as_its_world_fixed_equivalent(mounted, with_sun):
                       world + [_fixed_in_world(mounted, T[b])], normals=stored.normals)  # fmt: skip
         assert both.graded[b] == pytest.approx(fixed.graded[0], rel=1e-9, abs=1e-12)
         assert both.lidia[b] == pytest.approx(fixed.lidia[0], rel=1e-12)
+
+
+def test_graded_params_take_numpy_numbers_and_refuse_bools():
+    params = GradedParams(irradiance_threshold=np.float32(0.5), view_width=np.float64(0.05))
+    assert params.irradiance_threshold == pytest.approx(0.5)
+    with pytest.raises(InvalidInput) as err:
+        GradedParams(view_threshold=True)
+    assert err.value.field == "graded.view_threshold"

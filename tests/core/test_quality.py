@@ -369,3 +369,45 @@ def test_graded_score_does_not_depend_on_the_maps_order(offset_lamp):
     np.testing.assert_array_equal(b.n_lidia, a.n_lidia)
     np.testing.assert_allclose(b.graded, a.graded, rtol=1e-10)
     assert np.all(a.graded > 0) and np.any(a.graded < a.fif)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"normals": np.zeros((25, 3))}, "normals"),  # zero length: no side to face a light
+        ({"normals": np.full((25, 3), np.nan)}, "normals"),
+        ({"normals": np.ones((24, 3))}, "normals"),
+        ({"graded": "default"}, "graded"),  # the graded model without normals
+        ({"light_masks": lambda light: None}, "light_masks"),
+        ({"light_masks": lambda light: np.ones(25, np.uint8)}, "light_masks"),
+        ({"light_masks": lambda light: np.ones(24, bool)}, "light_masks"),
+        ({"chunk_pairs": 0}, "chunk_pairs"),
+        ({"chunk_pairs": 2.5}, "chunk_pairs"),
+    ],
+)
+def test_score_with_a_mesh_bad_input_raises_invalid_input(kwargs, field, cube_scene, cube_faces, square_camera):
+    from lidia_core.photometry import GradedParams
+
+    if kwargs.get("graded") == "default":
+        kwargs = {"graded": GradedParams()}
+    T = look_at_T_cw([[0.0, 0.0, 4.0]], [0.0, 0.0, 0.0])
+    with pytest.raises(InvalidInput) as err:
+        score(lm(cube_faces["+z"]), cube_scene, square_camera, T, [Sun((0.0, 0.0, -1.0))], **kwargs)
+    assert err.value.field == field
+
+
+def test_score_of_a_map_with_a_subnormal_extent_warns_nothing(square_camera):
+    # The spatial order's grid over a map 1e-310 m across must neither overflow nor warn (warnings are errors
+    # in this suite).
+    points = np.array([[0.0, 0.0, 3.0], [1e-310, 0.0, 3.0], [0.0, 2e-310, 3.0]])
+    result = score(lm(points), None, square_camera, IDENTITY, [Sun((0.0, 0.0, 1.0))])
+    assert result.n_fov[0] == 3
+
+
+@pytest.mark.parametrize(
+    "ids", [np.array([2**64 - 1, 5], dtype=np.uint64), np.array([1e19, 0.0]), np.array([1e30, 2e30])]
+)
+def test_ids_that_do_not_fit_int64_raise_invalid_input(ids):
+    with pytest.raises(InvalidInput) as err:
+        LandmarkMap(np.zeros((2, 3)), ids=ids)
+    assert err.value.field == "landmarks.ids" and "64-bit" in str(err.value)

@@ -71,6 +71,24 @@ def test_raycast_many_bodies_and_degenerate_faces_are_handled():
     assert scene.occluded_segments(starts, ends).tolist() == [True, False, False]
 
 
+@pytest.mark.parametrize("stray", ["unreferenced", "on a degenerate face"])
+def test_a_stray_vertex_sets_neither_the_scene_size_nor_its_epsilon(stray):
+    # A 10 cm thick wall, a landmark 5 cm behind it: with the epsilon sized by a vertex 5 km away (0.5 m) the wall
+    # stopped occluding; and the degenerate-face threshold grew with it, dropping small real faces.
+    wall = trimesh.creation.box(extents=(0.1, 4.0, 4.0))
+    tiny = trimesh.creation.box(extents=(1e-4, 1e-4, 1e-4))  # faces of 1e-8 m²: real, if small
+    tiny.apply_translation((0.0, 1.0, 1.0))
+    mesh = trimesh.util.concatenate([wall, tiny])
+    vertices = np.vstack([mesh.vertices, [[5000.0, 0.0, 0.0]]])
+    far = len(vertices) - 1
+    faces = mesh.faces if stray == "unreferenced" else np.vstack([mesh.faces, [[0, 0, far]]])
+    clean, dirty = Scene(mesh.vertices, mesh.faces), Scene(vertices, faces)
+    assert dirty.diameter == clean.diameter and dirty.surface_epsilon == clean.surface_epsilon
+    assert dirty.n_faces == len(mesh.faces) and dirty.checksum == clean.checksum
+    start, end = np.array([[-0.1, 0.0, 0.0]]), np.array([[3.0, 0.0, 0.0]])
+    assert dirty.occluded_segments(start, end).tolist() == [True]
+
+
 def test_raycast_far_from_origin_is_as_precise_as_near_it(wall_scene):
     rng = np.random.default_rng(2)
     starts = rng.uniform(-4, 4, size=(2000, 3))
@@ -120,3 +138,8 @@ def test_raycast_bad_mesh_raises_invalid_input(vertices, faces, field):
     with pytest.raises(InvalidInput) as err:
         Scene(vertices, faces)
     assert err.value.field == field
+
+
+def test_surface_epsilon_takes_numpy_numbers(wall_scene):
+    scene = Scene(wall_scene.vertices, wall_scene.faces, np.float32(0.01))
+    assert scene.surface_epsilon == pytest.approx(0.01)

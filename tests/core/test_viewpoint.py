@@ -145,3 +145,19 @@ def test_best_view_logdet_is_unchanged_far_from_the_world_origin(demo):
     assert np.isfinite(base.lidia).sum() > 30
     np.testing.assert_allclose(moved.lidia, base.lidia, rtol=0, atol=1e-6)
     assert moved.best["lidia"].quality == pytest.approx(base.best["lidia"].quality, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [({"normals": "zeros"}, "normals"), ({"graded": "default"}, "graded")],
+)
+def test_best_view_graded_bad_input_raises_invalid_input(demo, kwargs, field):
+    from lidia_core.photometry import GradedParams
+
+    if kwargs.get("normals") == "zeros":
+        kwargs = {"normals": np.zeros((len(demo.landmarks), 3))}
+    if kwargs.get("graded") == "default":
+        kwargs = {"graded": GradedParams()}
+    with pytest.raises(InvalidInput) as err:
+        best_view(demo.landmarks, demo.scene, demo.camera, [12.0, 0.0, 2.0], [Sun((0, 0, -1))], **kwargs)
+    assert err.value.field == field
