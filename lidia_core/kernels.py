@@ -90,9 +90,9 @@ def fov_mask(points, T_cw, intrinsics, out):
 
 
 @_compiled()
-def fov_pairs(points, l0, l1, step, T_cw, intrinsics, frame, points32, eps, with_rays, centers, pose_out, lm_out,
+def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays, centers, pose_out, lm_out,
               origins, directions, tfar, n_fov):  # fmt: skip
-    """P_FoV pairs of poses × landmarks ``l0:l1:step``, in pose-major order, and their occlusion rays.
+    """P_FoV pairs of poses × landmarks ``l0:l1``, in pose-major order, and their occlusion rays.
 
     The field of view is the four half-spaces ``n_k·(X − C) ≥ 0`` of :func:`lidia_core.quality.fov_normals`
     (u ≥ 0, u ≤ W, v ≥ 0, v ≤ H multiplied through by the depth).
@@ -104,7 +104,7 @@ def fov_pairs(points, l0, l1, step, T_cw, intrinsics, frame, points32, eps, with
     eps         : float32, the surface epsilon in the normalised frame (skipped at the landmark end)
     with_rays   : whether to write origins, directions and tfar (no scene: nothing to cast)
     centers     : (B, 3) float64, out: the camera centres ``C = −R_cwᵀ t_cw`` (a landmark at a centre is dropped)
-    pose_out, lm_out : (N,) int64, out: the pairs' pose (0…B−1) and landmark (of l0:l1:step) indices
+    pose_out, lm_out : (N,) int64, out: the pairs' pose (0…B−1) and landmark (l0…l1−1) indices
     origins, directions : (N, 3) float32, out; tfar : (N,) float32, out (as :meth:`Scene.segment_rays`)
     n_fov       : (B,) int64, out: |P_FoV| of each pose within the chunk
     returns     : the number of pairs written
@@ -121,7 +121,7 @@ def fov_pairs(points, l0, l1, step, T_cw, intrinsics, frame, points32, eps, with
         ey = np.float32((cy - frame[1]) / frame[3])
         ez = np.float32((cz - frame[2]) / frame[3])
         count = 0
-        for m in range(l0, l1, step):
+        for m in range(l0, l1):
             x, y, z = points[m, 0], points[m, 1], points[m, 2]
             if not _in_view(p, x, y, z):
                 continue

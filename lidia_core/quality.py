@@ -233,14 +233,14 @@ _NO_RAYS = np.zeros((0, 3), dtype=np.float32)
 _NO_POINTS32 = frozen(_NO_RAYS)  # read-only, as a map's normalised points are (one compiled signature)
 
 
-def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, step: int = 1, here: bool = False):
-    """The field-of-view pairs of a chunk (poses T_cw, landmarks l0:l1:step), their occlusion query already
-    running on the pool (``here``: already answered, on this thread).
+def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, here: bool = False):
+    """The field-of-view pairs of a chunk (poses T_cw, landmarks l0:l1), their occlusion query already running
+    on the pool (``here``: already answered, on this thread).
 
     Pairs come pose-major, as ``np.nonzero(fov_mask(...))`` gives them; a landmark at a camera centre is dropped.
     """
     n = T_cw.shape[0]
-    size = n * len(range(l0, l1, step))
+    size = n * (l1 - l0)
     pose_idx, lm_idx = np.empty(size, np.int64), np.empty(size, np.int64)
     centers, n_fov = np.empty((n, 3)), np.empty(n, np.int64)
     scene = job.scene
@@ -250,7 +250,7 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, step: int = 1,
     else:
         origins = directions = _NO_RAYS
         tfar, points32 = _NO_RAYS[:, 0], _NO_POINTS32
-    k = kernels.fov_pairs(job.points, l0, l1, step, T_cw, job.intrinsics, job.frame, points32, job.eps32,
+    k = kernels.fov_pairs(job.points, l0, l1, T_cw, job.intrinsics, job.frame, points32, job.eps32,
                           scene is not None, centers, pose_idx, lm_idx, origins, directions, tfar, n_fov)  # fmt: skip
     if scene is None:
         occluded = None
@@ -264,24 +264,22 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, step: int = 1,
 
 def _chunk_plan(
     n_poses: int, n_landmarks: int, chunk_pairs: int, min_pairs: int = MIN_CHUNK_PAIRS, parts: int = 4
-) -> list[tuple[int, int, int, int, int]]:
-    """Chunks ``(pose a, pose b, landmark l0, landmark l1, step)`` of at most ``chunk_pairs`` pairs each: poses
-    a:b against landmarks l0:l1:step.
+) -> list[tuple[int, int, int, int]]:
+    """Chunks ``(pose a, pose b, landmark l0, landmark l1)`` of at most ``chunk_pairs`` pairs each.
 
     Work of ``k · min_pairs`` pairs or more is cut into at least ``min(k, parts)`` chunks, so that the pipeline
     (or the pool) has something to overlap even for one pose against a large map; chunks span whole poses when
-    a pose fits. A pose split over n chunks gives chunk c the landmarks c, c + n, c + 2n, …: each chunk then
-    spans the whole (spatially ordered) map, so the chunks see about as many landmarks in view, and take about as
-    long, as one another (contiguous ranges of a spatially ordered map are regions, some in view, some not).
+    a pose fits. A pose split over several chunks gives each a contiguous range of the spatially ordered map: a
+    region of the object. The ranges may differ in how much of them is in view, but each core then walks only
+    its region's part of Embree's tree, and that is faster (measured) than balanced, interleaved ranges.
     """
     total = n_poses * n_landmarks
     n_chunks = max(1, -(-total // max(1, int(chunk_pairs))), min(parts, total // min_pairs))
     size = max(1, -(-total // n_chunks))  # chunks of equal size, so that the pool's threads finish together
     if size >= n_landmarks:
         per = size // n_landmarks
-        return [(a, min(a + per, n_poses), 0, n_landmarks, 1) for a in range(0, n_poses, per)]
-    n_parts = -(-n_landmarks // size)
-    return [(b, b + 1, c, n_landmarks, n_parts) for b in range(n_poses) for c in range(n_parts)]
+        return [(a, min(a + per, n_poses), 0, n_landmarks) for a in range(0, n_poses, per)]
+    return [(b, b + 1, l0, min(l0 + size, n_landmarks)) for b in range(n_poses) for l0 in range(0, n_landmarks, size)]
 
 
 def _in_cone(along: np.ndarray, d: np.ndarray, cos_half_angle: float) -> np.ndarray:
@@ -405,7 +403,7 @@ def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int) -> list[dict
     """:func:`_fused_task` for every chunk of ``plan``, on the calling thread and ``workers − 1`` pool threads,
     each taking the next chunk not yet taken; results in plan order."""
     if len(plan) == 1 or workers == 1:
-        return [_fused_task(job, T[a:b], l0, l1, step) for a, b, l0, l1, step in plan]
+        return [_fused_task(job, T[a:b], l0, l1) for a, b, l0, l1 in plan]
     results: list[dict | None] = [None] * len(plan)
     taken = itertools.count()  # next() on it is atomic under the GIL
     failed = []  # set by the first chunk that raises: the others stop taking work
@@ -414,9 +412,9 @@ def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int) -> list[dict
         for i in iter(taken.__next__, None):
             if i >= len(plan) or failed:
                 return
-            a, b, l0, l1, step = plan[i]
+            a, b, l0, l1 = plan[i]
             try:
-                results[i] = _fused_task(job, T[a:b], l0, l1, step)
+                results[i] = _fused_task(job, T[a:b], l0, l1)
             except BaseException:
                 failed.append(i)
                 raise
@@ -431,9 +429,9 @@ def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int) -> list[dict
     return results
 
 
-def _fused_task(job: _Job, T_cw: np.ndarray, l0: int, l1: int, step: int) -> dict:
+def _fused_task(job: _Job, T_cw: np.ndarray, l0: int, l1: int) -> dict:
     """One chunk of the fused path, start to end, on the thread that runs it."""
-    return _score_chunk_fused(job, T_cw, _prepare_chunk(job, T_cw, l0, l1, step, here=True))
+    return _score_chunk_fused(job, T_cw, _prepare_chunk(job, T_cw, l0, l1, here=True))
 
 
 def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
@@ -614,8 +612,8 @@ def score(
         def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
             parts.append((a, b, _score_chunk(job, T_chunk, prepared)))
 
-        for a, b, l0, l1, step in _chunk_plan(B, len(landmarks), chunk_pairs):
-            in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1, step)))
+        for a, b, l0, l1 in _chunk_plan(B, len(landmarks), chunk_pairs):
+            in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
             if len(in_flight) > PIPELINE_DEPTH:
                 finish(*in_flight.popleft())
         while in_flight:

@@ -39,7 +39,7 @@ def run_fov_pairs(points, T, scene=None):
     frame = np.append(scene.center, scene.diameter) if scene is not None else np.array([0.0, 0, 0, 1])
     p32 = frozen(scene.normalized(points)) if scene is not None else frozen(np.zeros((0, 3), np.float32))
     eps = np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0)
-    k = fov_pairs(points, 0, points.shape[0], 1, T, intrinsics, frame, p32, eps, scene is not None, centers, pose,
+    k = fov_pairs(points, 0, points.shape[0], T, intrinsics, frame, p32, eps, scene is not None, centers, pose,
                   lm_idx, o, d, tfar, n_fov)  # fmt: skip
     np.testing.assert_allclose(centers, camera_centers(T), rtol=0, atol=1e-12)
     return pose[:k], lm_idx[:k], n_fov, (o[:k], d[:k], tfar[:k])
@@ -274,11 +274,11 @@ def test_a_failing_chunk_stops_the_others_taking_work(demo, monkeypatch):
     calls = []
     real = quality._fused_task
 
-    def first_fails(job, T_cw, l0, l1, step):
+    def first_fails(job, T_cw, l0, l1):
         calls.append(l0)
         if len(calls) == 1:
             raise RuntimeError("chunk failed")
-        return real(job, T_cw, l0, l1, step)
+        return real(job, T_cw, l0, l1)
 
     monkeypatch.setattr(quality, "_fused_task", first_fails)
     T = random_poses(200, seed=1)
@@ -311,19 +311,7 @@ def test_read_only_and_fortran_ordered_poses_compile_nothing_new(demo):
 def test_chunk_plan_covers_every_pair_once_within_the_bound(n_poses, n_landmarks, chunk_pairs, min_pairs, parts):
     seen = np.zeros((n_poses, n_landmarks), dtype=np.int64)
     plan = quality._chunk_plan(n_poses, n_landmarks, chunk_pairs, min_pairs, parts)
-    for a, b, l0, l1, step in plan:
-        assert (b - a) * len(range(l0, l1, step)) <= chunk_pairs
-        seen[a:b, l0:l1:step] += 1
+    for a, b, l0, l1 in plan:
+        assert (b - a) * (l1 - l0) <= chunk_pairs
+        seen[a:b, l0:l1] += 1
     np.testing.assert_array_equal(seen, 1)
-
-
-def test_one_pose_split_over_the_cores_gives_each_chunk_a_like_share_of_the_view(demo):
-    # A spatially ordered map cut into contiguous ranges gives one chunk the near side and another the far side;
-    # strided chunks each see about the same number of landmarks in view.
-    T = random_poses(5, seed=4)
-    landmarks = demo.landmarks.spatially_ordered
-    plan = quality._chunk_plan(1, len(landmarks), 1 << 18, 1 << 10, 2)
-    assert [chunk[2:] for chunk in plan] == [(0, len(landmarks), 2), (1, len(landmarks), 2)]
-    in_view = fov_mask(landmarks.points, T, CAMERA)
-    even, odd = in_view[:, 0::2].sum(axis=1), in_view[:, 1::2].sum(axis=1)
-    assert np.all(np.abs(even - odd) <= 0.1 * np.maximum(even, odd))
