@@ -242,24 +242,33 @@ def illumination_mask(
 
     returns : (L,) bool, read-only
     """
-    if light.frame != "world":
-        raise InvalidInput("light.frame", "a camera-mounted light has no pose-independent mask")
-    # Cast in the map's spatial order (coherent rays), answer in map order.
-    ordered = landmarks.spatially_ordered
-    points = ordered.points
-    if isinstance(light, Sun) and scene is not None:
-        lit = _sun_lit_map(ordered, scene, light, threads)
-    elif isinstance(light, Sun):
-        lit = sun_lit(points, light.direction, scene, shadow_length(ordered, scene), threads=threads)
-    else:
-        lit = spot_lit(points, light.position, light.direction, light.cos_half_angle, scene, threads=threads)
-    if ordered is landmarks:
+    lit = ordered_illumination_mask(landmarks, scene, light, threads)
+    if landmarks.spatially_ordered is landmarks:
         mask = lit
     else:
         mask = np.empty_like(lit)
         mask[landmarks.spatial_order] = lit
     mask.setflags(write=False)
     return mask
+
+
+def ordered_illumination_mask(
+    landmarks: LandmarkMap, scene: Scene | None, light: Light, threads: int | None = None
+) -> np.ndarray:
+    """:func:`illumination_mask` over ``landmarks.spatially_ordered`` (the order :func:`lidia_core.score` works
+    in), cast in that order: neighbouring landmarks one after another, coherent rays.
+
+    returns : (L,) bool, entry k for landmark ``landmarks.spatial_order[k]``
+    """
+    if light.frame != "world":
+        raise InvalidInput("light.frame", "a camera-mounted light has no pose-independent mask")
+    ordered = landmarks.spatially_ordered
+    points = ordered.points
+    if isinstance(light, Sun) and scene is not None:
+        return _sun_lit_map(ordered, scene, light, threads)
+    if isinstance(light, Sun):
+        return sun_lit(points, light.direction, scene, shadow_length(ordered, scene), threads=threads)
+    return spot_lit(points, light.position, light.direction, light.cos_half_angle, scene, threads=threads)
 
 
 def mounted_light_in_world(light: Light, T_cw: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:

@@ -58,6 +58,7 @@ from lidia_core.lights import (
     lit_by_mounted_light,
     mounted_light_in_world,
     normalized_points,
+    ordered_illumination_mask,
     shadow_length,
 )
 from lidia_core.photometry import (
@@ -473,13 +474,20 @@ def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     }
 
 
-def _world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None) -> tuple:
-    """P_illum of each world-fixed light as an ``(L,) bool`` mask; ``masks`` supplies cached ones."""
+def _world_masks(
+    landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None, ordered: bool = False
+) -> tuple:
+    """P_illum of each world-fixed light as an ``(L,) bool`` mask; ``masks`` supplies cached ones (in map order).
+
+    ordered : give the masks over ``landmarks.spatially_ordered`` instead of in map order
+    """
     out = []
+    permute = ordered and landmarks.spatially_ordered is not landmarks
     for light in lights:
         if light.frame == "world":
             if masks is None:
-                out.append(illumination_mask(landmarks, scene, light))
+                make = ordered_illumination_mask if ordered else illumination_mask
+                out.append(make(landmarks, scene, light))
                 continue
             mask = masks(light)
             if not isinstance(mask, np.ndarray) or mask.dtype != bool:
@@ -487,7 +495,7 @@ def _world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: Mas
                 raise InvalidInput("light_masks", f"a mask must be a numpy bool array, got {kind}")
             if mask.shape != (len(landmarks),):
                 raise InvalidInput("light_masks", f"mask of shape {mask.shape} for a map of {len(landmarks)} landmarks")
-            out.append(mask)
+            out.append(mask[landmarks.spatial_order] if permute else mask)
     return tuple(out)
 
 
@@ -550,14 +558,13 @@ def score(
         raise InvalidInput("graded", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
     mounted = tuple(light for light in lights if light.frame == "camera")
     lamps = tuple(light for light in mounted if _is_headlamp(light))
-    # The work runs over the landmarks in spatial order (coherent rays: Embree answers them faster); the
-    # masks, which may come from a cache, and the normals are in map order, and are permuted alike.
+    # The work runs over the landmarks in spatial order (coherent rays: Embree answers them faster); masks
+    # from a cache and the normals are in map order, and are permuted alike.
     ordered = landmarks.spatially_ordered
     order = None if ordered is landmarks else landmarks.spatial_order
-    world_masks = _world_masks(landmarks, scene, world_lights, light_masks)
-    if order is not None:
-        world_masks = tuple(np.take(mask, order) for mask in world_masks)
-        normals = None if normals is None else np.take(normals, order, axis=0)
+    world_masks = _world_masks(landmarks, scene, world_lights, light_masks, ordered=True)
+    if order is not None and normals is not None:
+        normals = normals[order]
     lit_world = np.zeros(len(landmarks), dtype=bool)
     for mask in world_masks:
         lit_world |= mask
