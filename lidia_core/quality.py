@@ -275,6 +275,8 @@ def _chunk_plan(
     its region's part of Embree's tree, and that is faster (measured) than balanced, interleaved ranges.
     """
     total = n_poses * n_landmarks
+    if n_poses and total < 2 * min_pairs and total <= chunk_pairs:  # one chunk (the general rule's answer too)
+        return [(0, n_poses, 0, n_landmarks)]
     n_chunks = max(1, -(-total // max(1, int(chunk_pairs))), min(parts, total // min_pairs))
     size = max(1, -(-total // n_chunks))  # chunks of equal size, so that the pool's threads finish together
     if size >= n_landmarks:
@@ -569,16 +571,17 @@ def score(
     for mask in world_masks:
         lit_world |= mask
     table = world_irradiance_table(world_lights, world_masks, ordered.points, normals) if normals is not None else None
+    points32, shadow_len, frame, eps32 = _scene_constants(ordered, scene)
     job = _Job(
         points=ordered.points,
         ids=ordered.ids,
         sigma=landmarks.sigma,
         scene=scene,
         camera=camera,
-        points32=normalized_points(ordered, scene),
+        points32=points32,
         lit_world=lit_world,
         mounted=mounted,
-        shadow_len=shadow_length(landmarks, scene),
+        shadow_len=shadow_len,
         metric=metric,
         perturbation=perturbation,
         include_ids=include_landmark_ids,
@@ -590,8 +593,8 @@ def score(
         sq_norms=ordered.sq_norms,
         inv_sigma2=_inv_square(landmarks.sigma),
         intrinsics=camera.intrinsics,
-        frame=scene.frame if scene is not None else _NO_FRAME,
-        eps32=np.float32(scene.surface_epsilon / scene.diameter) if scene is not None else np.float32(0.0),
+        frame=frame,
+        eps32=eps32,
         fused=USE_KERNELS and len(lamps) == len(mounted),
         lamps=lamps,
         lamp_cos=np.array([light.cos_half_angle for light in lamps], dtype=np.float64) if lamps else _EMPTY,
@@ -658,6 +661,18 @@ def score(
         occlusion_modelled=scene is not None,
         n_rays=int(n_rays),
     )
+
+
+def _scene_constants(ordered: LandmarkMap, scene: Scene | None) -> tuple:
+    """What :func:`score` needs of a (spatially ordered) map and its mesh, computed once and kept with the map:
+    the points in the mesh's float32 frame, the shadow length D_X, the frame and the epsilon in it."""
+    if scene is None:
+        return None, shadow_length(ordered, None), _NO_FRAME, np.float32(0.0)
+    return ordered.cached(
+        ("score constants", scene.checksum),
+        lambda: (normalized_points(ordered, scene), shadow_length(ordered, scene), scene.frame,
+                 np.float32(scene.surface_epsilon / scene.diameter)),
+    )  # fmt: skip
 
 
 def _ids_by_pose(landmarks: LandmarkMap, order: np.ndarray | None, parts: list, n_lidia: np.ndarray) -> list:
