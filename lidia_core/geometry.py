@@ -259,7 +259,7 @@ WORLD_UP = np.array([0.0, 0.0, 1.0])
 WORLD_UP_FALLBACK = np.array([0.0, 1.0, 0.0])
 
 
-def look_rotations(directions, rolls=None, field: str = "directions") -> np.ndarray:
+def look_rotations(directions, rolls=None) -> np.ndarray:
     """World-to-camera rotations of cameras looking along ``directions``.
 
     Roll convention: at roll 0 the image's up (the camera's -y) is the projection of world +z onto the image
@@ -268,14 +268,15 @@ def look_rotations(directions, rolls=None, field: str = "directions") -> np.ndar
 
     directions : (N, 3) float64, unit or not (normalised here), world frame
     rolls      : (N,) float64 radians, or None for 0
-    field      : the name a zero-length or non-finite direction is reported under (InvalidInput)
     returns    : (N, 3, 3) float64, rows are the camera's x, y, z axes in the world (R_cw)
     """
     f = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
     norms = np.linalg.norm(f, axis=1)
     bad = np.flatnonzero(~(np.isfinite(norms) & (norms >= 1e-12)))
     if bad.size:
-        raise InvalidInput(field, f"{bad.size} viewing directions of zero length or not finite (the first: {bad[0]})")
+        raise InvalidInput(
+            "directions", f"{bad.size} viewing directions of zero length or not finite (the first: {bad[0]})"
+        )
     f = f / norms[:, None]
     up = np.broadcast_to(WORLD_UP, f.shape).copy()
     near_pole = np.linalg.norm(np.cross(f, up), axis=1) < 1e-6
@@ -303,7 +304,12 @@ def look_poses_T_cw(position, directions, rolls=None) -> np.ndarray:
 def look_at_T_cw(positions, target) -> np.ndarray:
     """Poses of cameras at ``positions (B, 3)`` pointing at ``target (3,)``; ``(B, 4, 4) float64`` T_cw."""
     positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    R = look_rotations(np.asarray(target, dtype=np.float64) - positions, field="target")
+    offsets = np.asarray(target, dtype=np.float64) - positions
+    norms = np.linalg.norm(offsets, axis=1)
+    bad = np.flatnonzero(~(np.isfinite(norms) & (norms >= 1e-12)))
+    if bad.size:
+        raise InvalidInput("target", f"the target coincides with camera position {bad[0]} (or is not finite)")
+    R = look_rotations(offsets)
     return pose_matrix(R, -np.einsum("bij,bj->bi", R, positions))
 
 

@@ -177,6 +177,19 @@ def summed_fim_by_pose(
     return out
 
 
+def _origin_change(shift: np.ndarray, n_batch: int, sign: float) -> np.ndarray:
+    """``N = [[I, sign·[shift]×], [0, I]]`` per row of ``shift``, ``(B, 6, 6) float64``: sign +1 gives the change of
+    origin of the module's docstring, −1 its inverse."""
+    shift = np.broadcast_to(shift, (n_batch, 3)) * sign
+    n = np.zeros((n_batch, 6, 6))
+    n[:, np.arange(6), np.arange(6)] = 1.0
+    x, y, z = shift[:, 0], shift[:, 1], shift[:, 2]
+    n[:, 0, 4], n[:, 0, 5] = -z, y  # [s]× in the translation rows, rotation columns
+    n[:, 1, 3], n[:, 1, 5] = z, -x
+    n[:, 2, 3], n[:, 2, 4] = -y, x
+    return n
+
+
 def shift_lever_arms(fim: np.ndarray, shift: np.ndarray) -> np.ndarray:
     """Summed FIMs with lever arms ``p − shift`` re-expressed with lever arms ``p``: ``N⁻ᵀ F N⁻¹`` with
     ``N⁻¹ = [[I, −[shift]×], [0, I]]`` (the inverse of the change of origin in the module's docstring).
@@ -184,16 +197,19 @@ def shift_lever_arms(fim: np.ndarray, shift: np.ndarray) -> np.ndarray:
     fim     : (B, 6, 6) float64, summed about ``shift``; shift : (B, 3) or (3,) float64
     returns : (B, 6, 6) float64, symmetric
     """
-    shift = np.broadcast_to(shift, (fim.shape[0], 3))
-    n_inv = np.zeros((fim.shape[0], 6, 6))
-    n_inv[:, np.arange(6), np.arange(6)] = 1.0
-    x, y, z = shift[:, 0], shift[:, 1], shift[:, 2]
-    # −[s]× in the translation rows, rotation columns
-    n_inv[:, 0, 4], n_inv[:, 0, 5] = z, -y
-    n_inv[:, 1, 3], n_inv[:, 1, 5] = -z, x
-    n_inv[:, 2, 3], n_inv[:, 2, 4] = y, -x
+    n_inv = _origin_change(shift, fim.shape[0], -1.0)
     out = np.einsum("bki,bkl,blj->bij", n_inv, fim, n_inv)
     return (out + out.transpose(0, 2, 1)) / 2.0
+
+
+def _min_eig_about_origin(fim: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """Smallest eigenvalue of :func:`shift_lever_arms` ``(fim, shift)`` for full-rank ``fim``, as the inverse of
+    the largest eigenvalue of its inverse ``N F⁻¹ Nᵀ``: ``fim`` (summed about ``shift``) is well conditioned
+    and inverts accurately, and a largest eigenvalue is accurate relative to itself, where the smallest of the
+    ill-conditioned world FIM (a map 10 km from the origin) rounds to nothing. ``(B,) float64``."""
+    n = _origin_change(shift, fim.shape[0], 1.0)
+    inverse = np.einsum("bik,bkl,bjl->bij", n, np.linalg.inv(fim), n)
+    return 1.0 / np.linalg.eigvalsh((inverse + inverse.transpose(0, 2, 1)) / 2.0)[:, -1]
 
 
 def fim_metric(fim: np.ndarray, metric: str, centers: np.ndarray | None = None) -> np.ndarray:
@@ -213,10 +229,12 @@ def fim_metric(fim: np.ndarray, metric: str, centers: np.ndarray | None = None) 
     top = np.maximum(eig[:, -1], 0.0)
     deficient = eig[:, 0] <= RANK_TOLERANCE * top
     if metric == "min_eig":
-        if centers is not None and fim.shape[0]:
-            # Far from the origin the world FIM is ill-conditioned: its smallest eigenvalue can round below 0.
-            eig = np.maximum(np.linalg.eigvalsh(shift_lever_arms(fim, centers)), 0.0)
-        return np.where(deficient, 0.0, eig[:, 0])
+        smallest = eig[:, 0].copy()
+        full = np.flatnonzero(~deficient)
+        if centers is not None and full.size:
+            centers = np.broadcast_to(centers, (fim.shape[0], 3))
+            smallest[full] = _min_eig_about_origin(fim[full], centers[full])
+        return np.where(deficient, 0.0, smallest)
     with np.errstate(divide="ignore", invalid="ignore"):
         logdet = np.sum(np.log(np.where(deficient[:, None], 1.0, eig)), axis=1)
     return np.where(deficient, -np.inf, logdet)

@@ -365,7 +365,11 @@ def consistency(points: np.ndarray, mesh, delta: float) -> tuple[dict, np.ndarra
     import trimesh
 
     _, distance, triangle = trimesh.proximity.closest_point(mesh, points)
-    normals = np.asarray(mesh.face_normals)[triangle]
+    # The normals by our own cross product: trimesh zeroes those of faces under an absolute area of 1e-13 m²,
+    # which a small (but valid) mesh has, and a zero normal is refused by the graded model.
+    corners = np.asarray(mesh.vertices)[np.asarray(mesh.faces)[triangle]]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     figures = {
         "delta_m": float(delta),
         "share_within_delta": float(np.mean(distance <= delta)),
@@ -406,6 +410,9 @@ def build_bundle(
         n_dropped = scene.n_degenerate_dropped
         if n_dropped:
             notes.append(f"dropped {n_dropped} degenerate mesh faces")
+        n_unused = int(vertices.shape[0]) - int(scene.vertices.shape[0])
+        if n_unused:
+            notes.append(f"dropped {n_unused} mesh vertices no face uses")
         clean = trimesh.Trimesh(scene.vertices, scene.faces, process=False)
         delta = options.consistency_delta or CONSISTENCY_DELTA_REL * scene.diameter
         figures, normals = consistency(landmarks.points, clean, delta)

@@ -26,6 +26,8 @@ class LandmarkMap:
     ids: np.ndarray | None = None
     sigma: float = 1.0
     checksum: str = field(init=False)
+    #: Per-map cache of values derived from the points (for a given scene, say), filled through :meth:`cached`.
+    derived: dict = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         points = as_finite_array(self.points, "landmarks.points", (None, 3))
@@ -65,6 +67,16 @@ class LandmarkMap:
         h.update(np.ascontiguousarray(self.ids, dtype="<i8").tobytes())
         h.update(np.float64(self.sigma).astype("<f8").tobytes())
         object.__setattr__(self, "checksum", h.hexdigest())
+        object.__setattr__(self, "derived", {})
+
+    @classmethod
+    def _trusted(cls, points: np.ndarray, ids: np.ndarray, sigma: float, checksum: str) -> LandmarkMap:
+        """A map from arrays already checked (read-only, finite, unique ids): no validation, no hashing."""
+        landmarks = object.__new__(cls)
+        for name, value in (("points", points), ("ids", ids), ("sigma", sigma), ("checksum", checksum)):
+            object.__setattr__(landmarks, name, value)
+        object.__setattr__(landmarks, "derived", {})
+        return landmarks
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -79,12 +91,14 @@ class LandmarkMap:
         """Axis-aligned bounding box of the points, ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``, ``(2, 3) float64``."""
         return frozen(np.stack([self.points.min(axis=0), self.points.max(axis=0)]))
 
-    @cached_property
+    # The next three are kept through ``cached``, not ``functools.cached_property``: on Python 3.11 the latter
+    # holds one lock per property for all maps, so a large map's first computation would stall every other's.
+    @property
     def sq_norms(self) -> np.ndarray:
         """‖X‖² of each point, ``(L,) float64``."""
-        return frozen(np.einsum("ij,ij->i", self.points, self.points))
+        return self.cached("sq_norms", lambda: frozen(np.einsum("ij,ij->i", self.points, self.points)))
 
-    @cached_property
+    @property
     def spatial_order(self) -> np.ndarray:
         """A permutation of the landmarks along a Z-order (Morton) curve over their bounding cube, ``(L,) int64``,
         read-only: landmarks near one another in space come near one another in it (ties keep map order).
@@ -92,27 +106,27 @@ class LandmarkMap:
         Rays cast from consecutive landmarks are then coherent: Embree answers a pose's occlusion rays in this
         order 1.2–1.5× faster than in an arbitrary one (``bench/bench_score.py``), with the same answers.
         """
-        return frozen(np.argsort(morton_codes(self.points), kind="stable"))
+        return self.cached("spatial_order", lambda: frozen(np.argsort(morton_codes(self.points), kind="stable")))
 
-    @cached_property
+    @property
     def spatially_ordered(self) -> LandmarkMap:
-        """This map with its landmarks (points and ids) in :attr:`spatial_order`; ``self`` if already so."""
+        """This map with its landmarks (points and ids) in :attr:`spatial_order`; ``self`` if already so. Its
+        ``checksum`` is this map's with ``:spatial`` appended (it is a view of the same map)."""
+        ordered = self.cached("spatially_ordered", self._ordered_copy)
+        return self if ordered is _ALREADY_ORDERED else ordered
+
+    def _ordered_copy(self):
         order = self.spatial_order
         if np.array_equal(order, np.arange(order.size)):
-            return self
-        return LandmarkMap(points=self.points[order], ids=self.ids[order], sigma=self.sigma)
+            return _ALREADY_ORDERED
+        return LandmarkMap._trusted(frozen(self.points[order]), frozen(self.ids[order]), self.sigma,
+                                    f"{self.checksum}:spatial")  # fmt: skip
 
     @property
     def nbytes(self) -> int:
         """Approximate memory of the map once scored against a mesh: its points and ids, its spatially ordered copy
         (points, ids, ‖X‖², float32 normalised points) and the permutation: about 92 bytes a landmark."""
         return len(self) * (2 * (24 + 8) + 8 + 12 + 8)
-
-    @cached_property
-    def derived(self) -> dict:
-        """Per-map cache of values derived from the points for a given scene (e.g. its normalised float32 copy),
-        filled through :meth:`cached`; keyed by what they depend on."""
-        return {}
 
     def cached(self, key, compute: Callable[[], object]):
         """``derived[key]``, computed by ``compute()`` the first time (concurrent first callers may both compute;
@@ -122,6 +136,10 @@ class LandmarkMap:
             value = self.derived.setdefault(key, compute())
         return value
 
+
+#: What :attr:`LandmarkMap.spatially_ordered` keeps for a map already in spatial order (not the map itself: no
+#: reference cycle).
+_ALREADY_ORDERED = object()
 
 #: Bits per axis of :func:`morton_codes` (3 × 21 = 63 bits in a uint64).
 MORTON_BITS = 21

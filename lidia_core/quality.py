@@ -90,6 +90,9 @@ MIN_CHUNK_PAIRS = 1 << 15
 #: the same and covers every case (tests compare the two).
 USE_KERNELS = True
 
+#: Cells of the bool block :func:`_ids_by_pose` marks each pose's landmarks in (about 4 MiB).
+_ID_BLOCK = 1 << 22
+
 #: Smallest chunk of the compiled path, which runs whole chunks as tasks on the pool (two per core).
 MIN_TASK_PAIRS = 1 << 12
 
@@ -663,6 +666,15 @@ def score(
     )
 
 
+def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
+    """Compute now what :func:`score` derives from a map and its mesh on first use (the map's spatial order and
+    ordered copy, its points in the mesh's float32 frame, the shadow length), and build the mesh's Embree scene:
+    a server calls this when it loads a map, so no request pays for it."""
+    if scene is not None:
+        scene.warm()
+    _scene_constants(landmarks.spatially_ordered, scene)
+
+
 def _scene_constants(ordered: LandmarkMap, scene: Scene | None) -> tuple:
     """What :func:`score` needs of a (spatially ordered) map and its mesh, computed once and kept with the map:
     the points in the mesh's float32 frame, the shadow length D_X, the frame and the epsilon in it."""
@@ -685,11 +697,20 @@ def _ids_by_pose(landmarks: LandmarkMap, order: np.ndarray | None, parts: list, 
     """
     if not parts:  # no poses
         return []
-    poses = np.concatenate([np.repeat(np.arange(a, b), part["n_lidia"]) for a, b, part in parts])
-    index = np.concatenate([part["index"] for _, _, part in parts])
+    index = np.concatenate([part["index"] for _, _, part in parts])  # pose-major: chunks come in pose order
     if order is not None:
-        index = order[index]
-    index = index[np.lexsort((index, poses))]
+        # Back to map order within each pose, without a sort: mark each pose's landmarks in a row of a (poses, L)
+        # bool block and read the rows back in order (a block holds at most _ID_BLOCK cells).
+        n_landmarks = len(landmarks)
+        starts = np.concatenate([[0], np.cumsum(n_lidia)])
+        per_block = max(1, _ID_BLOCK // n_landmarks)
+        for b0 in range(0, n_lidia.shape[0], per_block):
+            b1 = min(b0 + per_block, n_lidia.shape[0])
+            lo, hi = starts[b0], starts[b1]
+            rows = np.repeat(np.arange(b1 - b0), n_lidia[b0:b1])
+            marks = np.zeros((b1 - b0, n_landmarks), dtype=bool)
+            marks[rows, order[index[lo:hi]]] = True
+            index[lo:hi] = np.flatnonzero(marks) % n_landmarks
     return np.split(landmarks.ids[index], np.cumsum(n_lidia)[:-1])
 
 

@@ -121,18 +121,38 @@ def clean_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
         raise InvalidInput("mesh", "the mesh is empty")
     if faces.min() < 0 or faces.max() >= vertices.shape[0]:
         raise InvalidInput("mesh.faces", "face index out of range")
-    tri = vertices[faces]
-    doubled_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    spanned = vertices[faces[doubled_area > 0]].reshape(-1, 3)
-    if spanned.shape[0] == 0:
+    doubled_area = _doubled_areas(vertices, faces)
+    used = _used_vertices(vertices.shape[0], faces, doubled_area > 0)
+    if not used.any():
         raise InvalidInput("mesh", "the mesh has no non-degenerate faces")
+    spanned = vertices[used]
     extent = float(np.linalg.norm(spanned.max(axis=0) - spanned.min(axis=0)))
     keep = doubled_area > 2e-12 * extent**2
-    faces = faces[keep]
-    if faces.shape[0] == 0:
+    if not keep.any():
         raise InvalidInput("mesh", "the mesh has no non-degenerate faces")
-    used, faces = np.unique(faces, return_inverse=True)
-    return vertices[used], faces.reshape(-1, 3).astype(np.int64)
+    used = _used_vertices(vertices.shape[0], faces, keep)
+    new_index = np.cumsum(used) - 1  # old vertex index → its index among the kept ones
+    return vertices[used], new_index[faces[keep]]
+
+
+def _doubled_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(F,) float64``: ‖(b − a) × (c − a)‖ of each face (a, b, c), by components (np.cross is slower)."""
+    a = vertices[faces[:, 0]]
+    u = vertices[faces[:, 1]] - a
+    v = vertices[faces[:, 2]] - a
+    del a
+    x = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+    y = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+    z = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    return np.sqrt(x * x + y * y + z * z)
+
+
+def _used_vertices(n_vertices: int, faces: np.ndarray, selected: np.ndarray) -> np.ndarray:
+    """``(V,) bool``: the vertices of the ``selected`` faces (``(F,) bool``)."""
+    used = np.zeros(n_vertices, dtype=bool)
+    for corner in range(3):
+        used[faces[selected, corner]] = True
+    return used
 
 
 @dataclass(frozen=True, eq=False)

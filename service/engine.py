@@ -21,6 +21,7 @@ from lidia_core import illumination_cache_key, illumination_mask
 from lidia_core.demo import demo_map
 from lidia_core.errors import MapNotFound, TooLarge
 from lidia_core.lights import Light
+from lidia_core.quality import prepare_map
 from lidia_core.store import MapStore, StoredMap, check_name
 from lidia_service import handlers
 from lidia_service.schemas import BestViewRequest, BestViewResponse, QualityRequest, QualityResponse
@@ -136,7 +137,9 @@ class Engine:
     def _demo_map(self) -> StoredMap:
         with self._demo_lock:
             if self._demo is None:
-                self._demo = demo_map()
+                demo = demo_map()
+                prepare_map(demo.landmarks, demo.scene)
+                self._demo = demo
             return self._demo
 
     def get_map(self, map_id: str) -> StoredMap:
@@ -153,8 +156,7 @@ class Engine:
 
         def build():
             stored = self.store.load(map_id)
-            if stored.scene is not None:
-                stored.scene.warm()
+            prepare_map(stored.landmarks, stored.scene)  # the Embree scene, the spatial order, ...
             return stored, _map_nbytes(stored)
 
         stored = self.cache.get_or_create(key, "map", build)

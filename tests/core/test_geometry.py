@@ -446,7 +446,7 @@ def test_camera_from_K_with_nan_raises_invalid_input():
 def test_look_at_a_target_at_the_camera_position_raises_invalid_input():
     with pytest.raises(InvalidInput) as err:
         look_at_T_cw([[1.0, 2.0, 3.0], [0.0, 0.0, 5.0]], [0.0, 0.0, 5.0])
-    assert err.value.field == "target" and "(the first: 1)" in str(err.value)
+    assert err.value.field == "target" and "camera position 1" in str(err.value)
 
 
 @pytest.mark.parametrize("direction", [[0.0, 0.0, 0.0], [np.nan, 0.0, 1.0], [np.inf, 0.0, 0.0]])

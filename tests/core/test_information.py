@@ -612,3 +612,21 @@ def test_min_eig_of_the_world_perturbation_is_that_of_the_summed_world_fims():
         expected = np.linalg.eigvalsh(F)[0]
         assert np.linalg.norm(centers[b]) > 30.0
         np.testing.assert_allclose(r.fif[b], expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("r", [0.0, 30.0, 1e4, 1e5, 5e6])
+def test_world_min_eig_far_from_the_origin_matches_its_closed_form(r):
+    # Six landmarks at C ± d·e_i: summed about C the FIM is diag(a I, b I), a = 4/(σ²d²), b = 4/σ². About an
+    # origin at distance r from C it is [[aI, −aS], [aS, bI − aS²]] with S = [C]×: eigenvalues a and b along C,
+    # and, twice each across it, the roots of λ² − (a(1 + r²) + b)λ + ab, the smaller 2ab/(s + √(s² − 4ab)).
+    sigma, d = 0.5, 3.0
+    C = r * np.array([0.6, -0.8, 0.0]) if r else np.zeros(3)
+    X = C + d * np.concatenate([np.eye(3), -np.eye(3)])
+    a, b = 4.0 / (sigma * d) ** 2, 4.0 / sigma**2
+    s = a * (1.0 + r * r) + b
+    expected = min(a, b, 2.0 * a * b / (s + np.sqrt(s * s - 4.0 * a * b)))
+    F_about_C = pair_fim(X, C, sigma, "camera").sum(axis=0)[None]
+    np.testing.assert_allclose(F_about_C[0], np.diag([a, a, a, b, b, b]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fim_metric(F_about_C, "min_eig", C), [expected], rtol=1e-9)
+    # logdet does not see the origin at all: log(a³b³)
+    np.testing.assert_allclose(fim_metric(F_about_C, "logdet", C), [3 * np.log(a * b)], rtol=1e-12)

@@ -280,6 +280,35 @@ def test_normals_are_those_of_the_nearest_face():
     np.testing.assert_allclose(b.normals, [[0, 0, 1], [1, 0, 0], [0, -1, 0], [0, 0, -1]], atol=1e-12)
 
 
+def test_a_small_valid_face_gets_a_unit_normal_and_the_map_scores_with_the_graded_model():
+    # A 5 cm box and a sliver beside it of doubled area 5e-14 m²: kept (above 2e-12 of the squared extent), but
+    # trimesh's face normal is zero under 1e-13, and the graded model refuses a zero normal.
+    from lidia_core import Sun, look_at_T_cw, score
+
+    box = trimesh.creation.box(extents=(0.05, 0.05, 0.05))
+    sliver = np.array([[0.035, 0.0, 0.0], [0.045, 0.0, 0.0], [0.04, 5e-12, 0.0]])
+    mesh = trimesh.Trimesh(np.vstack([box.vertices, sliver]), np.vstack([box.faces, [[8, 9, 10]]]), process=False)
+    points = np.vstack([trimesh.sample.sample_surface(box, 50, seed=0)[0], [[0.04, 1e-12, 0.0]]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IngestWarning)
+        b = build_bundle(points, None, Camera(300, 300, 160, 120, 320, 240), mesh, IngestOptions(), {})
+    assert b.scene.n_faces == 13
+    np.testing.assert_allclose(np.linalg.norm(b.normals, axis=1), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(np.abs(b.normals[-1]), [0.0, 0.0, 1.0], atol=1e-9)  # the sliver lies in z = 0
+    T = look_at_T_cw([[0.2, 0.1, 0.15]], [0.0, 0.0, 0.0])
+    r = score(b.landmarks, b.scene, b.camera, T, [Sun((0.0, 0.0, -1.0))], normals=b.normals)
+    assert r.graded[0] > 0
+
+
+def test_ingest_notes_the_mesh_vertices_it_drops():
+    cube = trimesh.creation.box(extents=(2, 2, 2))
+    vertices = np.vstack([cube.vertices, [[9.0, 9.0, 9.0]]])  # used by no face
+    b = build_bundle(np.array([[0.2, 0.1, 1.0]]), None, Camera(1, 1, 0, 0, 1, 1),
+                     trimesh.Trimesh(vertices, cube.faces, process=False), IngestOptions(), {})  # fmt: skip
+    assert b.scene.vertices.shape[0] == 8
+    assert any("1 mesh vertices no face uses" in note for note in b.info["notes"])
+
+
 def test_ingest_points_with_mesh_end_to_end(tmp_path):
     cube = trimesh.creation.box(extents=(2, 2, 2))
     cube.export(tmp_path / "cube.stl")

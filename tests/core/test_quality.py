@@ -411,3 +411,37 @@ def test_ids_that_do_not_fit_int64_raise_invalid_input(ids):
     with pytest.raises(InvalidInput) as err:
         LandmarkMap(np.zeros((2, 3)), ids=ids)
     assert err.value.field == "landmarks.ids" and "64-bit" in str(err.value)
+
+
+def test_ids_come_back_the_same_whatever_the_block_they_are_ordered_in(box_world, monkeypatch):
+    from lidia_core import quality
+
+    landmarks, scene, camera, T = box_world
+    shuffle = np.random.default_rng(13).permutation(len(landmarks))
+    shuffled = LandmarkMap(points=landmarks.points[shuffle], ids=landmarks.ids[shuffle], sigma=landmarks.sigma)
+    lights = [Sun((0.4, -0.3, -1.0))]
+    whole = score(shuffled, scene, camera, T, lights, include_landmark_ids=True)
+    monkeypatch.setattr(quality, "_ID_BLOCK", 1)  # one pose per block
+    per_pose = score(shuffled, scene, camera, T, lights, include_landmark_ids=True, chunk_pairs=150)
+    position = {int(i): k for k, i in enumerate(shuffled.ids)}
+    for a, b in zip(whole.lidia_ids, per_pose.lidia_ids):
+        np.testing.assert_array_equal(a, b)
+        assert a.size > 0 and np.all(np.diff([position[int(i)] for i in a]) > 0)
+
+
+def test_prepare_map_leaves_score_nothing_to_derive(box_world, monkeypatch):
+    from lidia_core import landmarks as landmarks_module
+    from lidia_core.quality import prepare_map
+
+    landmarks, scene, camera, T = box_world
+    fresh = LandmarkMap(landmarks.points.copy(), landmarks.ids.copy(), landmarks.sigma)
+    fresh_scene = Scene(scene.vertices, scene.faces)
+    prepare_map(fresh, fresh_scene)
+
+    def derived_again(*args, **kwargs):
+        raise AssertionError("score() derived again what prepare_map had")
+
+    monkeypatch.setattr(landmarks_module, "morton_codes", derived_again)
+    monkeypatch.setattr(Scene, "normalized", derived_again)
+    result = score(fresh, fresh_scene, camera, T, [Spotlight.from_degrees((0, 0, 0), (0, 0, 1), 30.0, frame="camera")])
+    assert np.all(result.n_geo > 0)
