@@ -19,7 +19,7 @@ class LandmarkMap:
 
     points : (L, 3) float64, world frame, metres; L >= 1, all finite
     ids    : (L,) int64, unique; defaults to 0 … L-1
-    sigma  : bearing noise standard deviation in radians (> 0), the σ of the paper's eq. (14)
+    sigma  : bearing noise standard deviation in radians (at least ``SIGMA_MIN``), the σ of the paper's eq. (14)
     """
 
     points: np.ndarray
@@ -56,8 +56,12 @@ class LandmarkMap:
         sigma = self.sigma
         if isinstance(sigma, bool) or not isinstance(sigma, (int, float, np.floating, np.integer)):
             raise InvalidInput("landmarks.sigma", f"not a number: {sigma!r}")
-        if not (np.isfinite(sigma) and sigma > 0):
-            raise InvalidInput("landmarks.sigma", f"must be a positive finite number of radians, got {sigma}")
+        if not (np.isfinite(sigma) and sigma >= SIGMA_MIN):
+            raise InvalidInput(
+                "landmarks.sigma",
+                f"must be a finite number of radians of at least {SIGMA_MIN:g}, got {sigma} (below, the information"
+                " σ⁻² overflows and the log-determinant and eigenvalues are undefined)",
+            )
         object.__setattr__(self, "points", frozen(points))
         object.__setattr__(self, "ids", frozen(ids))
         object.__setattr__(self, "sigma", float(sigma))
@@ -136,6 +140,10 @@ class LandmarkMap:
             value = self.derived.setdefault(key, compute())
         return value
 
+
+#: Smallest bearing noise a map may have, radians: far below any camera's (a pixel of a 10,000 px focal length is
+#: 1e-4 rad), and far enough above the point where σ⁻²/d² overflows float64.
+SIGMA_MIN = 1e-12
 
 #: What :attr:`LandmarkMap.spatially_ordered` keeps for a map already in spatial order (not the map itself: no
 #: reference cycle).

@@ -248,12 +248,27 @@ def test_a_180_degree_world_spotlight_lights_every_unoccluded_landmark():
 
 
 @pytest.mark.parametrize("use_kernels", [True, False])
-def test_a_tiny_sigma_gives_infinite_information_on_both_paths(use_kernels, monkeypatch):
+@pytest.mark.parametrize("metric", ["trace", "logdet", "min_eig"])
+def test_the_smallest_sigma_a_map_takes_gives_finite_information_on_both_paths(use_kernels, metric, monkeypatch):
+    # σ = 1e-170 made σ⁻² overflow: inf for the trace, and NaN sums that eigvalsh refused (LinAlgError) for
+    # logdet and min_eig. A map now refuses σ below SIGMA_MIN; at SIGMA_MIN every metric is finite and scales
+    # as σ⁻² (logdet: 6 log σ⁻²) against σ = 1.
+    from lidia_core import InvalidInput
+    from lidia_core.landmarks import SIGMA_MIN
+
+    with pytest.raises(InvalidInput) as err:
+        LandmarkMap(np.zeros((1, 3)), sigma=1e-170)
+    assert err.value.field == "landmarks.sigma"
     monkeypatch.setattr(quality, "USE_KERNELS", use_kernels)
     T = look_at_T_cw([[0.0, 0.0, -5.0]], [0.0, 0.0, 0.0])
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        r = score(LandmarkMap(np.array([[0.1, 0.1, 1.0]]), sigma=1e-170), None, CAMERA, T, [])
-    assert r.n_geo[0] == 1 and np.isinf(r.fif[0])
+    points = np.random.default_rng(3).uniform(-1.0, 1.0, size=(40, 3))
+    tiny = score(LandmarkMap(points, sigma=SIGMA_MIN), None, CAMERA, T, [], metric=metric)
+    unit = score(LandmarkMap(points, sigma=1.0), None, CAMERA, T, [], metric=metric)
+    assert np.all(np.isfinite(tiny.fif)) and tiny.n_geo[0] == unit.n_geo[0] > 3
+    if metric == "logdet":
+        np.testing.assert_allclose(tiny.fif, unit.fif + 6 * np.log(SIGMA_MIN**-2), rtol=1e-12)
+    else:
+        np.testing.assert_allclose(tiny.fif, unit.fif * SIGMA_MIN**-2, rtol=1e-9)
 
 
 def test_fov_mask_and_score_agree_on_the_image_border():
