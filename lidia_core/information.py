@@ -40,6 +40,7 @@ from __future__ import annotations
 import numpy as np
 
 from lidia_core.errors import InvalidInput
+from lidia_core.kernels import MIN_SQ_DISTANCE
 
 METRICS = ("trace", "logdet", "min_eig")
 PERTURBATIONS = ("world", "camera")
@@ -104,7 +105,7 @@ def trace_from_offsets(
             tr += 2.0
             tr /= d2
     if not positive:
-        tr = np.where(d2 > 0, tr, 0.0)
+        tr = np.where(d2 >= MIN_SQ_DISTANCE, tr, 0.0)
     if sigma != 1.0:
         tr /= sigma**2
     return tr
@@ -115,11 +116,11 @@ def pair_fim(points: np.ndarray, centers: np.ndarray, sigma: float, perturbation
 
     points  : (P, 3) float64, world
     centers : (P, 3) or (3,) float64, world
-    returns : (P, 6, 6) float64, symmetric positive semi-definite of rank 2; zeros where d = 0
+    returns : (P, 6, 6) float64, symmetric positive semi-definite of rank 2; zeros where d² < MIN_SQ_DISTANCE
     """
     v = points - centers
     d2 = np.einsum("ij,ij->i", v, v)
-    ok = d2 > 0
+    ok = d2 >= MIN_SQ_DISTANCE
     with np.errstate(divide="ignore", invalid="ignore"):
         w = np.where(ok, 1.0 / (sigma**2 * d2), 0.0)
         u = v / np.sqrt(np.where(ok, d2, 1.0))[:, None]

@@ -412,7 +412,7 @@ def build_bundle(
             notes.append(f"dropped {n_dropped} degenerate mesh faces")
         n_unused = int(vertices.shape[0]) - int(scene.vertices.shape[0])
         if n_unused:
-            notes.append(f"dropped {n_unused} mesh vertices no face uses")
+            notes.append(f"dropped {n_unused} mesh vertices no remaining face uses")
         clean = trimesh.Trimesh(scene.vertices, scene.faces, process=False)
         delta = options.consistency_delta or CONSISTENCY_DELTA_REL * scene.diameter
         figures, normals = consistency(landmarks.points, clean, delta)

@@ -27,6 +27,10 @@ import math
 import numpy as np
 from numba import njit
 
+#: Squared distance (m²) under which a landmark counts as at the camera centre: no bearing, not in view. Above
+#: it, σ⁻²/d² stays finite for every σ a map may have (σ ≥ 1e-12 rad).
+MIN_SQ_DISTANCE = 1e-200
+
 
 def _compiled(**options):
     """``numba.njit(nogil=True, cache=True, **options)``; where no cache location is writable (a read-only
@@ -126,7 +130,7 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays,
             if not _in_view(p, x, y, z):
                 continue
             ox, oy, oz = x - cx, y - cy, z - cz
-            if ox * ox + oy * oy + oz * oz == 0.0:  # at the optical centre (d² = 0): no bearing, not in view
+            if ox * ox + oy * oy + oz * oz < MIN_SQ_DISTANCE:  # at the optical centre: no bearing, not in view
                 continue
             count += 1
             pose_out[k] = b

@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import numpy as np
 
@@ -85,18 +84,31 @@ class LandmarkMap:
     def __len__(self) -> int:
         return int(self.points.shape[0])
 
-    @cached_property
+    def __getstate__(self) -> dict:
+        """Pickled (and deep-copied) without :attr:`derived`: caches are rebuilt where the copy is used."""
+        state = dict(self.__dict__)
+        state["derived"] = {}
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        for name, value in state.items():
+            object.__setattr__(self, name, value)
+
+    # Derived values are kept through ``cached``, not ``functools.cached_property``: on Python 3.11 the latter
+    # holds one lock per property for all maps, so a large map's first computation would stall every other's.
+    @property
     def points_checksum(self) -> str:
         """Hash of the points alone: what illumination masks depend on (not ids, not σ)."""
-        return hashlib.sha256(np.ascontiguousarray(self.points, dtype="<f8").tobytes()).hexdigest()
+        return self.cached(
+            "points_checksum",
+            lambda: hashlib.sha256(np.ascontiguousarray(self.points, dtype="<f8").tobytes()).hexdigest(),
+        )
 
-    @cached_property
+    @property
     def bounds(self) -> np.ndarray:
         """Axis-aligned bounding box of the points, ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``, ``(2, 3) float64``."""
-        return frozen(np.stack([self.points.min(axis=0), self.points.max(axis=0)]))
+        return self.cached("bounds", lambda: frozen(np.stack([self.points.min(axis=0), self.points.max(axis=0)])))
 
-    # The next three are kept through ``cached``, not ``functools.cached_property``: on Python 3.11 the latter
-    # holds one lock per property for all maps, so a large map's first computation would stall every other's.
     @property
     def sq_norms(self) -> np.ndarray:
         """‖X‖² of each point, ``(L,) float64``."""

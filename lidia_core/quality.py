@@ -161,7 +161,8 @@ def fov_mask(points: np.ndarray, T_cw: np.ndarray, camera: Camera) -> np.ndarray
 
     points  : (L, 3) float64, world
     T_cw    : (B, 4, 4) float64
-    returns : (B, L) bool; a landmark at the camera centre itself counts as inside (callers drop d = 0)
+    returns : (B, L) bool; a landmark at the camera centre itself counts as inside (callers drop those with
+              d² < ``kernels.MIN_SQ_DISTANCE``)
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
     T_cw = np.ascontiguousarray(T_cw, dtype=np.float64)
@@ -309,7 +310,7 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         geo_lm, geo_pose = lm_idx, pose_idx
     X = np.take(job.points, geo_lm, axis=0)
     v = X - np.take(centers, geo_pose, axis=0)  # X − C, pair by pair
-    d2 = np.einsum("ij,ij->i", v, v)  # > 0: _prepare_chunk dropped the landmarks at a camera centre
+    d2 = np.einsum("ij,ij->i", v, v)  # >= MIN_SQ_DISTANCE: _prepare_chunk dropped those at a camera centre
     lit = np.take(job.lit_world, geo_lm)
     graded_weights = None
     if job.graded is not None:
@@ -672,7 +673,9 @@ def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
     a server calls this when it loads a map, so no request pays for it."""
     if scene is not None:
         scene.warm()
-    _scene_constants(landmarks.spatially_ordered, scene)
+    ordered = landmarks.spatially_ordered
+    _scene_constants(ordered, scene)
+    _ = ordered.sq_norms, landmarks.points_checksum  # the trace's ‖X‖²; the masks' cache key
 
 
 def _scene_constants(ordered: LandmarkMap, scene: Scene | None) -> tuple:

@@ -20,6 +20,7 @@ import numpy as np
 from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, as_finite_array, fibonacci_sphere, look_poses_T_cw
 from lidia_core.information import check_metric, check_perturbation, fim_metric, pair_fim, pair_trace
+from lidia_core.kernels import MIN_SQ_DISTANCE
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import Light, check_lights, lit_by_mounted_light, mounted_light_in_world, shadow_length
 from lidia_core.photometry import (
@@ -189,7 +190,7 @@ def best_view(
 
     points = landmarks.points
     v = points - C
-    candidate = np.einsum("ij,ij->i", v, v) > 0
+    candidate = np.einsum("ij,ij->i", v, v) >= MIN_SQ_DISTANCE  # not at the camera centre
     n_rays = 0
     if scene is not None:
         idx = np.flatnonzero(candidate)

@@ -20,6 +20,7 @@ from lidia_core import InvalidInput
 from lidia_core.errors import MapExists, TooLarge
 from lidia_core.ingest import MESH_SUFFIXES, POINT_SUFFIXES, IngestOptions, ingest_colmap, ingest_points
 from lidia_core.ingest import camera_from_dict as _camera_from_dict
+from lidia_core.landmarks import SIGMA_MIN
 from lidia_core.store import check_name
 from lidia_service.engine import Engine
 from lidia_service.errors import ServiceUnavailable, Unauthorized
@@ -197,7 +198,7 @@ def create_map(
     camera: Annotated[str | None, Form(description="camera JSON: fx, fy, cx, cy, width, height (or K)")] = None,
     camera_id: Annotated[int | None, Form(description="COLMAP camera id giving the intrinsics")] = None,
     scale: Annotated[float, Form(gt=0, le=1e6)] = 1.0,
-    sigma: Annotated[float, Form(gt=0, le=10)] = 1.0,
+    sigma: Annotated[float, Form(ge=SIGMA_MIN, le=10)] = 1.0,
     min_track_length: Annotated[int, Form(ge=0, le=100000)] = 0,
     replace: Annotated[bool, Form()] = False,
 ) -> dict:

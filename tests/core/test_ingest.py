@@ -306,7 +306,7 @@ def test_ingest_notes_the_mesh_vertices_it_drops():
     b = build_bundle(np.array([[0.2, 0.1, 1.0]]), None, Camera(1, 1, 0, 0, 1, 1),
                      trimesh.Trimesh(vertices, cube.faces, process=False), IngestOptions(), {})  # fmt: skip
     assert b.scene.vertices.shape[0] == 8
-    assert any("1 mesh vertices no face uses" in note for note in b.info["notes"])
+    assert any("1 mesh vertices no remaining face uses" in note for note in b.info["notes"])
 
 
 def test_ingest_points_with_mesh_end_to_end(tmp_path):

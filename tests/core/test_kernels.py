@@ -330,3 +330,16 @@ def test_chunk_plan_covers_every_pair_once_within_the_bound(n_poses, n_landmarks
         assert (b - a) * (l1 - l0) <= chunk_pairs
         seen[a:b, l0:l1] += 1
     np.testing.assert_array_equal(seen, 1)
+
+
+@pytest.mark.parametrize("use_kernels", [True, False])
+@pytest.mark.parametrize("metric", ["trace", "logdet", "min_eig"])
+def test_a_landmark_a_hair_from_the_camera_centre_is_dropped_not_infinite(use_kernels, metric, monkeypatch):
+    # 1e-160 m in front of the camera: d² = 1e-320 is not 0, but σ⁻²/d² overflows; it has no usable bearing.
+    monkeypatch.setattr(quality, "USE_KERNELS", use_kernels)
+    points = np.array([[0.0, 0.0, 1e-160], [0.3, 0.2, 2.0], [-0.3, 0.1, 3.0], [0.1, -0.2, 2.5], [0.2, 0.3, 4.0]])
+    T = np.eye(4)[None]
+    near = score(LandmarkMap(points), None, CAMERA, T, [], metric=metric)
+    rest = score(LandmarkMap(points[1:]), None, CAMERA, T, [], metric=metric)
+    assert near.n_geo[0] == rest.n_geo[0] == 4 and np.isfinite(near.fif[0])
+    np.testing.assert_allclose(near.fif, rest.fif, rtol=1e-12)

@@ -73,3 +73,25 @@ def test_nbytes_counts_what_scoring_keeps_with_the_map():
             normalized_points(ordered, scene)]  # fmt: skip
     assert ordered is not landmarks and ordered.derived  # the ordered copy carries the float32 points
     assert landmarks.nbytes == pytest.approx(sum(a.nbytes for a in held), rel=0.05)
+
+
+@pytest.mark.parametrize("n", [1, 3000])  # one landmark is in spatial order already; 3,000 random ones are not
+@pytest.mark.parametrize("how", ["pickle", "deepcopy", "copy"])
+def test_a_copied_map_scores_as_the_original(n, how):
+    import copy
+    import pickle
+
+    from lidia_core import Camera, Sun, look_at_T_cw, score
+
+    rng = np.random.default_rng(4)
+    landmarks = LandmarkMap(points=rng.uniform(-1.0, 1.0, size=(n, 3)))
+    camera = Camera(200.0, 200.0, 100.0, 100.0, 200, 200)
+    T = look_at_T_cw([[0.0, 0.0, 6.0]], [0.0, 0.0, 0.0])
+    before = score(landmarks, None, camera, T, [Sun((0.0, 0.0, -1.0))], metric="logdet")  # fills its caches
+    twin = {"pickle": lambda m: pickle.loads(pickle.dumps(m)), "deepcopy": copy.deepcopy, "copy": copy.copy}[how](
+        landmarks
+    )
+    assert twin.derived == {} and twin.checksum == landmarks.checksum
+    after = score(twin, None, camera, T, [Sun((0.0, 0.0, -1.0))], metric="logdet")
+    np.testing.assert_array_equal(after.fif, before.fif)
+    assert len(pickle.dumps(landmarks)) < landmarks.points.nbytes + landmarks.ids.nbytes + 2000  # no caches in it

@@ -142,6 +142,7 @@ def test_rest_upload_score_conflict_replace_delete(http, tmp_path):
          {"landmarks": ("p.csv", b"1,2,3\n")}, "invalid-input"),
         ({"name": "x"}, {"landmarks": ("m.zip", b"PK not a zip")}, "invalid-input"),
         ({"name": "demo"}, {"landmarks": ("p.csv", b"1,2,3\n")}, "invalid-input"),
+        ({"name": "x", "sigma": "1e-13"}, {"landmarks": ("p.csv", b"1,2,3\n")}, "invalid-input"),  # < SIGMA_MIN
     ],
 )  # fmt: skip
 def test_rest_bad_uploads_are_refused_and_leave_nothing(http, server, form, files, code):
