@@ -63,6 +63,19 @@ def unit_normals(normals, n_landmarks: int) -> np.ndarray:
     return normals / norms[:, None]
 
 
+def graded_inputs(normals, graded: GradedParams | None, n_landmarks: int, has_mesh: bool):
+    """The checked arguments of the graded model, as :func:`lidia_core.score` and :func:`lidia_core.best_view`
+    take them: the (L, 3) unit normals and the parameters (default :class:`GradedParams`), or (None, None) for
+    no graded model. It needs the map's mesh, and ``graded`` without normals is refused (InvalidInput)."""
+    if normals is None:
+        if graded is not None:
+            raise InvalidInput("graded", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
+        return None, None
+    if not has_mesh:
+        raise InvalidInput("normals", "the graded model needs the map's mesh")
+    return unit_normals(normals, n_landmarks), graded or GradedParams()
+
+
 def logistic_coefficients(centre: float, width: float, top: float | None) -> np.ndarray:
     """The normalised logistic's constants ``(centre, 1/(2·width), scale, offset)``: the curve is
     ``clip(scale·tanh((x − centre)/(2·width)) − offset, 0, 1)``, with ``scale`` and ``offset`` chosen so that

@@ -66,8 +66,8 @@ from lidia_core.photometry import (
     detect_coefficients,
     detectability,
     facing_light,
+    graded_inputs,
     irradiance_from_facing,
-    unit_normals,
     view_coefficients,
     view_weight,
     world_irradiance_table,
@@ -224,7 +224,8 @@ class _Job:
 
 
 def _inv_square(sigma: float) -> float:
-    """σ⁻² in floating point, inf where σ² underflows (as NumPy's division on the other path gives)."""
+    """σ⁻² in floating point (finite: a map's σ is at least ``SIGMA_MIN``; inf past float64's range, as NumPy
+    would give, should that ever change)."""
     sq = float(sigma) * float(sigma)  # inf on overflow (unlike ``**``), 0 on underflow
     return 1.0 / sq if sq > 0.0 else float("inf")
 
@@ -555,13 +556,7 @@ def score(
     if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
         raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
     world_lights = tuple(light for light in lights if light.frame == "world")
-    if normals is not None:
-        normals = unit_normals(normals, len(landmarks))
-        graded = graded or GradedParams()
-        if scene is None:
-            raise InvalidInput("normals", "the graded model needs the map's mesh")
-    elif graded is not None:
-        raise InvalidInput("graded", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
+    normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
     mounted = tuple(light for light in lights if light.frame == "camera")
     lamps = tuple(light for light in mounted if _is_headlamp(light))
     # The work runs over the landmarks in spatial order (coherent rays: Embree answers them faster); masks

@@ -27,8 +27,8 @@ from lidia_core.photometry import (
     GradedParams,
     detectability,
     facing_light,
+    graded_inputs,
     irradiance_from_facing,
-    unit_normals,
     view_weight,
     world_irradiance_table,
 )
@@ -180,13 +180,7 @@ def best_view(
     roll_list = default_rolls(camera) if rolls is None else as_finite_array(rolls, "rolls", (None,))
     if roll_list.shape[0] == 0:
         raise InvalidInput("rolls", "need at least one roll")
-    if normals is not None:
-        if scene is None:
-            raise InvalidInput("normals", "the graded model needs the map's mesh")
-        normals = unit_normals(normals, len(landmarks))
-        graded = graded or GradedParams()
-    elif graded is not None:
-        raise InvalidInput("graded", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
+    normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
 
     points = landmarks.points
     v = points - C
