@@ -309,3 +309,362 @@ def first_bad_pose(T, tolerance):
         if abs(det - 1.0) > tolerance:
             return b, 2
     return -1, 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Culling for the fast visibility mode (:mod:`lidia_core.culling`): a coarse depth image per pose, and a walk of
+# the landmark tree that drops whole boxes of landmarks outside the field of view or behind that image.
+
+
+@_compiled()
+def depth_rays(T_cw, intrinsics, frame, ws, hs, origins, directions):
+    """Rays from each camera centre through a ``hs × ws`` grid of image points, in the normalised frame.
+
+    The grid's points are ``u_i = i·W/(ws − 1)``, ``v_j = j·H/(hs − 1)`` (the image's corners included). Each
+    direction is ``R_cwᵀ ((u − cx)/fx, (v − cy)/fy, 1)`` divided by the scene's diameter, so the distance Embree
+    returns along it is the z-depth of the hit in metres.
+
+    T_cw       : (B, 4, 4) float64; intrinsics : (6,) float64; frame : (4,) float64, centre and diameter
+    origins    : (B·hs·ws, 3) float32, out; directions : (B·hs·ws, 3) float32, out (pose-major, then rows)
+    """
+    fx, fy, px, py, width, height = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3], intrinsics[4], intrinsics[5]
+    k = 0
+    for b in range(T_cw.shape[0]):
+        c = np.empty(3)
+        for i in range(3):
+            c[i] = -(T_cw[b, 0, i] * T_cw[b, 0, 3] + T_cw[b, 1, i] * T_cw[b, 1, 3] + T_cw[b, 2, i] * T_cw[b, 2, 3])
+        ox = np.float32((c[0] - frame[0]) / frame[3])
+        oy = np.float32((c[1] - frame[1]) / frame[3])
+        oz = np.float32((c[2] - frame[2]) / frame[3])
+        for j in range(hs):
+            y = (j * height / (hs - 1) - py) / fy
+            for i in range(ws):
+                x = (i * width / (ws - 1) - px) / fx
+                origins[k, 0], origins[k, 1], origins[k, 2] = ox, oy, oz
+                for a in range(3):
+                    directions[k, a] = np.float32((T_cw[b, 0, a] * x + T_cw[b, 1, a] * y + T_cw[b, 2, a]) / frame[3])
+                k += 1
+
+
+@_compiled(inline="always")
+def _bends(depth, b, j, i, ws, hs, tolerance):
+    """Whether the surface seen at grid point (j, i) of pose b is not one plane with its four neighbours: the
+    inverse depth of a plane is affine in the image, so its second differences vanish; at an edge (a depth step,
+    a crease, a gap) they do not. Points on the grid's border compare along the border only."""
+    w = 1.0 / depth[b, j, i]
+    if 0 < i < ws - 1:
+        a, c = 1.0 / depth[b, j, i - 1], 1.0 / depth[b, j, i + 1]
+        if abs(a - 2.0 * w + c) > tolerance * (abs(a) + 2.0 * abs(w) + abs(c)):
+            return True
+    if 0 < j < hs - 1:
+        a, c = 1.0 / depth[b, j - 1, i], 1.0 / depth[b, j + 1, i]
+        if abs(a - 2.0 * w + c) > tolerance * (abs(a) + 2.0 * abs(w) + abs(c)):
+            return True
+    return False
+
+
+@_compiled()
+def bent_texels(depth, ws, hs, tolerance, texel_ref):
+    """Number the texels of each pose's depth grid at a corner of which the surface bends (:func:`_bends`): an
+    edge may pass between their grid points, and they are sampled again, finer.
+
+    depth     : (B, hs, ws) float32
+    texel_ref : (B, hs − 1, ws − 1) int64, out: the texel's number among those (pose-major), or −1
+    returns   : how many there are
+    """
+    bends = np.empty((hs, ws), dtype=np.bool_)
+    n = 0
+    for b in range(depth.shape[0]):
+        for j in range(hs):
+            for i in range(ws):
+                bends[j, i] = _bends(depth, b, j, i, ws, hs, tolerance)
+        for j in range(hs - 1):
+            for i in range(ws - 1):
+                if bends[j, i] or bends[j, i + 1] or bends[j + 1, i] or bends[j + 1, i + 1]:
+                    texel_ref[b, j, i] = n
+                    n += 1
+                else:
+                    texel_ref[b, j, i] = -1
+    return n
+
+
+@_compiled()
+def fine_rays(T_cw, intrinsics, frame, ws, hs, texel_ref, r, origins, directions):
+    """:func:`depth_rays` through an (r + 1) × (r + 1) grid over each numbered texel of :func:`bent_texels`
+    (its corners included), texel after texel in their numbering, rows first."""
+    fx, fy, px, py, width, height = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3], intrinsics[4], intrinsics[5]
+    du, dv = width / (ws - 1), height / (hs - 1)
+    for b in range(T_cw.shape[0]):
+        c = np.empty(3)
+        for a in range(3):
+            c[a] = -(T_cw[b, 0, a] * T_cw[b, 0, 3] + T_cw[b, 1, a] * T_cw[b, 1, 3] + T_cw[b, 2, a] * T_cw[b, 2, 3])
+        ox = np.float32((c[0] - frame[0]) / frame[3])
+        oy = np.float32((c[1] - frame[1]) / frame[3])
+        oz = np.float32((c[2] - frame[2]) / frame[3])
+        for j in range(hs - 1):
+            for i in range(ws - 1):
+                q = texel_ref[b, j, i]
+                if q < 0:
+                    continue
+                k = q * (r + 1) * (r + 1)
+                for sj in range(r + 1):
+                    y = ((j + sj / r) * dv - py) / fy
+                    for si in range(r + 1):
+                        x = ((i + si / r) * du - px) / fx
+                        origins[k, 0], origins[k, 1], origins[k, 2] = ox, oy, oz
+                        for a in range(3):
+                            directions[k, a] = np.float32((T_cw[b, 0, a] * x + T_cw[b, 1, a] * y + T_cw[b, 2, a]) / frame[3])
+                        k += 1
+
+
+@_compiled(inline="always")
+def _bends(depth, b, j, i, ws, hs, tolerance):
+    """Whether the surface seen at grid point (j, i) of pose b is not one plane with its four neighbours: the
+    inverse depth of a plane is affine in the image, so its second differences vanish; at an edge (a depth step,
+    a crease, a gap) they do not. Points on the grid's border compare along the border only."""
+    w = 1.0 / depth[b, j, i]
+    if 0 < i < ws - 1:
+        a, c = 1.0 / depth[b, j, i - 1], 1.0 / depth[b, j, i + 1]
+        if abs(a - 2.0 * w + c) > tolerance * (abs(a) + 2.0 * abs(w) + abs(c)):
+            return True
+    if 0 < j < hs - 1:
+        a, c = 1.0 / depth[b, j - 1, i], 1.0 / depth[b, j + 1, i]
+        if abs(a - 2.0 * w + c) > tolerance * (abs(a) + 2.0 * abs(w) + abs(c)):
+            return True
+    return False
+
+
+@_compiled(inline="always")
+def _fine_bends(fine, q, sj, si, r, tolerance):
+    """:func:`_bends` at point (sj, si) of the finer grid q (within it: points on its border compare along the
+    border only)."""
+    w = 1.0 / fine[q, sj, si]
+    if 0 < si < r:
+        a, c = 1.0 / fine[q, sj, si - 1], 1.0 / fine[q, sj, si + 1]
+        if abs(a - 2.0 * w + c) > tolerance * (abs(a) + 2.0 * abs(w) + abs(c)):
+            return True
+    if 0 < sj < r:
+        a, c = 1.0 / fine[q, sj - 1, si], 1.0 / fine[q, sj + 1, si]
+        if abs(a - 2.0 * w + c) > tolerance * (abs(a) + 2.0 * abs(w) + abs(c)):
+            return True
+    return False
+
+
+@_compiled(inline="always")
+def _build_pyramid(depth, b, ws, hs, texel_ref, fine, tolerance, pyramid, strict, offsets, widths, heights, bends):
+    """Max pyramid of pose b's depth grid at the finer grid's resolution (r cells per texel and axis).
+
+    Level 0: in a texel where the surface is one plane, every cell holds the largest depth of the texel's four
+    corners (a plane's depth over the texel lies between its corners'); in a texel sampled finer, a cell holds the
+    largest depth of its four finer corners, or +inf where the surface bends at one of them (an edge passes
+    there: what lies behind it is left to rays). Level l + 1 holds the largest of level l's 2 × 2 cells below it.
+    Returns the number of levels."""
+    r = fine.shape[1] - 1
+    nw, nh = (ws - 1) * r, (hs - 1) * r
+    offsets[0], widths[0], heights[0] = 0, nw, nh
+    for j in range(hs - 1):
+        for i in range(ws - 1):
+            q = texel_ref[b, j, i]
+            if q < 0:
+                m = max(max(depth[b, j, i], depth[b, j, i + 1]), max(depth[b, j + 1, i], depth[b, j + 1, i + 1]))
+                for sj in range(r):
+                    for si in range(r):
+                        pyramid[(j * r + sj) * nw + i * r + si] = m
+                        strict[(j * r + sj) * nw + i * r + si] = m
+                continue
+            for sj in range(r + 1):
+                for si in range(r + 1):
+                    bends[sj, si] = _fine_bends(fine, q, sj, si, r, tolerance)
+            for sj in range(r):
+                for si in range(r):
+                    m = max(max(fine[q, sj, si], fine[q, sj, si + 1]), max(fine[q, sj + 1, si], fine[q, sj + 1, si + 1]))
+                    pyramid[(j * r + sj) * nw + i * r + si] = m
+                    if bends[sj, si] or bends[sj, si + 1] or bends[sj + 1, si] or bends[sj + 1, si + 1]:
+                        m = np.float32(np.inf)
+                    strict[(j * r + sj) * nw + i * r + si] = m
+    level = 0
+    while nw > 1 or nh > 1:
+        pw, ph, po = nw, nh, offsets[level]
+        nw, nh = (pw + 1) // 2, (ph + 1) // 2
+        level += 1
+        o = po + pw * ph
+        offsets[level], widths[level], heights[level] = o, nw, nh
+        for j in range(nh):
+            for i in range(nw):
+                m = pyramid[po + (2 * j) * pw + 2 * i]
+                if 2 * i + 1 < pw:
+                    m = max(m, pyramid[po + (2 * j) * pw + 2 * i + 1])
+                if 2 * j + 1 < ph:
+                    m = max(m, pyramid[po + (2 * j + 1) * pw + 2 * i])
+                    if 2 * i + 1 < pw:
+                        m = max(m, pyramid[po + (2 * j + 1) * pw + 2 * i + 1])
+                pyramid[o + j * nw + i] = m
+    return level + 1
+
+
+@_compiled(inline="always")
+def _max_depth(pyramid, offsets, widths, heights, n_levels, t0, t1, s0, s1):
+    """The largest depth over level-0 texels [t0, t1] (columns) × [s0, s1] (rows), read from the coarsest
+    level at which the range spans at most 2 × 2 texels (a superset of it: conservative)."""
+    level = 0
+    while level + 1 < n_levels and ((t1 >> level) - (t0 >> level) > 1 or (s1 >> level) - (s0 >> level) > 1):
+        level += 1
+    o, w, h = offsets[level], widths[level], heights[level]
+    m = np.float32(0.0)
+    for j in range(s0 >> level, min(s1 >> level, h - 1) + 1):
+        for i in range(t0 >> level, min(t1 >> level, w - 1) + 1):
+            m = max(m, pyramid[o + j * w + i])
+    return m
+
+
+@_compiled()
+def culled_pairs(points, lo, hi, leaf_size, n_tree_levels, T_cw, b0, intrinsics, frame, points32, eps, with_rays,
+                 depth, ws, hs, texel_ref, fine, bend_tolerance, margin_rel, margin_abs, centers, pose_out, lm_out,
+                 origins, directions, tfar, n_fov, k0):  # fmt: skip
+    """:func:`fov_pairs` over the whole map for poses ``b0…``, without the landmarks that the landmark tree and the
+    depth grid rule out: boxes of the tree outside the field of view (exact), boxes wholly behind the depth grid
+    over their image footprint, and single landmarks behind the four grid points around their image point (by
+    more than ``margin_rel · depth + margin_abs``). Pairs keep :func:`fov_pairs`' order and rays.
+
+    lo, hi      : (2P − 1, 3) float64, the boxes of a complete binary tree over P leaves of ``leaf_size``
+                  consecutive landmarks (heap order: node n's children are 2n + 1 and 2n + 2); empty boxes have
+                  lo > hi. n_tree_levels : log2(P) + 1
+    depth       : (B, hs, ws) float32, the z-depth of each pose's grid (:func:`depth_rays`), used when ``with_rays``
+    texel_ref, fine : the finer grids of the texels where the surface bends (:func:`bent_texels`), (B, hs − 1,
+                  ws − 1) int64 and (n, r + 1, r + 1) float32 z-depths (:func:`fine_rays`)
+    bend_tolerance : see :func:`_bends`; where the surface bends within a finer grid, nothing behind is culled
+    n_fov       : (B,) int64, out: |P_FoV| of each pose (landmarks of boxes found hidden wholly inside the field
+                  of view counted whole; hidden boxes across its border are not looked into: not counted)
+    k0          : pairs already written (the output arrays are filled from there)
+    returns     : (the first pose not done, the pairs written in all); a pose that does not fit in the output
+                  arrays is not done (the caller grows them and calls again from that pose)
+    """
+    fx, fy, px, py = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3]
+    width, height = intrinsics[4], intrinsics[5]
+    n_points = points.shape[0]
+    capacity = pose_out.shape[0]
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    tiny = np.float32(1e-30)
+    p = np.empty((4, 4))
+    r = fine.shape[1] - 1
+    nw0, nh0 = (ws - 1) * r, (hs - 1) * r  # level-0 cells of the pyramid
+    du, dv = width / nw0, height / nh0
+    pyramid = np.empty(2 * (nw0 + 2) * (nh0 + 2), dtype=np.float32)
+    strict = np.empty(nw0 * nh0, dtype=np.float32)
+    bends = np.empty((r + 1, r + 1), dtype=np.bool_)
+    offsets = np.empty(64, np.int64)
+    widths = np.empty(64, np.int64)
+    heights = np.empty(64, np.int64)
+    stack = np.empty(4 * n_tree_levels + 8, np.int64)
+    leaf_depth = n_tree_levels - 1
+    k = k0
+    for b in range(b0, T_cw.shape[0]):
+        k_pose = k
+        _pose_planes(T_cw, b, intrinsics, p, centers)
+        cx, cy, cz = centers[b, 0], centers[b, 1], centers[b, 2]
+        ex = np.float32((cx - frame[0]) / frame[3])
+        ey = np.float32((cy - frame[1]) / frame[3])
+        ez = np.float32((cz - frame[2]) / frame[3])
+        n_levels = _build_pyramid(depth, b, ws, hs, texel_ref, fine, bend_tolerance, pyramid, strict, offsets, widths, heights, bends) if with_rays else 0
+        count = 0
+        top = 0
+        stack[0], stack[1] = 0, 0  # node, depth
+        top = 2
+        full = False
+        while top > 0:
+            top -= 2
+            node, d = stack[top], stack[top + 1]
+            if lo[node, 0] > hi[node, 0]:
+                continue  # no landmarks
+            # The field of view: out when a half-space has the whole box outside, in when every one has it inside.
+            inside = True
+            outside = False
+            for j in range(4):
+                vmax = p[j, 3]
+                vmin = p[j, 3]
+                for a in range(3):
+                    s, t = p[j, a] * lo[node, a], p[j, a] * hi[node, a]
+                    vmax += max(s, t)
+                    vmin += min(s, t)
+                if vmax < 0.0:
+                    outside = True
+                    break
+                if vmin < 0.0:
+                    inside = False
+            if outside:
+                continue
+            first = (node - ((1 << d) - 1)) << (leaf_depth - d)
+            m0 = first * leaf_size
+            m1 = min((first + (1 << (leaf_depth - d))) * leaf_size, n_points)
+            if with_rays:
+                # Behind the depth grid: the box's nearest depth beyond the farthest grid depth over its footprint.
+                zmin = T_cw[b, 2, 3]
+                for a in range(3):
+                    zmin += min(T_cw[b, 2, a] * lo[node, a], T_cw[b, 2, a] * hi[node, a])
+                if zmin > 0.0:
+                    umin, umax, vmin_, vmax_ = np.inf, -np.inf, np.inf, -np.inf
+                    for c in range(8):
+                        X = hi[node, 0] if c & 1 else lo[node, 0]
+                        Y = hi[node, 1] if c & 2 else lo[node, 1]
+                        Z = hi[node, 2] if c & 4 else lo[node, 2]
+                        xc = T_cw[b, 0, 0] * X + T_cw[b, 0, 1] * Y + T_cw[b, 0, 2] * Z + T_cw[b, 0, 3]
+                        yc = T_cw[b, 1, 0] * X + T_cw[b, 1, 1] * Y + T_cw[b, 1, 2] * Z + T_cw[b, 1, 3]
+                        zc = T_cw[b, 2, 0] * X + T_cw[b, 2, 1] * Y + T_cw[b, 2, 2] * Z + T_cw[b, 2, 3]
+                        u, v = fx * xc / zc + px, fy * yc / zc + py
+                        umin, umax = min(umin, u), max(umax, u)
+                        vmin_, vmax_ = min(vmin_, v), max(vmax_, v)
+                    t0 = min(max(int(math.floor(umin / du)), 0), nw0 - 1)
+                    t1 = min(max(int(math.ceil(umax / du)) - 1, t0), nw0 - 1)
+                    s0 = min(max(int(math.floor(vmin_ / dv)), 0), nh0 - 1)
+                    s1 = min(max(int(math.ceil(vmax_ / dv)) - 1, s0), nh0 - 1)
+                    far = _max_depth(pyramid, offsets, widths, heights, n_levels, t0, t1, s0, s1)
+                    if zmin > far * (1.0 + margin_rel) + margin_abs:
+                        if inside:
+                            count += m1 - m0
+                        continue
+            if d < leaf_depth:
+                stack[top], stack[top + 1] = 2 * node + 2, d + 1  # right below left: leaves come in order
+                stack[top + 2], stack[top + 3] = 2 * node + 1, d + 1
+                top += 4
+                continue
+            for m in range(m0, m1):
+                x, y, z = points[m, 0], points[m, 1], points[m, 2]
+                if not _in_view(p, x, y, z):
+                    continue
+                ox, oy, oz = x - cx, y - cy, z - cz
+                if ox * ox + oy * oy + oz * oz < MIN_SQ_DISTANCE:
+                    continue
+                count += 1
+                if with_rays:
+                    zc = T_cw[b, 2, 0] * x + T_cw[b, 2, 1] * y + T_cw[b, 2, 2] * z + T_cw[b, 2, 3]
+                    xc = T_cw[b, 0, 0] * x + T_cw[b, 0, 1] * y + T_cw[b, 0, 2] * z + T_cw[b, 0, 3]
+                    yc = T_cw[b, 1, 0] * x + T_cw[b, 1, 1] * y + T_cw[b, 1, 2] * z + T_cw[b, 1, 3]
+                    t = min(max(int((fx * xc / zc + px) / du), 0), nw0 - 1)
+                    s = min(max(int((fy * yc / zc + py) / dv), 0), nh0 - 1)
+                    if zc > strict[s * nw0 + t] * (1.0 + margin_rel) + margin_abs:
+                        continue  # behind the surface over its cell
+                if k >= capacity:
+                    full = True
+                    break
+                pose_out[k] = b
+                lm_out[k] = m
+                if with_rays:
+                    ox, oy, oz = points32[m, 0], points32[m, 1], points32[m, 2]
+                    dx, dy, dz = ex - ox, ey - oy, ez - oz
+                    length = np.float32(math.sqrt(dx * dx + dy * dy + dz * dz))
+                    skip = eps / max(length, tiny)
+                    origins[k, 0] = ox + dx * skip
+                    origins[k, 1] = oy + dy * skip
+                    origins[k, 2] = oz + dz * skip
+                    directions[k, 0] = dx
+                    directions[k, 1] = dy
+                    directions[k, 2] = dz
+                    tfar[k] = max(one - skip, zero)
+                k += 1
+            if full:
+                break
+        if full:
+            return b, k_pose
+        n_fov[b] = count
+    return T_cw.shape[0], k

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lidia_core import kernels
+from lidia_core import culling, kernels
 from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, camera_centers, frozen, validate_poses_T_cw
 from lidia_core.information import (
@@ -221,6 +221,10 @@ class _Job:
     #: logistic_coefficients of the graded model's two curves
     detect_curve: np.ndarray = field(default_factory=lambda: np.zeros(0))
     view_curve: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: the fast visibility mode's landmark tree (:mod:`lidia_core.culling`), or None in the exact mode
+    tree: culling.LandmarkTree | None = None
+    #: the fast mode's margin behind the depth grid, metres
+    depth_margin: float = 0.0
 
 
 def _inv_square(sigma: float) -> float:
@@ -244,7 +248,11 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, here: bool = F
     on the pool (``here``: already answered, on this thread).
 
     Pairs come pose-major, as ``np.nonzero(fov_mask(...))`` gives them; a landmark at a camera centre is dropped.
+    Returns the pairs' pose and landmark indices, |P_FoV| per pose, the camera centres, a function giving the
+    occlusion answers (or None without a mesh), and the rays cast for the fast mode's depth grids.
     """
+    if job.tree is not None:
+        return _prepare_culled_chunk(job, T_cw, here)
     n = T_cw.shape[0]
     size = n * (l1 - l0)
     pose_idx, lm_idx = np.empty(size, np.int64), np.empty(size, np.int64)
@@ -265,7 +273,71 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, here: bool = F
         occluded = lambda: hit  # noqa: E731
     else:
         occluded = scene.submit_normalized(origins[:k], directions[:k], tfar[:k])
-    return pose_idx[:k], lm_idx[:k], n_fov, centers, occluded
+    return pose_idx[:k], lm_idx[:k], n_fov, centers, occluded, 0
+
+
+_NO_DEPTH = np.zeros((1, 2, 2), dtype=np.float32)
+_NO_TEXELS = np.full((1, 1, 1), -1, dtype=np.int64)
+_NO_FINE = np.zeros((0, 2, 2), dtype=np.float32)  # one cell per texel
+
+#: Pairs per pose first made room for in the fast mode (grown as needed).
+_CULLED_PAIRS_PER_POSE = 4096
+
+
+def _prepare_culled_chunk(job: _Job, T_cw: np.ndarray, here: bool):
+    """:func:`_prepare_chunk` in the fast visibility mode: the field-of-view pairs of poses ``T_cw`` over the whole
+    map that the depth grid and the landmark tree do not rule out (:func:`lidia_core.kernels.culled_pairs`)."""
+    n = T_cw.shape[0]
+    scene, tree = job.scene, job.tree
+    centers, n_fov = np.empty((n, 3)), np.zeros(n, np.int64)
+    with_rays = scene is not None
+    if with_rays:
+        grids = culling.depth_grids(scene, T_cw, job.camera, threads=1)
+        depth, texel_ref, fine, n_depth_rays = grids.depth, grids.texel_ref, grids.fine, grids.n_rays
+        points32 = job.points32
+    else:
+        depth, texel_ref, fine, n_depth_rays = _NO_DEPTH, _NO_TEXELS, _NO_FINE, 0
+        points32 = _NO_POINTS32
+    hs, ws = depth.shape[1:]
+    capacity = n * _CULLED_PAIRS_PER_POSE
+    pose_idx, lm_idx = np.empty(capacity, np.int64), np.empty(capacity, np.int64)
+    ray_rows = capacity if with_rays else 0
+    origins, directions = np.empty((ray_rows, 3), np.float32), np.empty((ray_rows, 3), np.float32)
+    tfar = np.empty(ray_rows, np.float32)
+    b, k = 0, 0
+    while True:
+        b, k = kernels.culled_pairs(job.points, tree.lo, tree.hi, tree.leaf_size, tree.n_levels, T_cw, b,
+                                    job.intrinsics, job.frame, points32, job.eps32, with_rays, depth, ws, hs,
+                                    texel_ref, fine, culling.BEND_TOLERANCE, culling.DEPTH_MARGIN_REL, job.depth_margin, centers, pose_idx, lm_idx, origins,
+                                    directions, tfar, n_fov, k)  # fmt: skip
+        if b == n:
+            break
+        capacity *= 2  # pose b did not fit: room for more, and on from it
+        pose_idx, lm_idx = _grown(pose_idx, k, capacity), _grown(lm_idx, k, capacity)
+        if with_rays:
+            origins, directions, tfar = (_grown(a, k, capacity) for a in (origins, directions, tfar))
+    if not with_rays:
+        occluded = None
+    elif here:
+        hit = scene.run_normalized(origins[:k], directions[:k], tfar[:k], threads=1)
+        occluded = lambda: hit  # noqa: E731
+    else:
+        occluded = scene.submit_normalized(origins[:k], directions[:k], tfar[:k])
+    return pose_idx[:k], lm_idx[:k], n_fov, centers, occluded, n_depth_rays
+
+
+def _grown(array: np.ndarray, keep: int, rows: int) -> np.ndarray:
+    """A larger array with ``rows`` rows that starts with the first ``keep`` rows of ``array``."""
+    out = np.empty((rows, *array.shape[1:]), dtype=array.dtype)
+    out[:keep] = array[:keep]
+    return out
+
+
+def _culled_plan(n_poses: int, n_landmarks: int, workers: int) -> list[tuple[int, int, int, int]]:
+    """Chunks of whole poses for the fast mode (each pose's pairs are few): at least two per core, at most 32
+    poses each."""
+    per = max(1, min(32, -(-n_poses // (2 * workers))))
+    return [(a, min(a + per, n_poses), 0, n_landmarks) for a in range(0, n_poses, per)]
 
 
 def _chunk_plan(
@@ -301,8 +373,8 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     if job.fused:
         return _score_chunk_fused(job, T_cw, prepared)
     n = T_cw.shape[0]
-    pose_idx, lm_idx, n_fov, centers, occluded = prepared
-    n_rays = 0
+    pose_idx, lm_idx, n_fov, centers, occluded, n_depth_rays = prepared
+    n_rays = n_depth_rays
     if occluded is not None:
         n_rays += int(lm_idx.size)
         visible = np.flatnonzero(~occluded())
@@ -446,7 +518,7 @@ def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     """:func:`_score_chunk` in one compiled pass (:func:`lidia_core.kernels.accumulate`): every metric, with
     world-fixed lights and headlamps (other camera-mounted lights take the NumPy path)."""
     n = T_cw.shape[0]
-    pose_idx, lm_idx, n_fov, centers, occluded = prepared
+    pose_idx, lm_idx, n_fov, centers, occluded, n_depth_rays = prepared
     hit = _EMPTY_BOOL if occluded is None else occluded()
     k = int(lm_idx.size)
     if job.lamps:
@@ -477,7 +549,7 @@ def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         "n_geo": n_geo,
         "n_lidia": n_lidia,
         "index": index,
-        "n_rays": k if occluded is not None else 0,
+        "n_rays": (k if occluded is not None else 0) + n_depth_rays,
     }
 
 
@@ -530,6 +602,7 @@ def score(
     chunk_pairs: int = CHUNK_PAIRS,
     normals: np.ndarray | None = None,
     graded: GradedParams | None = None,
+    visibility: str = "exact",
 ) -> ScoreResult:
     """Predict the localization quality of each pose under LIDIA and FIF.
 
@@ -541,6 +614,10 @@ def score(
                 (:mod:`lidia_core.photometry`) with ``graded`` parameters (default :class:`GradedParams`)
     chunk_pairs : the most (pose, landmark) pairs a chunk holds, one chunk per core in flight (a memory bound;
                   results depend on it only through the order of floating-point sums)
+    visibility : "exact" (one occlusion ray per landmark in view) or "fast" (landmarks culled in bulk first, by
+                 a landmark tree and a coarse depth grid per pose; see :mod:`lidia_core.culling` for what it may
+                 get wrong). In the fast mode ``n_fov`` leaves out hidden boxes across the image border, and
+                 ``n_rays`` counts the depth grid's rays too.
     returns   : :class:`ScoreResult`, poses in input order
     """
     if not isinstance(landmarks, LandmarkMap):
@@ -555,6 +632,7 @@ def score(
     perturbation = check_perturbation(perturbation)
     if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
         raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
+    culled = culling.applies(culling.check_visibility(visibility), landmarks)
     world_lights = tuple(light for light in lights if light.frame == "world")
     normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
     mounted = tuple(light for light in lights if light.frame == "camera")
@@ -600,6 +678,8 @@ def score(
         lamp_intensity=np.array([light.intensity for light in lamps], dtype=np.float64) if lamps else _EMPTY,
         detect_curve=detect_coefficients(graded) if normals is not None else _NO_CURVE,
         view_curve=view_coefficients(graded) if normals is not None else _NO_CURVE,
+        tree=culling.landmark_tree(ordered) if culled else None,
+        depth_margin=culling.DEPTH_MARGIN_EPSILONS * scene.surface_epsilon if scene is not None else 0.0,
     )
     B = T.shape[0]
     parts = []  # (pose a, pose b, the chunk's results), in chunk order
@@ -608,7 +688,10 @@ def score(
         # other threads take chunks in turn, start to end. Results are added in chunk order, so they do not depend
         # on timing.
         workers = worker_count()
-        plan = _chunk_plan(B, len(landmarks), chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
+        if culled:
+            plan = _culled_plan(B, len(landmarks), workers)
+        else:
+            plan = _chunk_plan(B, len(landmarks), chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
         results = _run_chunks(job, T, plan, workers)
         parts = [(a, b, part) for (a, b, *_), part in zip(plan, results)]
     else:
@@ -621,7 +704,8 @@ def score(
         def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
             parts.append((a, b, _score_chunk(job, T_chunk, prepared)))
 
-        for a, b, l0, l1 in _chunk_plan(B, len(landmarks), chunk_pairs):
+        plan = _culled_plan(B, len(landmarks), 1) if culled else _chunk_plan(B, len(landmarks), chunk_pairs)
+        for a, b, l0, l1 in plan:
             in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
             if len(in_flight) > PIPELINE_DEPTH:
                 finish(*in_flight.popleft())

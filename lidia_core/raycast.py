@@ -289,6 +289,24 @@ class Scene:
         last = embree.run(origins32[a:b], directions32[a:b], dists=np.ascontiguousarray(tfar32[a:b]), query="OCCLUDED")
         return np.concatenate([f.result() for f in futures] + [last]) != -1
 
+    def distances_normalized(self, origins32: np.ndarray, directions32: np.ndarray, threads: int | None = 1) -> np.ndarray:
+        """Raw Embree distance query in the normalised frame: the t of the first hit along ``o + t·d``, t ≥ 0.
+
+        origins32, directions32 : (N, 3) float32, C-contiguous
+        returns                 : (N,) float32, in units of each direction's length; about 1e37 where nothing is hit
+        """
+        n = origins32.shape[0]
+        if n == 0:
+            return np.zeros(0, dtype=np.float32)
+        embree = self._embree
+        workers = worker_count() if threads is None else max(1, threads)
+        if workers == 1 or n < _PARALLEL_MIN_RAYS:
+            return embree.run(origins32, directions32, query="DISTANCE")
+        bounds = np.linspace(0, n, workers + 1).astype(int)
+        parts = thread_pool().map(lambda ab: embree.run(origins32[ab[0] : ab[1]], directions32[ab[0] : ab[1]],
+                                                        query="DISTANCE"), zip(bounds[:-1], bounds[1:]))  # fmt: skip
+        return np.concatenate(list(parts))
+
     @cached_property
     def face_normals(self) -> np.ndarray:
         """Unit normals of the faces (by their winding), ``(F, 3) float64``."""
