@@ -477,6 +477,9 @@ def score_cmd(
         str | None, typer.Option("--camera-frame", help="optical or body (CSV / NPZ poses).")
     ] = None,
     include_landmark_ids: Annotated[bool, typer.Option("--include-landmark-ids", help="Report P_LIDIA's ids.")] = False,
+    visibility: Annotated[
+        str, typer.Option("--visibility", help="exact, or fast: cull hidden landmarks in bulk first (large open maps).")
+    ] = "exact",
     out: Annotated[Path | None, typer.Option("--out", help="Write results to FILE (.json, .csv or .npz).")] = None,
     store: StoreOption = None,
     as_json: JsonOption = False,
@@ -492,6 +495,7 @@ def score_cmd(
     for key, value in (("metric", metric), ("perturbation", perturbation)):
         if value is not None:
             request_doc[key] = value
+    request_doc["visibility"] = visibility
     if include_landmark_ids:
         request_doc["include_landmark_ids"] = True
     from lidia_service.schemas import parse_model
@@ -555,6 +559,9 @@ def best_view_cmd(
     directions: Annotated[int, typer.Option("--directions", min=1, max=1_000_000, help="Fibonacci directions.")] = 1000,
     metric: Annotated[str, typer.Option(help="trace, logdet or min_eig.")] = "trace",
     perturbation: Annotated[str, typer.Option(help="world or camera.")] = "world",
+    visibility: Annotated[
+        str, typer.Option("--visibility", help="exact, or fast: cull hidden landmarks in bulk first (large open maps).")
+    ] = "exact",
     store: StoreOption = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -569,7 +576,8 @@ def best_view_cmd(
     if len(xyz) != 3:
         raise InvalidInput("--position", f"expected three numbers X,Y,Z, got {len(xyz)}")
     doc = {"position": dict(zip("xyz", xyz)), "lights": read_lights_file(lights) if lights else [],
-           "n_directions": directions, "metric": metric, "perturbation": perturbation}  # fmt: skip
+           "n_directions": directions, "metric": metric, "perturbation": perturbation,
+           "visibility": visibility}  # fmt: skip
     request = parse_model(BestViewRequest, doc, "best-view")
     response = best_view_request(open_map(name, store), request)
     if as_json:
@@ -682,6 +690,9 @@ def plan_cmd(
     model: Annotated[str, typer.Option(help="lidia, fif or graded.")] = "lidia",
     iterations: Annotated[int, typer.Option(min=1, max=20000)] = 500,
     seed: Annotated[int, typer.Option()] = 0,
+    visibility: Annotated[
+        str, typer.Option("--visibility", help="exact, or fast: cull hidden landmarks in bulk first (large open maps).")
+    ] = "exact",
     plot: Annotated[
         Path | None,
         typer.Option(
@@ -704,7 +715,7 @@ def plan_cmd(
     r = radius if radius is not None else 0.9 * diag
     c_arr = np.array([c["x"], c["y"], c["z"]])
     doc = {
-        "mode": mode, "model": model, "iterations": iterations, "seed": seed,
+        "mode": mode, "model": model, "iterations": iterations, "seed": seed, "visibility": visibility,
         "lights": read_lights_file(lights) if lights else [],
         "start": _xyz_option(start, "--start") if start else dict(zip("xyz", (c_arr + [0, r, 0]).tolist())),
         "goal": _xyz_option(goal, "--goal") if goal else dict(zip("xyz", (c_arr - [0, r, 0]).tolist())),

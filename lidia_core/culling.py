@@ -163,3 +163,58 @@ def depth_grids(scene: Scene, T_cw: np.ndarray, camera: Camera, threads: int | N
 def applies(visibility: str, landmarks: LandmarkMap) -> bool:
     """Whether ``visibility`` asks for culling that can pay on this map (see :data:`FAST_MIN_LANDMARKS`)."""
     return visibility == "fast" and len(landmarks) >= FAST_MIN_LANDMARKS
+
+
+def _cube_faces() -> np.ndarray:
+    """World-to-camera rotations of the six faces of a cube map (looking along ±x, ±y, ±z): ``(6, 3, 3)``."""
+    rotations = []
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            z = np.zeros(3)
+            z[axis] = sign
+            up = np.array([0.0, 0.0, 1.0]) if axis != 2 else np.array([1.0, 0.0, 0.0])
+            x = np.cross(up, z)
+            x /= np.linalg.norm(x)
+            rotations.append(np.stack([x, np.cross(z, x), z]))
+    return np.array(rotations)
+
+
+def panorama_candidates(landmarks: LandmarkMap, scene: Scene, position: np.ndarray, camera: Camera):
+    """The landmarks that may be visible from ``position`` in some direction: the fast mode's culling
+    (:func:`lidia_core.kernels.culled_pairs`) for the six 90° faces of a cube map at the position, whose depth
+    grids have the angular spacing of ``camera``'s at its centre. What it keeps still needs its exact ray.
+
+    position : (3,) float64, world
+    returns  : (L,) bool in map order (True: not ruled out), and the depth-grid rays cast
+    """
+    ordered = landmarks.spatially_ordered
+    tree = landmark_tree(ordered)
+    f = float(max(camera.fx, camera.fy))
+    face = Camera(fx=f, fy=f, cx=f, cy=f, width=int(math.ceil(2 * f)), height=int(math.ceil(2 * f)))
+    R = _cube_faces()
+    T = np.zeros((6, 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = -R @ position
+    T[:, 3, 3] = 1.0
+    grids = depth_grids(scene, T, face)
+    hs, ws = grids.depth.shape[1:]
+    keep = np.zeros(len(landmarks), dtype=bool)
+    capacity = max(4096, len(landmarks) // 8)
+    no_rays = np.zeros((0, 3), np.float32)
+    while True:
+        pose_idx, lm_idx = np.empty(capacity, np.int64), np.empty(capacity, np.int64)
+        b, k = kernels.culled_pairs(ordered.points, tree.lo, tree.hi, tree.leaf_size, tree.n_levels, T, 0,
+                                    face.intrinsics, scene.frame, no_rays, np.float32(0.0), True, False, grids.depth, ws,
+                                    hs, grids.texel_ref, grids.fine, BEND_TOLERANCE, DEPTH_MARGIN_REL,
+                                    DEPTH_MARGIN_EPSILONS * scene.surface_epsilon, np.empty((6, 3)), pose_idx,
+                                    lm_idx, no_rays, no_rays, no_rays[:, 0], np.zeros(6, np.int64), 0)  # fmt: skip
+        if b == 6:
+            break
+        capacity *= 4
+    keep[ordered_to_map(landmarks, lm_idx[:k])] = True
+    return keep, grids.n_rays
+
+
+def ordered_to_map(landmarks: LandmarkMap, index: np.ndarray) -> np.ndarray:
+    """Indices into ``landmarks.spatially_ordered`` as indices into ``landmarks``."""
+    return index if landmarks.spatially_ordered is landmarks else landmarks.spatial_order[index]

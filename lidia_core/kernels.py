@@ -519,7 +519,7 @@ def _max_depth(pyramid, offsets, widths, heights, n_levels, t0, t1, s0, s1):
 
 @_compiled()
 def culled_pairs(points, lo, hi, leaf_size, n_tree_levels, T_cw, b0, intrinsics, frame, points32, eps, with_rays,
-                 depth, ws, hs, texel_ref, fine, bend_tolerance, margin_rel, margin_abs, centers, pose_out, lm_out,
+                 write_rays, depth, ws, hs, texel_ref, fine, bend_tolerance, margin_rel, margin_abs, centers, pose_out, lm_out,
                  origins, directions, tfar, n_fov, k0):  # fmt: skip
     """:func:`fov_pairs` over the whole map for poses ``b0…``, without the landmarks that the landmark tree and the
     depth grid rule out: boxes of the tree outside the field of view (exact), boxes wholly behind the depth grid
@@ -535,6 +535,7 @@ def culled_pairs(points, lo, hi, leaf_size, n_tree_levels, T_cw, b0, intrinsics,
     bend_tolerance : see :func:`_bends`; where the surface bends within a finer grid, nothing behind is culled
     n_fov       : (B,) int64, out: |P_FoV| of each pose (landmarks of boxes found hidden wholly inside the field
                   of view counted whole; hidden boxes across its border are not looked into: not counted)
+    with_rays   : whether there is a mesh (then the depth grid culls); write_rays : whether to write the rays
     k0          : pairs already written (the output arrays are filled from there)
     returns     : (the first pose not done, the pairs written in all); a pose that does not fit in the output
                   arrays is not done (the caller grows them and calls again from that pose)
@@ -649,7 +650,7 @@ def culled_pairs(points, lo, hi, leaf_size, n_tree_levels, T_cw, b0, intrinsics,
                     break
                 pose_out[k] = b
                 lm_out[k] = m
-                if with_rays:
+                if write_rays:
                     ox, oy, oz = points32[m, 0], points32[m, 1], points32[m, 2]
                     dx, dy, dz = ex - ox, ey - oy, ez - oz
                     length = np.float32(math.sqrt(dx * dx + dy * dy + dz * dz))

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lidia_core.culling import check_visibility
 from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, as_finite_array, look_at_T_cw
 from lidia_core.landmarks import LandmarkMap
@@ -86,8 +87,9 @@ def _check_iterations(iterations) -> int:
 class _Quality:
     """Quality of poses under one model, with the world-fixed lights' masks computed once."""
 
-    def __init__(self, landmarks, scene, camera, lights, model, metric, normals=None):
+    def __init__(self, landmarks, scene, camera, lights, model, metric, normals=None, visibility="exact"):
         self.args = (landmarks, scene, camera)
+        self.visibility = check_visibility(visibility)
         self.lights = check_lights(lights)
         self.model = _check_model(model)
         self.metric = metric
@@ -101,7 +103,8 @@ class _Quality:
 
     def __call__(self, T_cw: np.ndarray) -> np.ndarray:
         self.calls += 1
-        r = score(*self.args, T_cw, self.lights, metric=self.metric, light_masks=self.masks, normals=self.normals)
+        r = score(*self.args, T_cw, self.lights, metric=self.metric, light_masks=self.masks, normals=self.normals,
+                  visibility=self.visibility)  # fmt: skip
         q = {"lidia": r.lidia, "fif": r.fif, "graded": r.graded}[self.model]
         return np.where(np.isfinite(q), q, 0.0)
 
@@ -247,7 +250,7 @@ def _slerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
 def plan_on_sphere(
     landmarks: LandmarkMap, scene: Scene | None, camera: Camera, lights: list[Light], center, radius: float,
     start, goal, *, model: str = "lidia", metric: str = "trace", iterations: int = 500, step: float = 0.15,
-    epsilon: float = 1e-3, seed: int = 0, normals=None,
+    epsilon: float = 1e-3, seed: int = 0, normals=None, visibility: str = "exact",
 ) -> PlanResult:  # fmt: skip
     """RRT* over camera positions on the sphere (``center (3,)``, ``radius`` m), each pose looking at the centre.
 
@@ -263,7 +266,7 @@ def plan_on_sphere(
         raise InvalidInput("step", f"must lie in (0, π] radians, got {step!r}")
     s = _on_sphere(start, center, "start")
     g = _on_sphere(goal, center, "goal")
-    q = _Quality(landmarks, scene, camera, lights, model, metric, normals)
+    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, visibility)
     rng = np.random.default_rng(seed)
 
     def poses(states):
@@ -314,6 +317,7 @@ def plan_in_box(
     *, model: str = "lidia", metric: str = "trace", orientation: str = "target", target=None, n_directions: int = 200,
     robot_radius: float = 0.0, quality_floor: float | None = None, floor_spacing: float | None = None,
     iterations: int = 500, step: float = 1.0, epsilon: float = 1e-3, seed: int = 0, normals=None,
+    visibility: str = "exact",
 ) -> PlanResult:  # fmt: skip
     """RRT* over positions in the box ``[box_min, box_max]`` avoiding the mesh.
 
@@ -343,7 +347,7 @@ def plan_in_box(
     iterations = _check_iterations(iterations)
     if not (isinstance(step, (int, float)) and np.isfinite(step) and step > 0):
         raise InvalidInput("step", f"must be a positive number of metres, got {step!r}")
-    q = _Quality(landmarks, scene, camera, lights, model, metric, normals)
+    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, visibility)
     rng = np.random.default_rng(seed)
     spacing = floor_spacing or step / 4.0
     views: dict[bytes, np.ndarray] = {}
@@ -354,7 +358,7 @@ def plan_in_box(
         key = p.tobytes()
         if key not in views:
             v = best_view(landmarks, scene, camera, p, q.lights, n_directions=n_directions, metric=metric,
-                          light_masks=q.masks, normals=q.normals)  # fmt: skip
+                          light_masks=q.masks, normals=q.normals, visibility=q.visibility)  # fmt: skip
             views[key] = v.best[model].T_cw
         return views[key]
 

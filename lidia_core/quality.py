@@ -307,7 +307,7 @@ def _prepare_culled_chunk(job: _Job, T_cw: np.ndarray, here: bool):
     b, k = 0, 0
     while True:
         b, k = kernels.culled_pairs(job.points, tree.lo, tree.hi, tree.leaf_size, tree.n_levels, T_cw, b,
-                                    job.intrinsics, job.frame, points32, job.eps32, with_rays, depth, ws, hs,
+                                    job.intrinsics, job.frame, points32, job.eps32, with_rays, with_rays, depth, ws, hs,
                                     texel_ref, fine, culling.BEND_TOLERANCE, culling.DEPTH_MARGIN_REL, job.depth_margin, centers, pose_idx, lm_idx, origins,
                                     directions, tfar, n_fov, k)  # fmt: skip
         if b == n:

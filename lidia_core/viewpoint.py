@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lidia_core import culling
 from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, as_finite_array, fibonacci_sphere, look_poses_T_cw
 from lidia_core.information import check_metric, check_perturbation, fim_metric, pair_fim, pair_trace
@@ -150,6 +151,7 @@ def best_view(
     light_masks: MaskProvider | None = None,
     normals=None,
     graded: GradedParams | None = None,
+    visibility: str = "exact",
 ) -> BestViewResult:
     """Score every lattice direction (× roll) at one position and pick the best under LIDIA and under FIF.
 
@@ -157,6 +159,8 @@ def best_view(
     directions : (N, 3) float64 to use instead of the Fibonacci lattice of ``n_directions``
     rolls      : (R,) float64 radians, default :func:`default_rolls`
     normals    : (L, 3) float64 landmark normals: adds the graded model as a third predictor
+    visibility : "exact" (one occlusion ray per landmark) or "fast" (landmarks culled in bulk first by the depth
+                 grids of a cube map at the position, :func:`lidia_core.culling.panorama_candidates`)
     Ties (within a relative 1e-9 of the best) go to the orientation whose optical axis is nearest the mean
     bearing of the landmarks it counts (it centres them in the image), then to the first in lattice order
     (direction-major, then roll).
@@ -181,11 +185,15 @@ def best_view(
     if roll_list.shape[0] == 0:
         raise InvalidInput("rolls", "need at least one roll")
     normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
+    culled = culling.applies(culling.check_visibility(visibility), landmarks) and scene is not None
 
     points = landmarks.points
     v = points - C
     candidate = np.einsum("ij,ij->i", v, v) >= MIN_SQ_DISTANCE  # not at the camera centre
     n_rays = 0
+    if culled:
+        may_see, n_rays = culling.panorama_candidates(landmarks, scene, C, camera)
+        candidate &= may_see
     if scene is not None:
         idx = np.flatnonzero(candidate)
         candidate[idx] = ~scene.occluded_segments(points[idx], np.broadcast_to(C, (idx.size, 3)))

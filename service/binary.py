@@ -7,7 +7,7 @@ Request, encoding ``application/octet-stream;lidia.PoseBatch.f64le.v1``::
 
 The header holds ``layout`` (``"T_cw"``: 16 numbers row-major; ``"q_cw_t_cw"``: qw qx qy qz tx ty tz;
 ``"ros"``: x y z qx qy qz qw, the camera's pose in the map), ``n`` (B), and the request's other fields:
-``lights``, ``camera_frame``, ``metric``, ``perturbation``. Landmark ids are not available in this form.
+``lights``, ``camera_frame``, ``metric``, ``perturbation``, ``visibility``. Landmark ids are not available in this form.
 
 Response, encoding ``application/octet-stream;lidia.QualityBatch.f64le.v1``: the same framing with magic
 ``b"LQB1"``, a header with ``map_id``, ``map_checksum``, ``occlusion_modelled``, ``options``, ``camera_frame``,
@@ -25,7 +25,16 @@ from pydantic import Field
 
 from lidia_core import InvalidInput, ScoreResult
 from lidia_core.errors import TooLarge
-from lidia_service.schemas import POSE_LAYOUTS, CameraFrame, LightSpec, Metric, Options, Perturbation, Strict
+from lidia_service.schemas import (
+    POSE_LAYOUTS,
+    CameraFrame,
+    LightSpec,
+    Metric,
+    Options,
+    Perturbation,
+    Strict,
+    Visibility,
+)
 
 POSE_BATCH_ENCODING = "application/octet-stream;lidia.PoseBatch.f64le.v1"
 QUALITY_BATCH_ENCODING = "application/octet-stream;lidia.QualityBatch.f64le.v1"
@@ -40,6 +49,7 @@ class PoseBatchHeader(Strict):
     camera_frame: CameraFrame = "optical"
     metric: Metric = "trace"
     perturbation: Perturbation = "world"
+    visibility: Visibility = "exact"
 
 
 def _frame(magic: bytes, header: dict, values: np.ndarray) -> bytes:

@@ -116,6 +116,7 @@ class SpotLight(Strict):
 LightSpec = Annotated[SunLight | SpotLight, Field(discriminator="type")]
 Metric = Literal["trace", "logdet", "min_eig"]
 Perturbation = Literal["world", "camera"]
+Visibility = Literal["exact", "fast"]
 CameraFrame = Literal["optical", "body"]
 
 
@@ -123,6 +124,7 @@ class Options(Strict):
     metric: Metric = "trace"
     perturbation: Perturbation = "world"
     include_landmark_ids: bool = False
+    visibility: Visibility = "exact"
 
 
 class PosesFile(Strict):
@@ -145,6 +147,10 @@ class QualityRequest(Strict):
     metric: Metric = "trace"
     perturbation: Perturbation = "world"
     include_landmark_ids: bool = False
+    visibility: Visibility = Field(
+        default="exact",
+        description="exact: one occlusion ray per landmark in view; fast: landmarks culled in bulk first (see README)",
+    )
 
 
 class PoseQuality(BaseModel):
@@ -304,6 +310,10 @@ class BestViewRequest(Strict):
     ) = Field(default=None, description="rolls tried per direction; default 0 (square image) or 0, 45, 90, 135")
     metric: Metric = "trace"
     perturbation: Perturbation = "world"
+    visibility: Visibility = Field(
+        default="exact",
+        description="exact: one occlusion ray per landmark in view; fast: landmarks culled in bulk first (see README)",
+    )
 
 
 class ViewChoiceOut(BaseModel):
@@ -384,6 +394,10 @@ class PlanRequest(Strict):
     epsilon: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1e-3
     metric: Metric = "trace"
     seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
+    visibility: Visibility = Field(
+        default="exact",
+        description="exact: one occlusion ray per landmark in view; fast: landmarks culled in bulk first (see README)",
+    )
 
     @model_validator(mode="after")
     def _mode_fields(self) -> PlanRequest:
