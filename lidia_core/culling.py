@@ -160,6 +160,16 @@ def depth_grids(scene: Scene, T_cw: np.ndarray, camera: Camera, threads: int | N
     return DepthGrids(depth, texel_ref, fine, n + m)
 
 
+def fov_counts(ordered: LandmarkMap, T_cw: np.ndarray, camera: Camera) -> np.ndarray:
+    """|P_FoV| of each pose over a spatially ordered map, counted through its tree (the exact mode's count, at a
+    fraction of its cost): ``(B,) int64``."""
+    tree = landmark_tree(ordered)
+    out = np.empty(T_cw.shape[0], np.int64)
+    kernels.fov_count(ordered.points, tree.lo, tree.hi, tree.leaf_size, tree.n_levels, np.ascontiguousarray(T_cw),
+                      camera.intrinsics, out)  # fmt: skip
+    return out
+
+
 def applies(visibility: str, landmarks: LandmarkMap) -> bool:
     """Whether ``visibility`` asks for culling that can pay on this map (see :data:`FAST_MIN_LANDMARKS`)."""
     return visibility == "fast" and len(landmarks) >= FAST_MIN_LANDMARKS

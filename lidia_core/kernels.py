@@ -669,3 +669,69 @@ def culled_pairs(points, lo, hi, leaf_size, n_tree_levels, T_cw, b0, intrinsics,
             return b, k_pose
         n_fov[b] = count
     return T_cw.shape[0], k
+
+
+@_compiled()
+def fov_count(points, lo, hi, leaf_size, n_tree_levels, T_cw, intrinsics, n_fov):
+    """|P_FoV| of each pose (:func:`fov_pairs`' count: landmarks at a camera centre left out), from the landmark
+    tree of :func:`culled_pairs`: boxes wholly inside the field of view are counted whole.
+
+    n_fov : (B,) int64, out
+    """
+    n_points = points.shape[0]
+    p = np.empty((4, 4))
+    centers = np.empty((T_cw.shape[0], 3))
+    stack = np.empty(4 * n_tree_levels + 8, np.int64)
+    leaf_depth = n_tree_levels - 1
+    for b in range(T_cw.shape[0]):
+        _pose_planes(T_cw, b, intrinsics, p, centers)
+        cx, cy, cz = centers[b, 0], centers[b, 1], centers[b, 2]
+        count = 0
+        stack[0], stack[1] = 0, 0
+        top = 2
+        while top > 0:
+            top -= 2
+            node, d = stack[top], stack[top + 1]
+            if lo[node, 0] > hi[node, 0]:
+                continue
+            inside = True
+            outside = False
+            for j in range(4):
+                vmax = p[j, 3]
+                vmin = p[j, 3]
+                for a in range(3):
+                    s, t = p[j, a] * lo[node, a], p[j, a] * hi[node, a]
+                    vmax += max(s, t)
+                    vmin += min(s, t)
+                if vmax < 0.0:
+                    outside = True
+                    break
+                if vmin < 0.0:
+                    inside = False
+            if outside:
+                continue
+            first = (node - ((1 << d) - 1)) << (leaf_depth - d)
+            m0 = first * leaf_size
+            m1 = min((first + (1 << (leaf_depth - d))) * leaf_size, n_points)
+            box_c = 0.0  # the box's squared distance from the centre: a landmark there is left out
+            for a in range(3):
+                c = (cx, cy, cz)[a]
+                if c < lo[node, a]:
+                    box_c += (lo[node, a] - c) ** 2
+                elif c > hi[node, a]:
+                    box_c += (c - hi[node, a]) ** 2
+            if inside and box_c >= MIN_SQ_DISTANCE:
+                count += m1 - m0
+                continue
+            if d < leaf_depth:
+                stack[top], stack[top + 1] = 2 * node + 2, d + 1
+                stack[top + 2], stack[top + 3] = 2 * node + 1, d + 1
+                top += 4
+                continue
+            for m in range(m0, m1):
+                x, y, z = points[m, 0], points[m, 1], points[m, 2]
+                if _in_view(p, x, y, z):
+                    ox, oy, oz = x - cx, y - cy, z - cz
+                    if ox * ox + oy * oy + oz * oz >= MIN_SQ_DISTANCE:
+                        count += 1
+        n_fov[b] = count

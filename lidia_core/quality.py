@@ -32,6 +32,7 @@ landmarks for a large map). No Python loop runs over landmarks or poses. Two pat
 from __future__ import annotations
 
 import itertools
+import threading
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -578,6 +579,46 @@ def _world_masks(
     return tuple(out)
 
 
+#: Light sets whose ordered masks and union a map keeps (:func:`_ordered_world_masks`).
+_LIGHT_SETS_KEPT = 8
+_LIGHT_SETS_LOCK = threading.Lock()
+
+
+def _ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None):
+    """The world lights' masks over ``landmarks.spatially_ordered`` and their union, ``(L,) bool`` each.
+
+    Masks from a provider come in map order and are permuted: O(L) work that a caller scoring one pose at a time
+    (a planner) would pay on every call. The result is kept with the map for the last few light sets, keyed by
+    the lights and the very mask arrays the provider returned (a provider that returns new arrays is recomputed).
+    """
+    if masks is None or not lights:
+        ordered_masks = _world_masks(landmarks, scene, lights, masks, ordered=True)
+        return ordered_masks, _union(ordered_masks, len(landmarks))
+    given = tuple(masks(light) for light in lights)
+    key = tuple((light.key, id(mask)) for light, mask in zip(lights, given))
+    kept = landmarks.cached("ordered light sets", dict)
+    with _LIGHT_SETS_LOCK:
+        hit = kept.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit[0], given)):
+        return hit[1], hit[2]
+    served = iter(given)
+    ordered_masks = _world_masks(landmarks, scene, lights, lambda light: next(served), ordered=True)
+    union = _union(ordered_masks, len(landmarks))
+    with _LIGHT_SETS_LOCK:
+        while len(kept) >= _LIGHT_SETS_KEPT:
+            kept.pop(next(iter(kept)))
+        kept[key] = (given, ordered_masks, union)  # the given arrays are kept alive with their key
+    return ordered_masks, union
+
+
+def _union(masks, n: int) -> np.ndarray:
+    union = np.zeros(n, dtype=bool)
+    for mask in masks:
+        union |= mask
+    union.setflags(write=False)
+    return union
+
+
 def world_light_union(
     landmarks: LandmarkMap, scene: Scene | None, lights: Sequence[Light], masks: MaskProvider | None = None
 ) -> np.ndarray:
@@ -586,6 +627,45 @@ def world_light_union(
     for mask in _world_masks(landmarks, scene, lights, masks):
         lit |= mask
     return lit
+
+
+def _run_poses(job: _Job, T: np.ndarray, chunk_pairs: int, culled: bool) -> list[tuple[int, int, dict]]:
+    """Score poses ``T (B, 4, 4)`` chunk by chunk: ``(pose a, pose b, the chunk's results)`` in chunk order."""
+    B, n_landmarks = T.shape[0], job.points.shape[0]
+    parts = []
+    if job.fused:
+        # Every stage of a chunk is compiled code or Embree, none holds the interpreter: this thread and the pool's
+        # other threads take chunks in turn, start to end. Results are added in chunk order, so they do not depend
+        # on timing.
+        workers = worker_count()
+        if culled:
+            plan = _culled_plan(B, n_landmarks, workers)
+        else:
+            plan = _chunk_plan(B, n_landmarks, chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
+        results = _run_chunks(job, T, plan, workers)
+        return [(a, b, part) for (a, b, *_), part in zip(plan, results)]
+    # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares the
+    # next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has rays to
+    # cast while this thread works. NumPy work stays on one thread (no contention for the interpreter).
+    in_flight = deque()
+
+    def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
+        parts.append((a, b, _score_chunk(job, T_chunk, prepared)))
+
+    plan = _culled_plan(B, n_landmarks, 1) if culled else _chunk_plan(B, n_landmarks, chunk_pairs)
+    for a, b, l0, l1 in plan:
+        in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
+        if len(in_flight) > PIPELINE_DEPTH:
+            finish(*in_flight.popleft())
+    while in_flight:
+        finish(*in_flight.popleft())
+    return parts
+
+
+#: In the fast mode, the poses scored first to learn whether culling pays …
+PROBE_POSES = 8
+#: … which it does when the rays it casts (depth grids and exact rays) are at most this share of the field of view.
+CULLING_PAYS = 0.7
 
 
 def score(
@@ -641,12 +721,9 @@ def score(
     # from a cache and the normals are in map order, and are permuted alike.
     ordered = landmarks.spatially_ordered
     order = None if ordered is landmarks else landmarks.spatial_order
-    world_masks = _world_masks(landmarks, scene, world_lights, light_masks, ordered=True)
+    world_masks, lit_world = _ordered_world_masks(landmarks, scene, world_lights, light_masks)
     if order is not None and normals is not None:
         normals = normals[order]
-    lit_world = np.zeros(len(landmarks), dtype=bool)
-    for mask in world_masks:
-        lit_world |= mask
     table = world_irradiance_table(world_lights, world_masks, ordered.points, normals) if normals is not None else None
     points32, shadow_len, frame, eps32 = _scene_constants(ordered, scene)
     job = _Job(
@@ -682,36 +759,17 @@ def score(
         depth_margin=culling.DEPTH_MARGIN_EPSILONS * scene.surface_epsilon if scene is not None else 0.0,
     )
     B = T.shape[0]
-    parts = []  # (pose a, pose b, the chunk's results), in chunk order
-    if job.fused:
-        # Every stage of a chunk is compiled code or Embree, none holds the interpreter: this thread and the pool's
-        # other threads take chunks in turn, start to end. Results are added in chunk order, so they do not depend
-        # on timing.
-        workers = worker_count()
-        if culled:
-            plan = _culled_plan(B, len(landmarks), workers)
-        else:
-            plan = _chunk_plan(B, len(landmarks), chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
-        results = _run_chunks(job, T, plan, workers)
-        parts = [(a, b, part) for (a, b, *_), part in zip(plan, results)]
+    if culled and scene is not None and B > PROBE_POSES:
+        # The first poses tell whether culling pays on this map and view (it does not where the whole object is in
+        # view): if it left most of the field of view to rays, the rest are scored exactly.
+        parts = _run_poses(job, T[:PROBE_POSES], chunk_pairs, True)
+        rays = sum(part["n_rays"] for _, _, part in parts)
+        pays = rays <= CULLING_PAYS * culling.fov_counts(ordered, T[:PROBE_POSES], camera).sum()
+        job.tree = job.tree if pays else None
+        rest = _run_poses(job, T[PROBE_POSES:], chunk_pairs, pays)
+        parts += [(a + PROBE_POSES, b + PROBE_POSES, part) for a, b, part in rest]
     else:
-        # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares
-        # the next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has
-        # rays to cast while this thread works. NumPy work stays on one thread (no contention for the
-        # interpreter).
-        in_flight = deque()
-
-        def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
-            parts.append((a, b, _score_chunk(job, T_chunk, prepared)))
-
-        plan = _culled_plan(B, len(landmarks), 1) if culled else _chunk_plan(B, len(landmarks), chunk_pairs)
-        for a, b, l0, l1 in plan:
-            in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
-            if len(in_flight) > PIPELINE_DEPTH:
-                finish(*in_flight.popleft())
-        while in_flight:
-            finish(*in_flight.popleft())
-
+        parts = _run_poses(job, T, chunk_pairs, culled)
     keys = ("fif", "lidia", "graded", "n_fov", "n_geo", "n_lidia")
     if len(parts) == 1:  # one chunk holds every pose and landmark: its sums are the results
         sums = parts[0][2]
