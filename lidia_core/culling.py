@@ -210,14 +210,17 @@ def panorama_candidates(landmarks: LandmarkMap, scene: Scene, position: np.ndarr
     hs, ws = grids.depth.shape[1:]
     keep = np.zeros(len(landmarks), dtype=bool)
     capacity = max(4096, len(landmarks) // 8)
-    no_rays = np.zeros((0, 3), np.float32)
+    # The arguments have the types score() passes (one compiled signature); no rays are written.
+    no_points = frozen(np.zeros((0, 3), np.float32))
+    no_rays, no_tfar = np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
     while True:
         pose_idx, lm_idx = np.empty(capacity, np.int64), np.empty(capacity, np.int64)
         b, k = kernels.culled_pairs(ordered.points, tree.lo, tree.hi, tree.leaf_size, tree.n_levels, T, 0,
-                                    face.intrinsics, scene.frame, no_rays, np.float32(0.0), True, False, grids.depth, ws,
-                                    hs, grids.texel_ref, grids.fine, BEND_TOLERANCE, DEPTH_MARGIN_REL,
-                                    DEPTH_MARGIN_EPSILONS * scene.surface_epsilon, np.empty((6, 3)), pose_idx,
-                                    lm_idx, no_rays, no_rays, no_rays[:, 0], np.zeros(6, np.int64), 0)  # fmt: skip
+                                    face.intrinsics, scene.frame, no_points, np.float32(0.0), True, False,
+                                    grids.depth, ws, hs, grids.texel_ref, grids.fine, BEND_TOLERANCE,
+                                    DEPTH_MARGIN_REL, DEPTH_MARGIN_EPSILONS * scene.surface_epsilon,
+                                    np.empty((6, 3)), pose_idx, lm_idx, no_rays, no_rays, no_tfar,
+                                    np.zeros(6, np.int64), 0)  # fmt: skip
         if b == 6:
             break
         capacity *= 4

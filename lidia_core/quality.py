@@ -871,3 +871,11 @@ def compile_kernels() -> None:
         score(landmarks, scene, camera, T, lights, metric=metric, include_landmark_ids=True)
         score(landmarks, scene, camera, T, lights, metric=metric, normals=normals)
         score(landmarks, None, camera, T, lights[:1], metric=metric)
+    # The fast visibility mode's kernels, on a map large enough for it to apply.
+    grid = np.random.default_rng(0).uniform(-1.0, 1.0, (culling.FAST_MIN_LANDMARKS, 3)) * [1.0, 1.0, 0.0]
+    large = LandmarkMap(grid)
+    score(large, scene, camera, T, lights[:1], visibility="fast")
+    score(large, None, camera, T, lights[:1], visibility="fast")
+    from lidia_core.viewpoint import best_view
+
+    best_view(large, scene, camera, [0.3, 0.2, 4.0], lights[:1], n_directions=4, visibility="fast")
