@@ -390,8 +390,8 @@ def bent_texels(depth, ws, hs, tolerance, texel_ref):
 
 @_compiled()
 def fine_rays(T_cw, intrinsics, frame, ws, hs, texel_ref, r, origins, directions):
-    """:func:`depth_rays` through an (r + 1) × (r + 1) grid over each numbered texel of :func:`bent_texels`
-    (its corners included), texel after texel in their numbering, rows first."""
+    """:func:`depth_rays` through an (r + 1) × (r + 1) grid over each numbered texel of :func:`bent_texels`, but
+    for its four corners (points of the depth grid), texel after texel in their numbering, rows first."""
     fx, fy, px, py, width, height = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3], intrinsics[4], intrinsics[5]
     du, dv = width / (ws - 1), height / (hs - 1)
     for b in range(T_cw.shape[0]):
@@ -406,10 +406,12 @@ def fine_rays(T_cw, intrinsics, frame, ws, hs, texel_ref, r, origins, directions
                 q = texel_ref[b, j, i]
                 if q < 0:
                     continue
-                k = q * (r + 1) * (r + 1)
+                k = q * ((r + 1) * (r + 1) - 4)
                 for sj in range(r + 1):
                     y = ((j + sj / r) * dv - py) / fy
                     for si in range(r + 1):
+                        if (sj == 0 or sj == r) and (si == 0 or si == r):
+                            continue  # a corner: a point of the depth grid
                         x = ((i + si / r) * du - px) / fx
                         origins[k, 0], origins[k, 1], origins[k, 2] = ox, oy, oz
                         for a in range(3):

@@ -68,7 +68,7 @@ def test_depth_grid_refines_the_texels_at_an_edge_and_misses_read_far():
     assert np.any(grids.depth > 1e30) and np.any(np.abs(grids.depth - 10.0) < 1e-3)
     refined = grids.texel_ref[0] >= 0
     assert refined.any() and refined.sum() < refined.size // 4  # only along the edge
-    assert grids.n_rays == grids.depth.size + grids.fine.size
+    assert grids.n_rays == grids.depth.size + grids.fine.size - 4 * grids.fine.shape[0]  # corners not recast
 
 
 def test_fov_counts_equal_the_exact_count(city):
