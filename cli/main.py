@@ -607,6 +607,8 @@ def serve(
     zenoh_mode: Annotated[str | None, typer.Option("--zenoh-mode", help="peer, client or router.")] = None,
     no_zenoh: Annotated[bool, typer.Option("--no-zenoh", help="Serve REST only.")] = False,
     demo_map_: Annotated[bool, typer.Option("--demo", help="Serve the built-in demo map as 'demo'.")] = False,
+    view: Annotated[str | None, typer.Option("--view", help="Also show this map's 3D view (needs [view]).")] = None,
+    view_port: Annotated[int, typer.Option("--view-port", min=0, max=65535, help="Port of the 3D view.")] = 8080,
 ) -> None:
     """Run the REST API (uvicorn) and the zenoh queryables in one process over one engine."""
     import uvicorn
@@ -633,7 +635,15 @@ def serve(
         raise InvalidInput(str(settings.zenoh_config), "zenoh config file does not exist")
     typer.echo(f"lidia: serving on http://{settings.host}:{settings.port} (zenoh {'on' if settings.zenoh else 'off'}, "
                f"store {settings.store})", err=True)  # fmt: skip
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    engine = None
+    if view is not None:  # the read-only 3D view, on its own port, over the service's engine and cache
+        from lidia_service.engine import Engine
+        from lidia_view.app import View
+
+        engine = Engine(settings)
+        url = View(engine, view, host=settings.host, port=view_port).start().url
+        typer.echo(f"lidia: 3D view of {view!r} on {url}", err=True)
+    uvicorn.run(create_app(settings, engine), host=settings.host, port=settings.port, log_level="info")
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -759,6 +769,35 @@ def parse_lights(specs: list):
     from lidia_service.schemas import LightsFile, parse_model
 
     return parse_model(LightsFile, {"lights": specs}, "lights").lights
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# view
+# ----------------------------------------------------------------------------------------------------------------
+@app.command("view")
+@translate_errors
+def view_cmd(
+    name: Annotated[str, typer.Argument(help="Map name (or 'demo').")],
+    lights: Annotated[Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}).')] = None,
+    poses: Annotated[Path | None, typer.Option("--poses", help="Poses file; default a ring.")] = None,
+    best_view: Annotated[str | None, typer.Option("--best-view", help="Show the best views from X,Y,Z.")] = None,
+    plan: Annotated[Path | None, typer.Option("--plan", help="A plan (lidia plan --json) or poses JSON.")] = None,
+    host: Annotated[str, typer.Option(help="Listen address.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=0, max=65535, help="HTTP port of the view.")] = 8080,
+    duration: Annotated[float, typer.Option(min=0, help="Stop after this many seconds (0: until Ctrl-C).")] = 0.0,
+    store: StoreOption = None,
+) -> None:
+    """A 3D view in the browser: the map, the lights, what each pose sees, best views, a plan (needs [view])."""
+    from lidia_cli.files import read_poses_file
+    from lidia_view.model import read_plan
+    from lidia_view.run import run_view, view_engine
+
+    doc = read_poses_file(poses) if poses else None
+    xyz = _xyz_option(best_view, "--best-view") if best_view else None
+    run_view(view_engine(store), name, duration=duration, host=host, port=port,
+             poses=doc["poses"] if doc else None, camera_frame=doc.get("camera_frame", "optical") if doc else "optical",
+             lights=read_lights_file(lights) if lights else (doc or {}).get("lights", []),
+             best_view_at=[xyz[k] for k in "xyz"] if xyz else None, plan=read_plan(plan) if plan else None)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------------------------
