@@ -16,6 +16,8 @@ The view writes nothing: it only reads the map.
 
 from __future__ import annotations
 
+import contextlib
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -127,6 +129,7 @@ class View:
         self._sun_index = suns[0] if suns else None
         az, el = sun_angles(self.lights[suns[0]].direction) if suns else (0.0, 30.0)
         self.state = ViewState(sun_on=bool(suns), azimuth_deg=round(az, 1), elevation_deg=round(el, 1))
+        self._initial_angles = (self.state.azimuth_deg, self.state.elevation_deg)
         self.has_graded = self.stored.normals is not None and self.stored.scene is not None
         self.shown = Shown()
         self.node_names: list[str] = []
@@ -147,7 +150,10 @@ class View:
         if state.sun_on:
             sun = {"type": "sun", "direction": sun_direction(state.azimuth_deg, state.elevation_deg).tolist()}
             if self._sun_index is not None:
-                sun["intensity"] = self.lights[self._sun_index].intensity
+                given = self.lights[self._sun_index]
+                sun["intensity"] = given.intensity
+                if (state.azimuth_deg, state.elevation_deg) == self._initial_angles:  # sliders not moved yet
+                    sun["direction"] = list(given.direction)
             specs.insert(self._sun_index if self._sun_index is not None else 0, sun)
         return [spec.model_dump() for spec in parse_model(LightsFile, {"lights": specs}, "lights").lights]
 
@@ -159,8 +165,11 @@ class View:
     # ------------------------------------------------------------------------------------------------------------
     def start(self) -> View:
         viser = _viser()
-        self.server = viser.ViserServer(host=self.host, port=self.port, label=f"LIDIA · {self.map_id}", verbose=False)
+        with contextlib.redirect_stdout(sys.stderr):  # viser's banner is a message, not a result
+            self.server = viser.ViserServer(host=self.host, port=self.port, label=f"LIDIA · {self.map_id}",
+                                            verbose=False)  # fmt: skip
         self.port = self.server.get_port()
+        self.server.gui.configure_theme(show_share_button=False)  # no tunnel to the outside: the view stays local
         self._build_scene()
         self._build_gui()
         self._worker = threading.Thread(target=self._work, name="lidia-view", daemon=True)
@@ -175,7 +184,8 @@ class View:
         if self._worker is not None:
             self._worker.join(timeout=30)
         if self.server is not None:
-            self.server.stop()
+            with contextlib.redirect_stdout(sys.stderr):
+                self.server.stop()
 
     def __enter__(self) -> View:
         return self.start()
@@ -301,8 +311,8 @@ class View:
                          f"{len(self.T_cw)} poses")  # fmt: skip
         with gui.add_folder("Sun"):
             self.sun_on = gui.add_checkbox("sun", initial_value=s.sun_on)
-            self.azimuth = gui.add_slider("azimuth °", min=-180.0, max=180.0, step=1.0, initial_value=s.azimuth_deg)
-            self.elevation = gui.add_slider("elevation °", min=-90.0, max=90.0, step=1.0,
+            self.azimuth = gui.add_slider("azimuth °", min=-180.0, max=180.0, step=0.1, initial_value=s.azimuth_deg)
+            self.elevation = gui.add_slider("elevation °", min=-90.0, max=90.0, step=0.1,
                                             initial_value=s.elevation_deg)  # fmt: skip
         predictors = PREDICTORS if self.has_graded else PREDICTORS[:2]
         self.predictor = gui.add_dropdown("predictor", predictors, initial_value=s.predictor)
@@ -408,7 +418,7 @@ class View:
                 pv = np.array([_num(getattr(r, predictor)) for r in plan_response.results])
                 for h, c in zip(self.plan_frusta, ramp_colors(pv, *scale)):
                     h.color = tuple(int(v) for v in c)
-            self.legend.content = _legend_html(predictor, state.metric, scale)
+            self.legend.content = _legend_html(predictor, state.metric, scale, state.landmarks)
             r = response.results[selected]
             counts = sets.counts()
             self.numbers.content = _numbers_markdown(selected, r, counts)
@@ -457,11 +467,13 @@ def _numbers_markdown(i: int, r, counts: dict) -> str:
     return "\n".join(lines)
 
 
-def _legend_html(predictor: str, metric: str, scale) -> str:
+def _legend_html(predictor: str, metric: str, scale, landmarks: str = "sets") -> str:
     stops = ", ".join(f"rgb({r:.0f},{g:.0f},{b:.0f})" for r, g, b in RAMP)
     swatches = " ".join(
         f'<span style="display:inline-block;width:10px;height:10px;background:rgb{tuple(int(v) for v in c)}"></span> '
         f"{name}" for name, c in zip(CLASS_NAMES, CLASS_COLORS))  # fmt: skip
+    if landmarks == "graded":
+        swatches += "<br>visible, lit: the graded weight d(E)·v(cos θ) from 0 to 1 on the same ramp"
     return (f'<div style="font-size:12px;padding:4px 8px">frusta: <b>{predictor}</b> ({metric})'
             f'<div style="height:10px;background:linear-gradient(to right,{stops})"></div>'
             f'<div style="display:flex;justify-content:space-between"><span>{scale[0]:.4g}</span>'

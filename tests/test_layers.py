@@ -9,7 +9,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN_IN_CORE = {"fastapi", "starlette", "pydantic", "pydantic_settings", "uvicorn", "zenoh", "typer", "click",
-                     "rich", "lidia_service", "lidia_cli", "service", "cli"}  # fmt: skip
+                     "rich", "lidia_service", "lidia_cli", "service", "cli", "lidia_view", "viser"}  # fmt: skip
 
 
 def imported_roots(path: Path) -> set[str]:
@@ -32,3 +32,13 @@ def test_layer_check_sees_a_forbidden_import(tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text("import numpy\nfrom fastapi import FastAPI\n")
     assert imported_roots(bad) & FORBIDDEN_IN_CORE == {"fastapi"}
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "service").rglob("*.py")), ids=lambda p: p.name)
+def test_service_module_imports_neither_the_view_nor_the_cli(path):
+    assert imported_roots(path) & {"lidia_view", "viser", "lidia_cli", "cli"} == set()
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "lidia_view").rglob("*.py")), ids=lambda p: p.name)
+def test_view_module_imports_no_cli(path):
+    assert imported_roots(path) & {"lidia_cli", "cli", "typer", "click"} == set()

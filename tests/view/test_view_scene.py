@@ -1,0 +1,165 @@
+"""The view's scene and GUI on the server side (a real viser server, no browser): best views, a plan, lights on
+their cameras, FIF on demand, the predictor, metric and landmark selectors, the sun switch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("viser", reason="the 3D view needs the view extra (pip install -e '.[view]')")
+
+from lidia_core import MapNotFound, Spotlight, Sun, best_view, score  # noqa: E402
+from lidia_core.demo import demo_map, demo_ring  # noqa: E402
+from lidia_core.geometry import camera_centers, invert_pose, quat_wxyz_to_matrix  # noqa: E402
+from lidia_service.schemas import T_cw_to_wire  # noqa: E402
+
+LIGHTS = [
+    {"type": "sun", "direction": [-0.6, -0.3, -0.74]},
+    {"type": "spot", "position": [0, 0, 0], "direction": [0, 0, 1], "half_angle_deg": 20, "frame": "camera"},
+    {"type": "spot", "position": [6, 0, 6], "direction": [-1, 0, -1], "half_angle_deg": 15},
+]
+CORE_LIGHTS = [Sun((-0.6, -0.3, -0.74)), Spotlight.from_degrees((0, 0, 0), (0, 0, 1), 20, frame="camera"),
+               Spotlight.from_degrees((6, 0, 6), (-1, 0, -1), 15)]  # fmt: skip
+PLAN = demo_ring(6, radius=10.0, height=2.0)
+
+
+@pytest.fixture(scope="module")
+def engine(tmp_path_factory):
+    from lidia_service.engine import Engine
+    from lidia_service.settings import Settings
+
+    return Engine(Settings(demo=True, zenoh=False, store=tmp_path_factory.mktemp("store")))
+
+
+@pytest.fixture(scope="module")
+def view(engine):
+    from lidia_view.app import View
+
+    poses = [{"T_cw": T_cw_to_wire(T)["T_cw"]} for T in demo_ring(8)]
+    plan = [T_cw_to_wire(T)["pose"] for T in PLAN]
+    v = View(engine, "demo", poses=poses, lights=LIGHTS, best_view_at=[14.0, 0.0, 4.0], plan=plan, port=0,
+             n_directions=200).start()  # fmt: skip
+    assert v.wait_settled(60)
+    yield v
+    v.stop()
+
+
+def pose_of(handle) -> np.ndarray:
+    T_wc = np.eye(4)
+    T_wc[:3, :3] = quat_wxyz_to_matrix(np.asarray(handle.wxyz))
+    T_wc[:3, 3] = handle.position
+    return invert_pose(T_wc)
+
+
+def test_view_scene_has_every_part_asked_for(view):
+    names = set(view.node_names)
+    assert {"/map/mesh", "/map/landmarks", "/lights/sun_0", "/lights/spot_2", "/plan/path"} <= names
+    assert {f"/poses/{i}" for i in range(8)} <= names and {f"/plan/{k}" for k in range(6)} <= names
+    assert {"/best/lidia", "/best/fif", "/best/graded"} <= names
+    assert "/poses/0/light_1" in names  # the headlamp rides on the selected camera
+    assert not any(n.startswith("/fif/") for n in names)  # FIF only on demand
+    assert view.error is None
+
+
+def test_view_best_views_are_best_view_of_the_core(view):
+    demo = demo_map()
+    expected = best_view(demo.landmarks, demo.scene, demo.camera, [14.0, 0.0, 4.0], CORE_LIGHTS, n_directions=200,
+                         normals=demo.normals)  # fmt: skip
+    for name, choice in expected.best.items():
+        np.testing.assert_allclose(pose_of(view.best_frusta[f"/best/{name}"]), choice.T_cw, atol=1e-6)
+
+
+def test_view_plan_path_goes_through_the_plan_poses(view):
+    for k, T in enumerate(PLAN):
+        np.testing.assert_allclose(pose_of(view.plan_frusta[k]), T, atol=1e-6)
+    demo = demo_map()
+    expected = score(demo.landmarks, demo.scene, demo.camera, PLAN, CORE_LIGHTS, normals=demo.normals)
+    np.testing.assert_allclose([r.lidia for r in view.shown.plan_response.results], expected.lidia, rtol=1e-9)
+    np.testing.assert_allclose(camera_centers(PLAN)[0], view.plan_frusta[0].position, atol=1e-6)
+
+
+def test_view_mounted_light_follows_the_selection(view):
+    view.select(3)
+    assert view.wait_settled(30)
+    assert "/poses/3/light_1" in view.node_names and "/poses/0/light_1" not in view.node_names
+    view.select(0)
+    assert view.wait_settled(30)
+
+
+def test_view_fif_beside_on_demand(view):
+    from lidia_view.model import ramp_colors
+
+    view.fif_beside.value = True
+    assert view.wait_settled(30)
+    fif = np.array([r.fif for r in view.shown.response.results])
+    assert {f"/fif/{i}" for i in range(8)} <= set(view.node_names)
+    np.testing.assert_array_equal([h.color for h in view.fif_frusta], ramp_colors(fif, *view.shown.scale))
+    view.fif_beside.value = False
+    assert view.wait_settled(30)
+    assert not any(n.startswith("/fif/") for n in view.node_names)
+
+
+def test_view_predictor_and_metric_selectors(view):
+    from lidia_view.model import ramp_colors
+
+    demo = demo_map()
+    view.predictor.value = "fif"
+    view.metric.value = "logdet"
+    assert view.wait_settled(30)
+    expected = score(demo.landmarks, demo.scene, demo.camera, demo_ring(8), CORE_LIGHTS, metric="logdet",
+                     normals=demo.normals)  # fmt: skip
+    got = np.array([r.fif for r in view.shown.response.results], dtype=float)
+    np.testing.assert_allclose(got, expected.fif, rtol=1e-9)
+    np.testing.assert_array_equal([h.color for h in view.frusta], ramp_colors(expected.fif, *view.shown.scale))
+    assert "fif" in view.legend.content and "logdet" in view.legend.content
+    view.predictor.value = "lidia"
+    view.metric.value = "trace"
+    assert view.wait_settled(30)
+
+
+def test_view_landmarks_by_graded_weight(view):
+    from lidia_view.model import LIT, ramp_colors
+
+    view.landmark_mode.value = "graded weight"
+    assert view.wait_settled(30)
+    from lidia_view.model import landmark_sets
+
+    demo = demo_map()
+    sets = landmark_sets(demo, demo_ring(8)[0], CORE_LIGHTS)
+    lit = sets.classes == LIT
+    np.testing.assert_array_equal(np.asarray(view.cloud.colors)[lit], ramp_colors(sets.weights[lit], 0.0, 1.0))
+    view.landmark_mode.value = "sets"
+    assert view.wait_settled(30)
+
+
+def test_view_sun_switch_removes_the_sun(view):
+    view.sun_on.value = False
+    assert view.wait_settled(30)
+    assert "/lights/sun_0" not in view.node_names and all(s["type"] != "sun" for s in view.shown.lights)
+    demo = demo_map()
+    expected = score(demo.landmarks, demo.scene, demo.camera, demo_ring(8), CORE_LIGHTS[1:])
+    np.testing.assert_allclose([r.lidia for r in view.shown.response.results], expected.lidia, rtol=1e-9)
+    view.sun_on.value = True
+    assert view.wait_settled(30)
+    assert "/lights/sun_0" in view.node_names
+
+
+def test_view_default_poses_ring_the_map_and_look_at_it(engine):
+    from lidia_view.app import View
+
+    v = View(engine, "demo", port=0)
+    centres = camera_centers(v.T_cw)
+    lo, hi = demo_map().landmarks.points.min(0), demo_map().landmarks.points.max(0)
+    mid = (lo + hi) / 2
+    assert len(v.T_cw) == 24
+    np.testing.assert_allclose(np.linalg.norm((centres - mid)[:, :2], axis=1), 1.2 * np.linalg.norm(hi - lo))
+    axes = v.T_cw[:, 2, :3]  # optical axes in the world
+    towards = (mid - centres) / np.linalg.norm(mid - centres, axis=1)[:, None]
+    np.testing.assert_allclose(np.einsum("ij,ij->i", axes, towards), 1.0, atol=1e-9)
+
+
+def test_view_unknown_map_is_refused(engine):
+    from lidia_view.app import View
+
+    with pytest.raises(MapNotFound):
+        View(engine, "nosuchmap", port=0)
