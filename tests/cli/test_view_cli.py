@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -98,3 +99,22 @@ def test_serve_mounts_the_view_beside_the_api(tmp_path):
             proc.kill()
             proc.wait()
         proc.stderr.close()
+
+
+def test_view_without_viser_exits_1_saying_how_to_install(tmp_path):
+    code = ("import sys; sys.modules['viser'] = None; sys.argv = ['lidia', 'view', 'demo', '--duration', '1']\n"
+            "from lidia_cli.main import main; main()")  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "LIDIA_STORE": str(tmp_path)})  # fmt: skip
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.strip().splitlines() == ["lidia: error: the 3D view needs viser: pip install 'lidia[view]'"]
+
+
+def test_lidia_help_does_not_load_the_view():
+    code = ("import sys; from typer.testing import CliRunner; from lidia_cli.main import app\n"
+            "assert CliRunner().invoke(app, ['--help']).exit_code == 0\n"
+            "assert CliRunner().invoke(app, ['view', '--help']).exit_code == 0\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('viser', 'lidia_view')))")  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"

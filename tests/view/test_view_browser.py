@@ -21,6 +21,7 @@ pytest.importorskip("viser", reason="the 3D view needs the view extra (pip insta
 
 from lidia_core import Sun, score  # noqa: E402
 from lidia_core.demo import demo_map, demo_ring  # noqa: E402
+from lidia_core.geometry import quat_wxyz_to_matrix  # noqa: E402
 from lidia_service.schemas import T_cw_to_wire  # noqa: E402
 from tests.view.chromium import Chromium, chromium_binary, viser_messages  # noqa: E402
 
@@ -88,8 +89,6 @@ def test_view_browser_received_the_requested_scene_nodes(session):
 
 def mesh_box(camera, vertices: np.ndarray, width: int, height: int) -> tuple[int, int, int, int]:
     """The pixel box of the mesh in the screenshot, from the camera the client reported (OpenCV convention)."""
-    from lidia_core.geometry import quat_wxyz_to_matrix
-
     R_wc = quat_wxyz_to_matrix(np.asarray(camera.wxyz))
     p = (vertices - np.asarray(camera.position)) @ R_wc  # camera frame
     f = (camera.image_height / 2) / np.tan(camera.fov / 2)
@@ -163,6 +162,41 @@ def test_view_selecting_a_pose_shows_its_numbers(session):
     assert numbers["lidia"] == pytest.approx(r.lidia, rel=1e-5) and numbers["n_geo"] == r.n_geo
     assert view.shown.counts["visible, lit"] == r.n_lidia
     assert view.frusta[7].scale > view.frusta[0].scale
+
+
+def test_view_click_on_a_frustum_selects_it(session):
+    """A real mouse click in the page, on the far edge of the frustum nearest the browser's camera."""
+    from lidia_core.geometry import invert_pose
+
+    view, browser = session["view"], session["browser"]
+    camera = next(iter(view.server.get_clients().values())).camera
+    R_wc = quat_wxyz_to_matrix(np.asarray(camera.wxyz))
+    f = (camera.image_height / 2) / np.tan(camera.fov / 2)
+    # viser draws the far rectangle at (±x, ±y, z) scaled to a fixed volume; its top edge's midpoint is (0, -y, z)
+    y, x = np.tan(view._fov / 2), np.tan(view._fov / 2) * view._aspect
+    volume = np.cbrt(x * y / 3)
+    candidates = []
+    for k, handle in enumerate(view.frusta):
+        T_wc = invert_pose(view.T_cw[k])
+        point = T_wc[:3, :3] @ (np.array([0.0, -y, 1.0]) / volume * handle.scale) + T_wc[:3, 3]
+        p = (point - np.asarray(camera.position)) @ R_wc
+        u, v = f * p[0] / p[2] + camera.image_width / 2, f * p[1] / p[2] + camera.image_height / 2
+        if 40 < u < 0.6 * camera.image_width and 40 < v < camera.image_height - 40 and k != view.pose.value:
+            candidates.append((p[2], k, u, v))
+    assert candidates, "no frustum to click in the picture"
+    _, k, u, v = min(candidates)
+    for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
+        browser.call("Input.dispatchMouseEvent", type=kind, x=float(u), y=float(v), clickCount=1,
+                     button="none" if kind == "mouseMoved" else "left")  # fmt: skip
+        browser.pump(0.1)
+    deadline = time.monotonic() + 10
+    while view.pose.value != k and time.monotonic() < deadline:
+        browser.pump(0.1)
+    assert view.pose.value == k
+    assert view.wait_settled(30)
+    numbers = shown_numbers(view.numbers.content)
+    assert numbers["n_lidia"] == view.shown.response.results[k].n_lidia
+    assert view.numbers.content.startswith(f"**pose {k}**")
 
 
 def test_view_browser_test_is_fast(session):
