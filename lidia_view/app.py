@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lidia_core import LidiaError, look_at_T_cw
+from lidia_core import InvalidInput, LidiaError, look_at_T_cw
 from lidia_core.geometry import camera_centers, invert_pose, matrix_to_quat_wxyz
 from lidia_service.schemas import (
     BestViewRequest,
@@ -118,10 +118,10 @@ class View:
         self.camera_frame = camera_frame
         self.T_cw = poses_to_T_cw(parse_model(QualityRequest, {"poses": self.poses, "camera_frame": camera_frame},
                                               "poses").poses, camera_frame)  # fmt: skip
-        self.plan_T_cw = None
-        if plan:
-            self.plan_poses = plan
-            self.plan_T_cw = poses_to_T_cw(parse_model(QualityRequest, {"poses": plan}, "plan").poses)
+        if len(self.T_cw) == 0:
+            raise InvalidInput("poses", "the view needs at least one pose")
+        self.plan_poses = parse_model(QualityRequest, {"poses": plan}, "plan").poses if plan else None
+        self.plan_T_cw = poses_to_T_cw(self.plan_poses, "optical", "plan") if plan else None
         self.best_view_at = None if best_view_at is None else [float(v) for v in best_view_at]
         self.n_directions = n_directions
         self.host, self.port = host, port
@@ -386,8 +386,9 @@ class View:
         response = self.engine.score(self.map_id, request)
         plan_response = None
         if self.plan_T_cw is not None:
-            plan_response = self.engine.score(self.map_id, request.model_copy(update={"poses": parse_model(
-                QualityRequest, {"poses": self.plan_poses}, "plan").poses, "camera_frame": "optical"}))  # fmt: skip
+            plan_response = self.engine.score(
+                self.map_id, request.model_copy(update={"poses": self.plan_poses, "camera_frame": "optical"})
+            )
         best = self.shown.best
         if self.best_view_at is not None and (best is None or changed_lights or state.metric != self.shown.metric):
             best = self.engine.best_view(self.map_id, parse_model(BestViewRequest, {
@@ -418,12 +419,14 @@ class View:
                 pv = np.array([_num(getattr(r, predictor)) for r in plan_response.results])
                 for h, c in zip(self.plan_frusta, ramp_colors(pv, *scale)):
                     h.color = tuple(int(v) for v in c)
-            self.legend.content = _legend_html(predictor, state.metric, scale, state.landmarks)
+            self.legend.content = _legend_html(predictor, state.metric, scale, state.landmarks,
+                                               best is not None, self.plan_T_cw is not None)  # fmt: skip
             r = response.results[selected]
             counts = sets.counts()
             self.numbers.content = _numbers_markdown(selected, r, counts)
-        self.shown = Shown(lights=specs, metric=state.metric, response=response, plan_response=plan_response, best=best, scale=scale,
-                           frustum_colors=colors, counts=counts, seconds=time.perf_counter() - t0)  # fmt: skip
+        self.shown = Shown(lights=specs, metric=state.metric, response=response, plan_response=plan_response,
+                           best=best, scale=scale, frustum_colors=colors, counts=counts,
+                           seconds=time.perf_counter() - t0)  # fmt: skip
 
     def _show_fif(self, on: bool, fif: np.ndarray, scale) -> None:
         if on and not self.fif_frusta:
@@ -467,13 +470,20 @@ def _numbers_markdown(i: int, r, counts: dict) -> str:
     return "\n".join(lines)
 
 
-def _legend_html(predictor: str, metric: str, scale, landmarks: str = "sets") -> str:
+def _swatch(color) -> str:
+    return f'<span style="display:inline-block;width:10px;height:10px;background:rgb{tuple(int(v) for v in color)}"></span>'
+
+
+def _legend_html(predictor: str, metric: str, scale, landmarks: str = "sets", best: bool = False,
+                 plan: bool = False) -> str:  # fmt: skip
     stops = ", ".join(f"rgb({r:.0f},{g:.0f},{b:.0f})" for r, g, b in RAMP)
-    swatches = " ".join(
-        f'<span style="display:inline-block;width:10px;height:10px;background:rgb{tuple(int(v) for v in c)}"></span> '
-        f"{name}" for name, c in zip(CLASS_NAMES, CLASS_COLORS))  # fmt: skip
+    swatches = "landmarks: " + " ".join(f"{_swatch(c)} {name}" for name, c in zip(CLASS_NAMES, CLASS_COLORS))
     if landmarks == "graded":
         swatches += "<br>visible, lit: the graded weight d(E)·v(cos θ) from 0 to 1 on the same ramp"
+    if best:
+        swatches += "<br>best views: " + " ".join(f"{_swatch(c)} {name}" for name, c in BEST_COLORS.items())
+    if plan:
+        swatches += f"<br>{_swatch(PLAN_COLOR)} the plan's path (its poses coloured like the frusta)"
     return (f'<div style="font-size:12px;padding:4px 8px">frusta: <b>{predictor}</b> ({metric})'
             f'<div style="height:10px;background:linear-gradient(to right,{stops})"></div>'
             f'<div style="display:flex;justify-content:space-between"><span>{scale[0]:.4g}</span>'

@@ -17,7 +17,10 @@ import urllib.request
 
 FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
-         "--enable-unsafe-swiftshader", "--remote-debugging-port=0",
+         "--remote-debugging-port=0",
+         # WebGL in software (SwiftShader) without a GPU: allowed today under --disable-gpu, asked for explicitly
+         # since Chromium phases out the silent fallback
+         "--enable-unsafe-swiftshader",
          # nothing but loopback: the view must work with no internet
          "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1")  # fmt: skip
 

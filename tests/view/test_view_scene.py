@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("viser", reason="the 3D view needs the view extra (pip install -e '.[view]')")
 
-from lidia_core import MapNotFound, Spotlight, Sun, best_view, score  # noqa: E402
+from lidia_core import InvalidInput, MapNotFound, Spotlight, Sun, best_view, score  # noqa: E402
 from lidia_core.demo import demo_map, demo_ring  # noqa: E402
 from lidia_core.geometry import camera_centers, invert_pose, quat_wxyz_to_matrix  # noqa: E402
 from lidia_service.schemas import T_cw_to_wire  # noqa: E402
@@ -158,8 +158,12 @@ def test_view_default_poses_ring_the_map_and_look_at_it(engine):
     np.testing.assert_allclose(np.einsum("ij,ij->i", axes, towards), 1.0, atol=1e-9)
 
 
-def test_view_unknown_map_is_refused(engine):
+def test_view_unknown_map_or_no_poses_is_refused(engine):
     from lidia_view.app import View
 
     with pytest.raises(MapNotFound):
         View(engine, "nosuchmap", port=0)
+    with pytest.raises(InvalidInput, match="poses"):
+        View(engine, "demo", poses=[], port=0)
+    with pytest.raises(InvalidInput, match="plan"):
+        View(engine, "demo", plan=[{"T_cw": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}], port=0)
