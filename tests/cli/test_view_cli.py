@@ -52,7 +52,7 @@ def test_view_command_serves_the_viewer_page(tmp_path):
     plan.write_text(json.dumps({"nodes": [{"quality": 1.0, **T_cw_to_wire(T)} for T in demo_ring(4, radius=9.0)]}))
     port = free_port()
     args = ["view", "demo", "--poses", str(poses), "--lights", str(lights), "--best-view", "14,0,4",
-            "--plan", str(plan), "--port", str(port), "--duration", "4", "--store", str(tmp_path / "store")]  # fmt: skip
+            "--plan", str(plan), "--port", str(port), "--duration", "3", "--store", str(tmp_path / "store")]  # fmt: skip
     box = {}
     thread = threading.Thread(target=lambda: box.setdefault("result", runner.invoke(app, args)))
     thread.start()

@@ -65,6 +65,7 @@ class Chromium:
         self._id = 0
         self._events: list[dict] = []
         self.frames: list[bytes] = []  # binary websocket frames the page (or its workers) received
+        self.requests: list[str] = []  # every URL the page (or its workers) asked for
         self.call("Page.enable")
         self.call("Network.enable")
         self.call("Target.setAutoAttach", autoAttach=True, waitForDebuggerOnStart=True, flatten=True)
@@ -102,6 +103,10 @@ class Chromium:
                 session = event["params"]["sessionId"]
                 self.call("Network.enable", session=session)
                 self.call("Runtime.runIfWaitingForDebugger", session=session)
+            elif method == "Network.requestWillBeSent":
+                self.requests.append(event["params"]["request"]["url"])
+            elif method == "Network.webSocketCreated":
+                self.requests.append(event["params"]["url"])
             elif method == "Network.webSocketFrameReceived":
                 response = event["params"]["response"]
                 if response.get("opcode") == 2:

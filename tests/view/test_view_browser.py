@@ -79,6 +79,15 @@ def test_view_page_connects_as_a_viser_client(session):
     assert camera.image_width > 0 and camera.image_height > 0  # it reported its canvas
 
 
+def test_view_page_asks_for_nothing_beyond_the_view_server(session):
+    port = session["view"].port
+    urls = session["browser"].requests
+    assert any(u.startswith(f"ws://127.0.0.1:{port}") for u in urls), urls
+    outside = [u for u in urls if not u.startswith((f"http://127.0.0.1:{port}/", f"ws://127.0.0.1:{port}", "data:",
+                                                     "blob:"))]  # fmt: skip
+    assert outside == []
+
+
 def test_view_browser_received_the_requested_scene_nodes(session):
     expected = {"/map", "/map/mesh", "/map/landmarks", "/lights", "/lights/sun_0", "/poses"}
     expected |= {f"/poses/{i}" for i in range(24)}
