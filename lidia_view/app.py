@@ -58,7 +58,7 @@ class ViewUnavailable(LidiaError):
     code = "view_unavailable"
 
 
-def _viser():
+def require_viser():
     try:
         import viser
     except ImportError:
@@ -164,7 +164,7 @@ class View:
 
     # ------------------------------------------------------------------------------------------------------------
     def start(self) -> View:
-        viser = _viser()
+        viser = require_viser()
         with contextlib.redirect_stdout(sys.stderr):  # viser's banner is a message, not a result
             self.server = viser.ViserServer(host=self.host, port=self.port, label=f"LIDIA · {self.map_id}",
                                             verbose=False)  # fmt: skip

@@ -20,8 +20,9 @@ def run_view(engine, map_id: str, *, duration: float = 0.0, **options) -> None:
 
     options : as :class:`lidia_view.app.View` takes them (poses, camera_frame, lights, best_view_at, plan, host, port)
     """
-    from lidia_view.app import View
+    from lidia_view.app import View, require_viser
 
+    require_viser()  # before the map is loaded: say at once what is missing
     view = View(engine, map_id, **options).start()
     print(f"lidia: view of {map_id!r} on {view.url}", file=sys.stderr, flush=True)
     try:
