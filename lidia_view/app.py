@@ -139,6 +139,7 @@ class View:
         self._done = 0
         self._stopping = False
         self._worker: threading.Thread | None = None
+        self.n_updates = 0  # updates shown so far (several GUI changes in a row are shown once)
         self.error: str | None = None
 
     # ------------------------------------------------------------------------------------------------------------
@@ -369,6 +370,7 @@ class View:
                 target = self._asked
             try:
                 self._apply(self._read_state())
+                self.n_updates += 1
                 self.error = None
             except Exception as exc:  # shown in the GUI, the view stays up
                 self.error = f"{type(exc).__name__}: {exc}"

@@ -3,6 +3,8 @@ their cameras, FIF on demand, the predictor, metric and landmark selectors, the 
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -167,3 +169,40 @@ def test_view_unknown_map_or_no_poses_is_refused(engine):
         View(engine, "demo", poses=[], port=0)
     with pytest.raises(InvalidInput, match="plan"):
         View(engine, "demo", plan=[{"T_cw": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}], port=0)
+
+
+def test_view_gui_changes_return_at_once_and_the_latest_wins(view):
+    from lidia_view.model import sun_direction
+
+    assert view.wait_settled(30)
+    before = view.n_updates
+    slowest = 0.0
+    for az in range(-100, -60, 4):  # ten slider moves in a row, as a drag sends them
+        t0 = time.perf_counter()
+        view.azimuth.value = float(az)
+        slowest = max(slowest, time.perf_counter() - t0)
+    assert slowest < 0.05  # no scoring on the caller's thread
+    assert view.wait_settled(30)
+    assert 1 <= view.n_updates - before < 10
+    sun = next(s for s in view.shown.lights if s["type"] == "sun")
+    np.testing.assert_allclose(sun["direction"], sun_direction(-64.0, view.elevation.value), atol=1e-12)
+
+
+def test_view_of_a_map_without_mesh_shows_landmarks_and_no_graded(engine, tmp_path):
+    from lidia_core import LandmarkMap
+    from lidia_core.store import MapBundle
+    from lidia_view.app import View
+
+    demo = demo_map()
+    engine.store.save("bare", MapBundle(LandmarkMap(demo.landmarks.points), demo.camera, None, None, {}))
+    v = View(engine, "bare", poses=[{"T_cw": T_cw_to_wire(T)["T_cw"]} for T in demo_ring(4)], lights=LIGHTS,
+             port=0).start()  # fmt: skip
+    try:
+        assert v.wait_settled(30) and v.error is None
+        assert "/map/mesh" not in v.node_names and "/map/landmarks" in v.node_names
+        assert not v.has_graded and "graded" not in v.predictor.options
+        expected = score(LandmarkMap(demo.landmarks.points), None, demo.camera, demo_ring(4), CORE_LIGHTS)
+        np.testing.assert_allclose([r.lidia for r in v.shown.response.results], expected.lidia, rtol=1e-9)
+        assert v.shown.counts["hidden"] == 0  # nothing occludes without a mesh
+    finally:
+        v.stop()
