@@ -9,7 +9,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN_IN_CORE = {"fastapi", "starlette", "pydantic", "pydantic_settings", "uvicorn", "zenoh", "typer", "click",
-                     "rich", "lidia_service", "lidia_cli", "service", "cli", "lidia_view", "viser"}  # fmt: skip
+                     "rich", "lidia_service", "lidia_cli", "service", "cli"}  # fmt: skip
 
 
 def imported_roots(path: Path) -> set[str]:
@@ -32,6 +32,11 @@ def test_layer_check_sees_a_forbidden_import(tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text("import numpy\nfrom fastapi import FastAPI\n")
     assert imported_roots(bad) & FORBIDDEN_IN_CORE == {"fastapi"}
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "lidia_core").rglob("*.py")), ids=lambda p: p.name)
+def test_core_module_imports_nothing_of_the_view(path):
+    assert imported_roots(path) & {"lidia_view", "viser"} == set()
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "service").rglob("*.py")), ids=lambda p: p.name)
