@@ -45,6 +45,8 @@ LIGHTS = {
     "sun": [Sun((-0.6, -0.3, -0.74))],
     "sun and headlamp": [Sun((0.3, -0.5, -0.8)), Spotlight.from_degrees((0, 0, 0), (0, 0, 1), 20, frame="camera")],
     "offset lamp": [Spotlight.from_degrees((0.5, 0, 0), (0, 0, 1), 25, frame="camera")],
+    "world spot, camera sun": [Spotlight.from_degrees((9, 3, 6), (-1, -0.3, -0.6), 30, intensity=40.0),
+                               Sun((0, 0.2, 1), frame="camera", intensity=0.5)],
 }
 
 
