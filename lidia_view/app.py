@@ -131,6 +131,9 @@ class View:
         self.state = ViewState(sun_on=bool(suns), azimuth_deg=round(az, 1), elevation_deg=round(el, 1))
         self._initial_angles = (self.state.azimuth_deg, self.state.elevation_deg)
         self.has_graded = self.stored.normals is not None and self.stored.scene is not None
+        #: The scene is drawn about the map's centre: viser draws in float32, which a map far from its origin
+        #: (UTM-like coordinates) would not survive. A point X of the map is at X − origin in the viewer.
+        self.origin = self._bounds()[0]
         self.shown = Shown()
         self.node_names: list[str] = []
         self.server = None
@@ -212,10 +215,11 @@ class View:
         centre, diag = self._bounds()
         if stored.scene is not None:
             self._add("/map/mesh", scene.add_mesh_simple(
-                "/map/mesh", stored.scene.vertices.astype(np.float32), stored.scene.faces.astype(np.uint32),
+                "/map/mesh", (stored.scene.vertices - self.origin).astype(np.float32),
+                stored.scene.faces.astype(np.uint32),
                 color=(175, 180, 190), flat_shading=True, side="double"))  # fmt: skip
         self.cloud = self._add("/map/landmarks", scene.add_point_cloud(
-            "/map/landmarks", stored.landmarks.points.astype(np.float32),
+            "/map/landmarks", (stored.landmarks.points - self.origin).astype(np.float32),
             np.broadcast_to(CLASS_COLORS[0], (len(stored.landmarks), 3)).copy(),
             point_size=0.005 * diag, point_shape="circle", precision="float32"))  # fmt: skip
         cam = stored.camera
@@ -232,7 +236,7 @@ class View:
         self.mounted_nodes: list = []
         self.best_frusta: dict = {}
         if self.plan_T_cw is not None:
-            c = camera_centers(self.plan_T_cw)
+            c = camera_centers(self.plan_T_cw) - self.origin
             if len(c) > 1:
                 self._add("/plan/path", scene.add_line_segments(
                     "/plan/path", np.stack([c[:-1], c[1:]], axis=1).astype(np.float32), PLAN_COLOR,
@@ -240,15 +244,16 @@ class View:
             self.plan_frusta = [self._frustum(f"/plan/{k}", T, PLAN_COLOR, 0.6 * self._frustum_scale)
                                 for k, T in enumerate(self.plan_T_cw)]  # fmt: skip
         reach = max(float(np.linalg.norm(camera_centers(self.T_cw) - centre, axis=1).max(initial=0.0)), diag)
-        self.server.initial_camera.position = tuple(centre + 1.45 * reach * np.array([0.55, -0.62, 0.56]))
-        self.server.initial_camera.look_at = tuple(centre)
+        self.server.initial_camera.position = tuple(1.45 * reach * np.array([0.55, -0.62, 0.56]))
+        self.server.initial_camera.look_at = (0.0, 0.0, 0.0)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
 
     def _frustum(self, name: str, T_cw: np.ndarray, color, scale: float):
         T_wc = invert_pose(T_cw)
         handle = self.server.scene.add_camera_frustum(
             name, fov=self._fov, aspect=self._aspect, scale=scale, color=tuple(int(v) for v in color),
-            wxyz=tuple(matrix_to_quat_wxyz(T_wc[:3, :3])), position=tuple(T_wc[:3, 3]), thickness=0.08 * scale,
+            wxyz=tuple(matrix_to_quat_wxyz(T_wc[:3, :3])), position=tuple(T_wc[:3, 3] - self.origin),
+            thickness=0.08 * scale,
         )  # fmt: skip
         return self._add(name, handle)
 
@@ -265,19 +270,19 @@ class View:
             name, np.concatenate(segments).astype(np.float32), color, thickness=0.01 * length, **kw))  # fmt: skip
 
     def _draw_world_lights(self, specs: list) -> None:
-        centre, diag = self._bounds()
+        diag = self._bounds()[1]
         for k, spec in enumerate(specs):
             if spec["frame"] != "world":
                 continue
             d = np.asarray(spec["direction"], float)
             d /= np.linalg.norm(d)
             if spec["type"] == "sun":
-                start, end = centre - 1.1 * diag * d, centre - 0.6 * diag * d
+                start, end = -1.1 * diag * d, -0.6 * diag * d  # towards the map's centre
                 h = self._add(f"/lights/sun_{k}", self.server.scene.add_arrows(
                     f"/lights/sun_{k}", np.array([[start, end]], dtype=np.float32), (255, 190, 0),
                     shaft_radius=0.012 * diag, head_radius=0.03 * diag, head_length=0.08 * diag))  # fmt: skip
             else:
-                h = self._cone(f"/lights/spot_{k}", spec["position"], d, np.deg2rad(spec["half_angle_deg"]),
+                h = self._cone(f"/lights/spot_{k}", np.asarray(spec["position"]) - self.origin, d, np.deg2rad(spec["half_angle_deg"]),
                                0.4 * diag, (255, 190, 0))  # fmt: skip
             self.light_nodes.append(h)
 
@@ -449,7 +454,7 @@ class View:
             if node in self.best_frusta:
                 T_wc = invert_pose(T)
                 h = self.best_frusta[node]
-                h.wxyz, h.position = tuple(matrix_to_quat_wxyz(T_wc[:3, :3])), tuple(T_wc[:3, 3])
+                h.wxyz, h.position = tuple(matrix_to_quat_wxyz(T_wc[:3, :3])), tuple(T_wc[:3, 3] - self.origin)
             else:
                 self.best_frusta[node] = self._frustum(node, T, BEST_COLORS.get(name, (0, 0, 0)),
                                                        1.3 * self._frustum_scale)  # fmt: skip

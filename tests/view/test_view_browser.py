@@ -75,7 +75,7 @@ def mesh_colours(view, shot: bytes) -> np.ndarray:
     image = cv2.imdecode(np.frombuffer(shot, np.uint8), cv2.IMREAD_COLOR)
     height, width = image.shape[:2]
     camera = next(iter(view.server.get_clients().values())).camera
-    x0, x1, y0, y1 = mesh_box(camera, view.stored.scene.vertices, width, height)
+    x0, x1, y0, y1 = mesh_box(camera, view.stored.scene.vertices - view.origin, width, height)
     assert x1 - x0 > 40 and y1 - y0 > 40, "the mesh is not in the picture"
     return np.unique(image[y0:y1, x0:x1].reshape(-1, 3), axis=0)
 
@@ -135,7 +135,8 @@ def test_view_screenshot_is_not_blank_where_the_mesh_is(session):
     assert len(colours) >= MIN_COLOURS, f"only {len(colours)} distinct colours where the mesh is"
     image = cv2.imdecode(np.frombuffer(session["shot"], np.uint8), cv2.IMREAD_COLOR)
     camera = next(iter(session["view"].server.get_clients().values())).camera
-    x0, x1, y0, y1 = mesh_box(camera, demo_map().scene.vertices, image.shape[1], image.shape[0])
+    x0, x1, y0, y1 = mesh_box(camera, demo_map().scene.vertices - session["view"].origin, image.shape[1],
+                              image.shape[0])  # fmt: skip
     region = image[y0:y1, x0:x1].reshape(-1, 3)
     background = np.all(region >= 250, axis=1).mean()
     assert background < 0.95, f"{background:.0%} of the mesh's box is background"  # a blank page: 100%
@@ -205,7 +206,7 @@ def test_view_click_on_a_frustum_selects_it(session):
     for k, handle in enumerate(view.frusta):
         T_wc = invert_pose(view.T_cw[k])
         point = T_wc[:3, :3] @ (np.array([0.0, -y, 1.0]) / volume * handle.scale) + T_wc[:3, 3]
-        p = (point - np.asarray(camera.position)) @ R_wc
+        p = (point - view.origin - np.asarray(camera.position)) @ R_wc
         u, v = f * p[0] / p[2] + camera.image_width / 2, f * p[1] / p[2] + camera.image_height / 2
         if 40 < u < 0.6 * camera.image_width and 40 < v < camera.image_height - 40 and k != view.pose.value:
             candidates.append((p[2], k, u, v))

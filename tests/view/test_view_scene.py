@@ -46,10 +46,11 @@ def view(engine):
     v.stop()
 
 
-def pose_of(handle) -> np.ndarray:
+def pose_of(handle, origin) -> np.ndarray:
+    """The map pose a frustum shows (the viewer draws about ``origin``)."""
     T_wc = np.eye(4)
     T_wc[:3, :3] = quat_wxyz_to_matrix(np.asarray(handle.wxyz))
-    T_wc[:3, 3] = handle.position
+    T_wc[:3, 3] = np.asarray(handle.position) + origin
     return invert_pose(T_wc)
 
 
@@ -68,16 +69,16 @@ def test_view_best_views_are_best_view_of_the_core(view):
     expected = best_view(demo.landmarks, demo.scene, demo.camera, [14.0, 0.0, 4.0], CORE_LIGHTS, n_directions=200,
                          normals=demo.normals)  # fmt: skip
     for name, choice in expected.best.items():
-        np.testing.assert_allclose(pose_of(view.best_frusta[f"/best/{name}"]), choice.T_cw, atol=1e-6)
+        np.testing.assert_allclose(pose_of(view.best_frusta[f"/best/{name}"], view.origin), choice.T_cw, atol=1e-6)
 
 
 def test_view_plan_path_goes_through_the_plan_poses(view):
     for k, T in enumerate(PLAN):
-        np.testing.assert_allclose(pose_of(view.plan_frusta[k]), T, atol=1e-6)
+        np.testing.assert_allclose(pose_of(view.plan_frusta[k], view.origin), T, atol=1e-6)
     demo = demo_map()
     expected = score(demo.landmarks, demo.scene, demo.camera, PLAN, CORE_LIGHTS, normals=demo.normals)
     np.testing.assert_allclose([r.lidia for r in view.shown.plan_response.results], expected.lidia, rtol=1e-9)
-    np.testing.assert_allclose(camera_centers(PLAN)[0], view.plan_frusta[0].position, atol=1e-6)
+    np.testing.assert_allclose(camera_centers(PLAN)[0] - view.origin, view.plan_frusta[0].position, atol=1e-6)
 
 
 def test_view_mounted_light_follows_the_selection(view):
@@ -204,5 +205,29 @@ def test_view_of_a_map_without_mesh_shows_landmarks_and_no_graded(engine, tmp_pa
         expected = score(LandmarkMap(demo.landmarks.points), None, demo.camera, demo_ring(4), CORE_LIGHTS)
         np.testing.assert_allclose([r.lidia for r in v.shown.response.results], expected.lidia, rtol=1e-9)
         assert v.shown.counts["hidden"] == 0  # nothing occludes without a mesh
+    finally:
+        v.stop()
+
+
+def test_view_of_a_map_far_from_its_origin_is_drawn_about_its_centre(engine):
+    """5,000 km out, float32 (what viser draws in) has half-metre steps: the view draws about the map's centre."""
+    from lidia_core import LandmarkMap
+    from lidia_core.store import MapBundle
+    from lidia_view.app import View
+
+    demo = demo_map()
+    shift = np.array([5.0e6, -2.0e6, 100.0])
+    engine.store.save("far", MapBundle(LandmarkMap(demo.landmarks.points + shift), demo.camera, None, None, {}))
+    T = demo_ring(4).copy()
+    T[:, :3, 3] -= np.einsum("bij,j->bi", T[:, :3, :3], shift)  # the same cameras, moved with the map
+    v = View(engine, "far", poses=[{"T_cw": T_cw_to_wire(t)["T_cw"]} for t in T], port=0).start()
+    try:
+        assert v.wait_settled(30) and v.error is None
+        lo, hi = demo.landmarks.points.min(0), demo.landmarks.points.max(0)
+        np.testing.assert_allclose(v.origin, (lo + hi) / 2 + shift)
+        np.testing.assert_allclose(np.asarray(v.cloud.points), demo.landmarks.points - (lo + hi) / 2, atol=1e-5)
+        for k, h in enumerate(v.frusta):
+            np.testing.assert_allclose(pose_of(h, v.origin)[:3, :3], T[k, :3, :3], atol=1e-6)
+            np.testing.assert_allclose(np.asarray(h.position), camera_centers(T)[k] - v.origin, atol=1e-5)
     finally:
         v.stop()
