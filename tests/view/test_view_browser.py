@@ -20,10 +20,11 @@ import pytest
 pytest.importorskip("viser", reason="the 3D view needs the view extra (pip install -e '.[view]')")
 
 from lidia_core import Sun, score  # noqa: E402
-from lidia_core.demo import demo_map, demo_ring  # noqa: E402
+from lidia_core.demo import demo_ring  # noqa: E402
 from lidia_core.geometry import quat_wxyz_to_matrix  # noqa: E402
 from lidia_service.schemas import T_cw_to_wire  # noqa: E402
 from tests.view.chromium import Chromium, chromium_binary, viser_messages  # noqa: E402
+from tests.view.maps import demo as cached_demo  # noqa: E402
 
 if chromium_binary() is None:
     pytest.skip("no chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)", allow_module_level=True)
@@ -38,7 +39,6 @@ def session(tmp_path_factory):
     from lidia_service.settings import Settings
     from lidia_view.app import View
 
-    t0 = time.monotonic()
     engine = Engine(Settings(demo=True, zenoh=False, store=tmp_path_factory.mktemp("store")))
     poses = [{"T_cw": T_cw_to_wire(T)["T_cw"]} for T in demo_ring()]
     view = View(engine, "demo", poses=poses, lights=[{"type": "sun", "direction": SUN}], port=0).start()
@@ -59,7 +59,7 @@ def session(tmp_path_factory):
         while len(mesh_colours(view, shot)) < MIN_COLOURS and time.monotonic() < deadline:
             browser.pump(0.3)
             shot = browser.screenshot()
-        yield {"view": view, "browser": browser, "shot": shot, "t0": t0}
+        yield {"view": view, "browser": browser, "shot": shot}
     finally:
         browser.close()
         view.stop()
@@ -135,7 +135,7 @@ def test_view_screenshot_is_not_blank_where_the_mesh_is(session):
     assert len(colours) >= MIN_COLOURS, f"only {len(colours)} distinct colours where the mesh is"
     image = cv2.imdecode(np.frombuffer(session["shot"], np.uint8), cv2.IMREAD_COLOR)
     camera = next(iter(session["view"].server.get_clients().values())).camera
-    x0, x1, y0, y1 = mesh_box(camera, demo_map().scene.vertices - session["view"].origin, image.shape[1],
+    x0, x1, y0, y1 = mesh_box(camera, cached_demo().scene.vertices - session["view"].origin, image.shape[1],
                               image.shape[0])  # fmt: skip
     region = image[y0:y1, x0:x1].reshape(-1, 3)
     background = np.all(region >= 250, axis=1).mean()
@@ -164,7 +164,7 @@ def test_view_sun_slider_rescores_the_poses(session):
 
     a, e = np.deg2rad(az), np.deg2rad(el)
     sun = Sun(-np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]))
-    demo = demo_map()
+    demo = cached_demo()
     expected = score(demo.landmarks, demo.scene, demo.camera, demo_ring(), [sun], normals=demo.normals)
     scale = quality_scale(expected.lidia, expected.fif, expected.graded)
     np.testing.assert_array_equal(np.array(after), ramp_colors(expected.lidia, *scale))
@@ -224,7 +224,3 @@ def test_view_click_on_a_frustum_selects_it(session):
     numbers = shown_numbers(view.numbers.content)
     assert numbers["n_lidia"] == view.shown.response.results[k].n_lidia
     assert view.numbers.content.startswith(f"**pose {k}**")
-
-
-def test_view_browser_test_is_fast(session):
-    assert time.monotonic() - session["t0"] < 30

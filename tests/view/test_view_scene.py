@@ -11,9 +11,10 @@ import pytest
 pytest.importorskip("viser", reason="the 3D view needs the view extra (pip install -e '.[view]')")
 
 from lidia_core import InvalidInput, MapNotFound, Spotlight, Sun, best_view, score  # noqa: E402
-from lidia_core.demo import demo_map, demo_ring  # noqa: E402
+from lidia_core.demo import demo_ring  # noqa: E402
 from lidia_core.geometry import camera_centers, invert_pose, quat_wxyz_to_matrix  # noqa: E402
 from lidia_service.schemas import T_cw_to_wire  # noqa: E402
+from tests.view.maps import demo as cached_demo  # noqa: E402
 
 LIGHTS = [
     {"type": "sun", "direction": [-0.6, -0.3, -0.74]},
@@ -65,7 +66,7 @@ def test_view_scene_has_every_part_asked_for(view):
 
 
 def test_view_best_views_are_best_view_of_the_core(view):
-    demo = demo_map()
+    demo = cached_demo()
     expected = best_view(demo.landmarks, demo.scene, demo.camera, [14.0, 0.0, 4.0], CORE_LIGHTS, n_directions=200,
                          normals=demo.normals)  # fmt: skip
     for name, choice in expected.best.items():
@@ -75,7 +76,7 @@ def test_view_best_views_are_best_view_of_the_core(view):
 def test_view_plan_path_goes_through_the_plan_poses(view):
     for k, T in enumerate(PLAN):
         np.testing.assert_allclose(pose_of(view.plan_frusta[k], view.origin), T, atol=1e-6)
-    demo = demo_map()
+    demo = cached_demo()
     expected = score(demo.landmarks, demo.scene, demo.camera, PLAN, CORE_LIGHTS, normals=demo.normals)
     np.testing.assert_allclose([r.lidia for r in view.shown.plan_response.results], expected.lidia, rtol=1e-9)
     np.testing.assert_allclose(camera_centers(PLAN)[0] - view.origin, view.plan_frusta[0].position, atol=1e-6)
@@ -105,7 +106,7 @@ def test_view_fif_beside_on_demand(view):
 def test_view_predictor_and_metric_selectors(view):
     from lidia_view.model import ramp_colors
 
-    demo = demo_map()
+    demo = cached_demo()
     view.predictor.value = "fif"
     view.metric.value = "logdet"
     assert view.wait_settled(30)
@@ -127,7 +128,7 @@ def test_view_landmarks_by_graded_weight(view):
     assert view.wait_settled(30)
     from lidia_view.model import landmark_sets
 
-    demo = demo_map()
+    demo = cached_demo()
     sets = landmark_sets(demo, demo_ring(8)[0], CORE_LIGHTS)
     lit = sets.classes == LIT
     np.testing.assert_array_equal(np.asarray(view.cloud.colors)[lit], ramp_colors(sets.weights[lit], 0.0, 1.0))
@@ -139,7 +140,7 @@ def test_view_sun_switch_removes_the_sun(view):
     view.sun_on.value = False
     assert view.wait_settled(30)
     assert "/lights/sun_0" not in view.node_names and all(s["type"] != "sun" for s in view.shown.lights)
-    demo = demo_map()
+    demo = cached_demo()
     expected = score(demo.landmarks, demo.scene, demo.camera, demo_ring(8), CORE_LIGHTS[1:])
     np.testing.assert_allclose([r.lidia for r in view.shown.response.results], expected.lidia, rtol=1e-9)
     view.sun_on.value = True
@@ -152,7 +153,7 @@ def test_view_default_poses_ring_the_map_and_look_at_it(engine):
 
     v = View(engine, "demo", port=0)
     centres = camera_centers(v.T_cw)
-    lo, hi = demo_map().landmarks.points.min(0), demo_map().landmarks.points.max(0)
+    lo, hi = cached_demo().landmarks.points.min(0), cached_demo().landmarks.points.max(0)
     mid = (lo + hi) / 2
     assert len(v.T_cw) == 24
     np.testing.assert_allclose(np.linalg.norm((centres - mid)[:, :2], axis=1), 1.2 * np.linalg.norm(hi - lo))
@@ -194,7 +195,7 @@ def test_view_of_a_map_without_mesh_shows_landmarks_and_no_graded(engine, tmp_pa
     from lidia_core.store import MapBundle
     from lidia_view.app import View
 
-    demo = demo_map()
+    demo = cached_demo()
     engine.store.save("bare", MapBundle(LandmarkMap(demo.landmarks.points), demo.camera, None, None, {}))
     v = View(engine, "bare", poses=[{"T_cw": T_cw_to_wire(T)["T_cw"]} for T in demo_ring(4)], lights=LIGHTS,
              port=0).start()  # fmt: skip
@@ -215,7 +216,7 @@ def test_view_of_a_map_far_from_its_origin_is_drawn_about_its_centre(engine):
     from lidia_core.store import MapBundle
     from lidia_view.app import View
 
-    demo = demo_map()
+    demo = cached_demo()
     shift = np.array([5.0e6, -2.0e6, 100.0])
     engine.store.save("far", MapBundle(LandmarkMap(demo.landmarks.points + shift), demo.camera, None, None, {}))
     T = demo_ring(4).copy()
