@@ -232,3 +232,17 @@ def test_view_of_a_map_far_from_its_origin_is_drawn_about_its_centre(engine):
             np.testing.assert_allclose(np.asarray(h.position), camera_centers(T)[k] - v.origin, atol=1e-5)
     finally:
         v.stop()
+
+
+def test_view_sun_back_where_it_was_reuses_the_engines_cached_masks(view, engine):
+    def count(event: str) -> float:
+        return engine.registry.get_sample_value("lidia_cache_events_total", {"kind": "mask", "event": event}) or 0.0
+
+    view.azimuth.value = 11.0
+    assert view.wait_settled(30)
+    view.azimuth.value = 12.0
+    assert view.wait_settled(30)
+    misses, hits = count("miss"), count("hit")
+    view.azimuth.value = 11.0  # a sun the engine has seen: its mask comes from the cache
+    assert view.wait_settled(30)
+    assert count("miss") == misses and count("hit") > hits
