@@ -181,3 +181,19 @@ def test_unknown_visibility_is_refused(city):
         score(city.landmarks, city.scene, city_camera(), T, [SUN], visibility="quick")
     with pytest.raises(InvalidInput, match="visibility"):
         best_view(city.landmarks, city.scene, city_camera(), [0.0, 0.0, 1.6], visibility="quick")
+
+
+def test_fast_mode_with_camera_mounted_lights_and_the_graded_model(city):
+    # A spotlight beside the optical centre (its own rays, the NumPy path) and a headlamp, with normals.
+    from lidia_core import Spotlight
+
+    T = street_poses(city, 30, seed=2)
+    lights = [SUN, Spotlight.from_degrees((0.3, 0.0, 0.0), (0.0, 0.0, 1.0), 30.0, frame="camera"),
+              Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 20.0, frame="camera")]  # fmt: skip
+    exact = score(city.landmarks, city.scene, city_camera(), T, lights, normals=city.normals)
+    fast = score(city.landmarks, city.scene, city_camera(), T, lights, normals=city.normals, visibility="fast")
+    same = fast.n_geo == exact.n_geo
+    assert same.mean() > 0.5 and fast.n_rays < exact.n_rays
+    for key in ("lidia", "fif", "graded", "n_lidia"):
+        np.testing.assert_array_equal(getattr(fast, key)[same], getattr(exact, key)[same])
+    assert np.all(fast.n_lidia <= exact.n_lidia)
