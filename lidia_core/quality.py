@@ -580,7 +580,7 @@ def _world_masks(
 
 
 #: Light sets whose ordered masks and union a map keeps (:func:`_ordered_world_masks`).
-_LIGHT_SETS_KEPT = 8
+_LIGHT_SETS_KEPT = 4
 _LIGHT_SETS_LOCK = threading.Lock()
 
 
@@ -609,6 +609,14 @@ def _ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, ma
             kept.pop(next(iter(kept)))
         kept[key] = (given, ordered_masks, union)  # the given arrays are kept alive with their key
     return ordered_masks, union
+
+
+def kept_nbytes(landmarks: LandmarkMap) -> int:
+    """Memory that scoring may keep with a map beyond :attr:`LandmarkMap.nbytes`: the fast visibility mode's
+    landmark tree (up to 12 bytes a landmark, on maps it applies to) and the ordered masks and union of the last
+    ``_LIGHT_SETS_KEPT`` light sets (2 bytes a landmark each, for sets of one light)."""
+    tree = 12 * len(landmarks) if len(landmarks) >= culling.FAST_MIN_LANDMARKS else 0
+    return tree + 2 * _LIGHT_SETS_KEPT * len(landmarks)
 
 
 def _union(masks, n: int) -> np.ndarray:
@@ -813,6 +821,8 @@ def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
     ordered = landmarks.spatially_ordered
     _scene_constants(ordered, scene)
     _ = ordered.sq_norms, landmarks.points_checksum  # the trace's ‖X‖²; the masks' cache key
+    if len(landmarks) >= culling.FAST_MIN_LANDMARKS:
+        culling.landmark_tree(ordered)  # the fast visibility mode's
 
 
 def _scene_constants(ordered: LandmarkMap, scene: Scene | None) -> tuple:

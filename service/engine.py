@@ -21,7 +21,7 @@ from lidia_core import illumination_cache_key, illumination_mask
 from lidia_core.demo import demo_map
 from lidia_core.errors import MapNotFound, TooLarge
 from lidia_core.lights import Light
-from lidia_core.quality import prepare_map
+from lidia_core.quality import kept_nbytes, prepare_map
 from lidia_core.store import MapStore, StoredMap, check_name
 from lidia_service import handlers
 from lidia_service.schemas import BestViewRequest, BestViewResponse, QualityRequest, QualityResponse
@@ -102,7 +102,7 @@ class LRUCache:
 
 
 def _map_nbytes(stored: StoredMap) -> int:
-    n = stored.landmarks.nbytes
+    n = stored.landmarks.nbytes + kept_nbytes(stored.landmarks)
     if stored.scene is not None:
         n += stored.scene.nbytes
     if stored.normals is not None:
