@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from lidia_core import Sun, look_at_T_cw
+from lidia_core import Camera, Sun, look_at_T_cw
 from lidia_core.demo import demo_camera, spacecraft_mesh
 from lidia_core.evaluation.experiments import EvalConfig, make_scene, run
 from lidia_core.evaluation.localize import LocalizeParams, database_references, localize, nearby_references, pose_errors
@@ -87,10 +87,14 @@ def test_a_dark_query_does_not_localize(small_map):
 
 TINY = EvalConfig(quick=True, seed=5, suns={"from +x": (-1.0, 0.0, 0.0), "from +z": (0.0, 0.0, -1.0)}, n_db_images=10,
                   n_fidelity=2, n_view_positions=1, n_directions=40)  # fmt: skip
+#: The demo camera at half its size (f = 250 px): a quarter of the pixels to render and search, and still enough
+#: features that, with TINY's seed, a closer-range pose and a closer-range view localize, so that every output
+#: (the Spearman correlations, Table I's shares) is computed from real values rather than left empty.
+TINY_CAMERA = Camera(250.0, 250.0, 160.0, 120.0, 320, 240)
 
 
 def test_tiny_end_to_end_run_writes_every_output_with_sane_values(tmp_path):
-    es = make_scene("demo", spacecraft_mesh(), demo_camera())
+    es = make_scene("demo", spacecraft_mesh(), TINY_CAMERA)
     results = run(es, TINY, tmp_path / "a")
     for name in ("results.json", "table.md", "fidelity_database.png", "fidelity_closer.png"):
         assert (tmp_path / "a" / name).stat().st_size > 100
@@ -104,6 +108,11 @@ def test_tiny_end_to_end_run_writes_every_output_with_sane_values(tmp_path):
         for shares in doc["summary"][r]["table_i"].values():
             assert all(v is None or 0.0 <= v <= 100.0 for v in shares)
             assert shares == sorted(shares)  # looser thresholds admit at least as many
+    assert any(row["localized"] and row["n_inlier"] > 0 for row in doc["fidelity"])
+    assert any(doc["summary"][r][p]["spearman_vs_inlier"] is not None for r in ("database", "closer")
+               for p in ("lidia", "fif", "graded"))  # fmt: skip
+    assert any(v > 0.0 for r in ("database", "closer") for shares in doc["summary"][r]["table_i"].values()
+               for v in shares if v is not None)  # fmt: skip
     assert "| 0.05 m, 0.4° |" in (tmp_path / "a" / "table.md").read_text()
     # The map went through the store and comes back with its checksum.
     from lidia_core.store import MapStore
