@@ -18,7 +18,6 @@ from functools import cached_property
 import numpy as np
 
 from lidia_core.errors import InvalidInput
-from lidia_core.kernels import first_bad_pose
 
 #: A quaternion whose norm differs from 1 by more than this is refused rather than normalised.
 QUATERNION_NORM_TOLERANCE = 1e-3
@@ -235,6 +234,8 @@ def validate_poses_T_cw(T_cw, field: str = "poses") -> np.ndarray:
         T = np.array(T, order="C")  # one memory layout for the compiled kernels (one compiled version)
     if T.shape[0] == 0:
         return T
+    from lidia_core.kernels import first_bad_pose  # numba: loaded when a pose is first checked
+
     bad, defect = first_bad_pose(T, 1e-6)
     if defect == 3:
         raise InvalidInput(field, "contains NaN or infinite values")
