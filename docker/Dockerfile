@@ -2,7 +2,7 @@
 #
 # The build context is the repository root:
 #     docker build -f docker/Dockerfile -t lidia .
-# There is no .dockerignore; only the files named by COPY below enter the image.
+# The repository's .dockerignore sends only the files named by COPY below (no virtual environment, no .git).
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -16,11 +16,12 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/lidia
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY lidia_core/ lidia_core/
 COPY service/ service/
 COPY cli/ cli/
-RUN pip install --no-cache-dir . && rm -rf build lidia.egg-info
+# The exact versions CI tests (constraints.txt); no extras: the service needs neither OpenCV nor matplotlib.
+RUN pip install --no-cache-dir -c constraints.txt . && rm -rf build lidia.egg-info
 
 # An unprivileged user owns the map store; the store directory is created (and chowned) before VOLUME so that a
 # fresh named volume starts out owned by that user.
@@ -28,6 +29,14 @@ RUN groupadd --gid 10001 lidia \
     && useradd --uid 10001 --gid 10001 --create-home --home-dir /home/lidia --shell /usr/sbin/nologin lidia \
     && mkdir -p /data/store \
     && chown -R 10001:10001 /data
+
+# The scoring kernels are compiled here, once, not at each new container's start (about 8 s): numba caches them in
+# NUMBA_CACHE_DIR, owned by the service's user because numba uses a cache directory only where it may write. The
+# cache is specific to the CPU it was compiled on; on another CPU model the server compiles at its first start.
+ENV NUMBA_CACHE_DIR=/opt/lidia/numba-cache
+RUN mkdir -p "$NUMBA_CACHE_DIR" \
+    && python -c "from lidia_core.quality import compile_kernels; compile_kernels()" \
+    && chown -R 10001:10001 "$NUMBA_CACHE_DIR"
 
 # Every setting is a LIDIA_* variable (service/settings.py). Inside a container the server listens on all interfaces.
 ENV LIDIA_STORE=/data/store \

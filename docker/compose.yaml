@@ -5,7 +5,7 @@ name: lidia
 
 services:
   zenohd:
-    # The zenoh router, at the same version as the Python eclipse-zenoh pin (pyproject.toml).
+    # The zenoh router, at the same version as the Python eclipse-zenoh in constraints.txt.
     image: eclipse/zenoh:1.10.2
     restart: unless-stopped
     ports:

@@ -17,9 +17,9 @@ def test_readme_opens_with_the_demo_and_test_commands():
     first_block = README.split("```bash", 1)[1].split("```", 1)[0]
     commands = [line for line in first_block.splitlines() if line.strip() and not line.startswith("#")]
     assert commands[0].endswith("lidia demo") and "pip install -e ." in commands[0]
-    assert "pytest" in commands[1] and '".[test]"' in commands[1]
+    assert "pytest" in commands[1] and '-c constraints.txt -e ".[test,eval]"' in commands[1]
     ci = (Path(__file__).resolve().parents[1] / ".ci" / "run").read_text()
-    assert '-e ".[test]"' in ci and "pytest" in ci
+    assert '-c constraints.txt -e ".[test,eval]"' in ci and "pytest" in ci
 
 
 def test_readme_wire_example_is_one_pose_in_three_forms():

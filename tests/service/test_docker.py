@@ -169,8 +169,8 @@ def test_compose_has_the_router_and_the_service(compose):
 
 
 def test_router_image_matches_the_python_zenoh_pin(zenohd):
-    pins = [re.fullmatch(r"eclipse-zenoh==([\w.]+)", d.replace(" ", "")) for d in PYPROJECT["project"]["dependencies"]]
-    (pin,) = [m.group(1) for m in pins if m]
+    constraints = (ROOT / "constraints.txt").read_text().splitlines()
+    (pin,) = [m.group(1) for line in constraints if (m := re.fullmatch(r"eclipse-zenoh==([\w.]+)", line.strip()))]
     image, _, tag = zenohd["image"].rpartition(":")
     assert image == "eclipse/zenoh" and tag == pin
 
@@ -369,3 +369,64 @@ def test_the_healthcheck_passes_against_lidia_serve_and_fails_without_it(instruc
             server.kill()
             server.wait()
         server.stderr.close()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# .dockerignore and the kernels compiled at build time
+# ----------------------------------------------------------------------------------------------------------------
+def dockerignore_rules() -> list[tuple[bool, str]]:
+    """(negated, pattern) per line of the repository's .dockerignore."""
+    rules = []
+    for raw in (ROOT / ".dockerignore").read_text().splitlines():
+        line = raw.strip()
+        if line and not line.startswith("#"):
+            rules.append((line.startswith("!"), line.lstrip("!").strip("/")))
+    return rules
+
+
+def ignored_by_docker(path: str, rules: list[tuple[bool, str]]) -> bool:
+    """Docker's rule: the last pattern that matches the path or one of its parent directories decides."""
+    import fnmatch
+
+    parts = path.split("/")
+    prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+    verdict = False
+    for negated, pattern in rules:
+        bare = pattern[3:] if pattern.startswith("**/") else None
+        if any(fnmatch.fnmatchcase(p, pattern) for p in prefixes) or (
+            bare is not None and any(fnmatch.fnmatchcase(part, bare) for part in parts)
+        ):
+            verdict = not negated
+    return verdict
+
+
+def test_dockerignore_sends_what_the_image_copies_and_no_environment(instructions):
+    rules = dockerignore_rules()
+    copied = [w for arguments in only(instructions, "COPY") for w in shlex.split(arguments)[:-1] if not w.startswith("--")]
+    for src in copied:
+        path = src.rstrip("/")
+        files = [p for p in (ROOT / path).rglob("*.py")] if (ROOT / path).is_dir() else [ROOT / path]
+        assert files, src
+        for f in files:
+            rel = f.relative_to(ROOT).as_posix()
+            if "__pycache__" not in rel:
+                assert not ignored_by_docker(rel, rules), f"{rel} is copied by the Dockerfile but ignored"
+    for path in (".venv/bin/python", ".git/HEAD", "lidia_core/__pycache__/kernels.cpython-311.pyc",
+                 "lidia_core/__pycache__/kernels.fov_pairs-1.py311.nbi", "tests/conftest.py", "eval-demo/results.json"):
+        assert ignored_by_docker(path, rules), f"{path} would go into the build context"
+
+
+def test_the_image_compiles_the_kernels_at_build_into_a_cache_its_user_owns(instructions, image_env, tmp_path):
+    cache = image_env.get("NUMBA_CACHE_DIR")
+    assert cache, "the image sets NUMBA_CACHE_DIR"
+    (run,) = [r for r in only(instructions, "RUN") if "compile_kernels" in r]
+    assert re.search(rf'chown -R 10001:10001 "?(\$NUMBA_CACHE_DIR|{re.escape(cache)})"?', run)
+    code = re.search(r'python -c "([^"]+)"', run).group(1)
+    # The build's own command, run here into a fresh cache: it leaves the compiled kernels, and a second process
+    # (a new container) loads them: it adds no compiled kernel of its own.
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=240)
+    built = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "numba").rglob("*.nbc")}
+    assert {n.split(".")[1].split("-")[0] for n in built} >= {"fov_pairs", "accumulate", "first_bad_pose"}
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=240)
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "numba").rglob("*.nbc")} == built
