@@ -718,6 +718,10 @@ def plan_cmd(
         if quality_floor is not None:
             doc["quality_floor"] = quality_floor
     request = parse_model(PlanRequest, doc, "plan")
+    if plot is not None:
+        from lidia_core.evaluation import require_extras
+
+        require_extras("matplotlib", what="lidia plan --plot")
     response = plan_request(stored, request)
     if plot is not None:
         _plan_plot(stored, request, plot, lights is not None)
@@ -775,9 +779,15 @@ def eval_cmd(
     ),
     seed: Annotated[int, typer.Option("--seed", help="Seed of every random choice.")] = 0,
 ) -> None:
-    """Reproduce the paper's study: render, build a map, localize, and measure LIDIA against FIF."""
+    """Reproduce the paper's study: render, build a map, localize, and measure LIDIA against FIF.
+
+    Needs the evaluation extra: pip install 'lidia[eval]' (OpenCV, matplotlib).
+    """
     from rich.progress import Progress
 
+    from lidia_core.evaluation import require_extras
+
+    require_extras("cv2", "matplotlib", what="lidia eval")
     from lidia_core.demo import demo_camera, spacecraft_mesh
     from lidia_core.evaluation.experiments import EvalConfig, make_scene, run
     from lidia_core.ingest import IngestOptions, read_mesh

@@ -138,7 +138,7 @@ def _check_quaternion_norm(q: np.ndarray, field: str) -> np.ndarray:
 
 
 def quat_wxyz_to_matrix(q_wxyz) -> np.ndarray:
-    """Rotation matrices from unit quaternions ordered (w, x, y, z).
+    """Rotation matrices from unit quaternions ordered (w, x, y, z) (SciPy's ``Rotation``).
 
     q_wxyz  : (..., 4) float64; norms within 1e-3 of 1 are normalised, others refused
     returns : (..., 3, 3) float64
@@ -147,53 +147,27 @@ def quat_wxyz_to_matrix(q_wxyz) -> np.ndarray:
     if q.shape[-1:] != (4,) or not np.all(np.isfinite(q)):
         raise InvalidInput("quaternion", f"expected finite (..., 4), got shape {q.shape}")
     q = _check_quaternion_norm(q, "quaternion")
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=-2,
-    )
+    flat = q.reshape(-1, 4)
+    if flat.shape[0] == 0:
+        return np.zeros(q.shape[:-1] + (3, 3))
+    from scipy.spatial.transform import Rotation  # loaded on first use: a third of a second to import
+
+    return Rotation.from_quat(flat, scalar_first=True).as_matrix().reshape(q.shape[:-1] + (3, 3))
 
 
 def matrix_to_quat_wxyz(R) -> np.ndarray:
-    """Unit quaternions (w, x, y, z) with w >= 0 of rotation matrices.
+    """Unit quaternions (w, x, y, z) with w >= 0 of rotation matrices (SciPy's ``Rotation``, canonical sign).
 
     R       : (..., 3, 3) float64
     returns : (..., 4) float64
     """
     R = np.asarray(R, dtype=np.float64)
     m = R.reshape(-1, 3, 3)
-    tr = np.trace(m, axis1=1, axis2=2)
-    # Shepperd's method: pick the largest of (w, x, y, z) to divide by.
-    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
-    k = np.argmax(cand, axis=1)
-    q = np.empty((m.shape[0], 4))
-    s = np.sqrt(np.maximum(1.0 + 2.0 * cand[np.arange(len(k)), k] - tr, 1e-300)) * 2.0
-    i0 = k == 0
-    q[i0, 0] = 0.25 * s[i0]
-    q[i0, 1] = (m[i0, 2, 1] - m[i0, 1, 2]) / s[i0]
-    q[i0, 2] = (m[i0, 0, 2] - m[i0, 2, 0]) / s[i0]
-    q[i0, 3] = (m[i0, 1, 0] - m[i0, 0, 1]) / s[i0]
-    i1 = k == 1
-    q[i1, 0] = (m[i1, 2, 1] - m[i1, 1, 2]) / s[i1]
-    q[i1, 1] = 0.25 * s[i1]
-    q[i1, 2] = (m[i1, 0, 1] + m[i1, 1, 0]) / s[i1]
-    q[i1, 3] = (m[i1, 0, 2] + m[i1, 2, 0]) / s[i1]
-    i2 = k == 2
-    q[i2, 0] = (m[i2, 0, 2] - m[i2, 2, 0]) / s[i2]
-    q[i2, 1] = (m[i2, 0, 1] + m[i2, 1, 0]) / s[i2]
-    q[i2, 2] = 0.25 * s[i2]
-    q[i2, 3] = (m[i2, 1, 2] + m[i2, 2, 1]) / s[i2]
-    i3 = k == 3
-    q[i3, 0] = (m[i3, 1, 0] - m[i3, 0, 1]) / s[i3]
-    q[i3, 1] = (m[i3, 0, 2] + m[i3, 2, 0]) / s[i3]
-    q[i3, 2] = (m[i3, 1, 2] + m[i3, 2, 1]) / s[i3]
-    q[i3, 3] = 0.25 * s[i3]
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    if m.shape[0] == 0:
+        return np.zeros(R.shape[:-2] + (4,))
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(m).as_quat(canonical=True, scalar_first=True)
     return q.reshape(R.shape[:-2] + (4,))
 
 

@@ -149,6 +149,9 @@ def run(
     es: EvalScene, cfg: EvalConfig, out: Path, store=None, progress: Callable[[str, int, int], None] | None = None
 ) -> dict:
     """Build the map, run both experiments, write results.json, table.md and the plots under ``out``."""
+    from lidia_core.evaluation import require_extras
+
+    require_extras("cv2", "matplotlib")
     from scipy.stats import spearmanr
 
     from lidia_core.evaluation import plots

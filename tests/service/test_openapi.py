@@ -15,7 +15,19 @@ from lidia_service.openapi import DEFAULT_PATH, render
 from lidia_service.settings import Settings
 
 
+def pinned_versions_differ() -> list[str]:
+    """The packages that shape the document whose installed version is not the one of constraints.txt."""
+    from importlib.metadata import version
+
+    lines = (Path(__file__).resolve().parents[2] / "constraints.txt").read_text().splitlines()
+    pins = dict(line.strip().split("==", 1) for line in lines if "==" in line and not line.startswith("#"))
+    return [f"{name} {version(name)} (constraints.txt: {pins[name]})"
+            for name in ("fastapi", "starlette", "pydantic", "pydantic_core") if version(name) != pins[name]]  # fmt: skip
+
+
 def test_committed_openapi_is_fresh():
+    if differ := pinned_versions_differ():
+        pytest.skip(f"the committed document is rendered with constraints.txt's versions; installed: {', '.join(differ)}")
     committed = Path(DEFAULT_PATH).read_text(encoding="utf-8")
     assert committed == render(), "openapi/openapi.json is stale: run `python -m lidia_service.openapi`"
 
