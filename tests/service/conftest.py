@@ -86,30 +86,47 @@ def running(settings: Settings):
         server.stop()
 
 
-@pytest.fixture
-def service_settings(tmp_path):
+# The server, its client and the zenoh session are shared by the tests of one module (starting them takes most of
+# a second); _fresh_store leaves the shared store as each test found it: the demo map only.
+@pytest.fixture(scope="module")
+def service_settings(tmp_path_factory):
     """Settings of a server with the demo map, a fresh store and a zenoh peer listening on loopback."""
+    root = tmp_path_factory.mktemp("service")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    config = write_zenoh_config(tmp_path / "zenoh.json5", [endpoint])
-    settings = Settings(store=tmp_path / "store", demo=True, zenoh_config=config, instance="lidia_test",
+    config = write_zenoh_config(root / "zenoh.json5", [endpoint])
+    settings = Settings(store=root / "store", demo=True, zenoh_config=config, instance="lidia_test",
                         max_poses=5000, max_body_bytes=8 << 20, max_upload_bytes=16 << 20)  # fmt: skip
     settings._endpoint = endpoint  # type: ignore[attr-defined]
     return settings
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def server(service_settings):
     with running(service_settings) as srv:
         yield srv
 
 
-@pytest.fixture
+@pytest.fixture(autouse=True)
+def _fresh_store(request):
+    """After each test that used the shared store, remove the maps it created (through the server when it runs)."""
+    yield
+    if "service_settings" not in request.fixturenames:
+        return
+    from lidia_core.store import MapStore
+
+    store = MapStore(request.getfixturevalue("service_settings").store)
+    delete = request.getfixturevalue("server").engine.delete_map if "server" in request.fixturenames else store.delete
+    for entry in store.list():
+        delete(entry.name)
+
+
+@pytest.fixture(scope="module")
 def http(server):
     with httpx.Client(base_url=server.url, timeout=60) as client:
         yield client
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def zsession(service_settings, server):
     import zenoh
 

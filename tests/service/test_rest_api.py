@@ -170,7 +170,7 @@ def test_rest_zipped_colmap_upload_ignores_member_paths(http, server):
 
 
 def test_rest_writes_need_the_token_when_one_is_set(service_settings, tmp_path):
-    settings = service_settings.model_copy(update={"api_token": "s3cret", "zenoh": False})
+    settings = service_settings.model_copy(update={"api_token": "s3cret", "zenoh": False, "store": tmp_path / "store"})
     demo, files = _upload_files(tmp_path)
     form = {"name": "craft", "camera": json.dumps(demo.camera.to_dict())}
     with running(settings) as srv, httpx.Client(base_url=srv.url) as http:
@@ -207,7 +207,7 @@ def test_rest_readyz_is_503_when_the_store_is_unreadable(service_settings, tmp_p
 def test_rest_restart_keeps_maps_and_scores(service_settings, tmp_path):
     demo, files = _upload_files(tmp_path)
     request, _ = ring_request(5)
-    settings = service_settings.model_copy(update={"zenoh": False})
+    settings = service_settings.model_copy(update={"zenoh": False, "store": tmp_path / "store"})
     with running(settings) as srv, httpx.Client(base_url=srv.url) as http:
         assert http.post("/v1/maps", data={"name": "craft", "camera": json.dumps(demo.camera.to_dict())},
                          files=files).status_code == 201  # fmt: skip
@@ -217,15 +217,23 @@ def test_rest_restart_keeps_maps_and_scores(service_settings, tmp_path):
         assert http.post("/v1/maps/craft/quality", json=request).json() == before
 
 
+def _metric(text: str, sample: str) -> float:
+    """One sample's value in Prometheus text (0 where it is not there yet)."""
+    lines = [line for line in text.splitlines() if line.startswith(sample + " ")]
+    return float(lines[0].split()[-1]) if lines else 0.0
+
+
 def test_rest_metrics_count_cache_hits_and_latencies(http):
+    # The server is shared by this module's tests: count what these three requests add, under a sun of their own.
     request, _ = ring_request(3)
+    request["lights"] = [{"type": "sun", "direction": [0.3, -1.0, -0.45]}]
+    samples = ('lidia_cache_events_total{event="miss",kind="mask"}', 'lidia_cache_events_total{event="hit",kind="mask"}',
+               'lidia_request_seconds_count{operation="quality",transport="rest"}', "lidia_poses_scored_total")  # fmt: skip
+    before = http.get("/metrics").text
     for _ in range(3):
         http.post("/v1/maps/demo/quality", json=request)
     text = http.get("/metrics").text
-    assert 'lidia_cache_events_total{event="miss",kind="mask"} 1.0' in text
-    assert 'lidia_cache_events_total{event="hit",kind="mask"} 2.0' in text
-    assert 'lidia_request_seconds_count{operation="quality",transport="rest"} 3.0' in text
-    assert "lidia_poses_scored_total 9.0" in text
+    assert [_metric(text, s) - _metric(before, s) for s in samples] == [1.0, 2.0, 3.0, 9.0]
 
 
 def test_wire_pose_from_best_view_scores_its_quality(http):
