@@ -9,6 +9,13 @@ Usage::
     python bench/bench_service.py            # 3 transports x batches of 1, 100, 1000 poses, 30 s each
     python bench/bench_service.py --quick    # 5 s per case, batches of 1 and 100
     python bench/bench_service.py --clients 8 --duration 10
+    python bench/bench_service.py --targets  # the request-path targets beside a bare FastAPI app and the core
+
+``--targets`` also starts a bare FastAPI app (the same ``QualityRequest`` body model, a fixed answer of the same
+shape, no scoring) and times the core's ``score()`` on the same poses in this process, then compares: REST with
+one pose against the bare app's requests/s (target at least 70 %), zenoh JSON with one pose (target 2,500
+requests/s), and 100-pose requests against the core's own time (target within 1.3×). The cases alternate
+(bare, REST, zenoh, ..., then bare and REST again) so that a change in the machine's load hits both sides.
 
 The server is a child process (``python bench/bench_service.py --serve ...``): the demo map, a fresh store in a
 temporary directory, a zenoh peer listening on ``tcp/127.0.0.1:<port>`` with multicast and gossip scouting
@@ -91,6 +98,62 @@ def serve(port: int, endpoint: str, store: Path, workers: int | None) -> None:
     extra = {"zenoh_workers": workers} if workers else {}
     settings = Settings(store=store, demo=True, zenoh_config=config, max_poses=10_000, instance="bench", **extra)
     uvicorn.run(create_app(settings), host="127.0.0.1", port=port, log_level="warning")
+
+
+def serve_bare(port: int) -> None:
+    """A bare FastAPI app: the same body model and route, a fixed answer of the response's shape, no scoring."""
+    import uvicorn
+    from fastapi import FastAPI
+
+    from lidia_service.schemas import QualityRequest
+
+    app = FastAPI()
+    head = {"map_id": MAP_ID, "map_checksum": "0" * 64, "occlusion_modelled": True,
+            "options": {"metric": "trace", "perturbation": "world", "include_landmark_ids": False},
+            "camera_frame": "optical"}  # fmt: skip
+    row = {"lidia": 90.76344436548858, "fif": 94.80031179435771, "graded": 41.97434090402934, "n_fov": 3000,
+           "n_geo": 1395, "n_lidia": 751, "landmark_ids": None}  # fmt: skip
+
+    @app.get("/readyz")
+    def readyz() -> dict:
+        return {"status": "ready"}
+
+    def score_poses(map_id: str, request) -> dict:
+        return {**head, "results": [row] * len(request.poses)}
+
+    score_poses.__annotations__["request"] = QualityRequest  # a real class: this module's annotations are strings
+    app.post("/v1/maps/{map_id}/quality")(score_poses)
+
+    uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning")
+
+
+def core_seconds(n: int, repeats: int = 30) -> tuple[float, float]:
+    """The core's own time for ``score()`` of the benchmark's n poses on the demo map, as the service calls it
+    (the map prepared, the sun's mask cached): (median, best) seconds per call, in this process."""
+    from lidia_core import Sun, score
+    from lidia_core.demo import demo_map, demo_ring
+    from lidia_core.lights import illumination_cache_key, illumination_mask
+    from lidia_core.quality import compile_kernels, prepare_map
+
+    compile_kernels()
+    stored = demo_map()
+    prepare_map(stored.landmarks, stored.scene)
+    masks: dict = {}
+
+    def provide(light):
+        key = illumination_cache_key(stored.landmarks, stored.scene, light)
+        if key not in masks:
+            masks[key] = illumination_mask(stored.landmarks, stored.scene, light)
+        return masks[key]
+
+    T_cw, lights = demo_ring(n), [Sun(tuple(SUN["direction"]))]
+    times = []
+    for i in range(repeats + 3):
+        t0 = time.perf_counter()
+        score(stored.landmarks, stored.scene, stored.camera, T_cw, lights, light_masks=provide, normals=stored.normals)
+        if i >= 3:  # the first calls warm the caches
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times)), float(min(times))
 
 
 def free_port() -> int:
@@ -404,6 +467,91 @@ def run_case(transport: str, bodies: Bodies, url: str, session, clients: int, du
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# Targets: REST against a bare FastAPI app, zenoh JSON requests/s, batches against the core
+# ----------------------------------------------------------------------------------------------------------------
+def _rps(c: Case) -> float:
+    return len(c.latencies) / c.elapsed if c.elapsed else 0.0
+
+
+def _pct(c: Case, q: float) -> float:
+    return float(np.percentile(np.asarray(c.latencies) * 1e3, q)) if c.latencies else float("nan")
+
+
+def run_targets(args, log, url: str, session, child, bodies: dict, duration: float, tmp: Path) -> bool:
+    """The request-path targets, every case on this machine in this call, alternating bare and LIDIA."""
+    bare_port = free_port()
+    bare_url = f"http://127.0.0.1:{bare_port}"
+    bare_log = open(tmp / "bare.log", "w+b")
+    bare = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--serve-bare", "--port", str(bare_port)],
+                            stdout=bare_log, stderr=subprocess.STDOUT, cwd=tmp)  # fmt: skip
+    good = True
+    try:
+        wait_ready(bare_url, bare, READY_TIMEOUT_S)
+        core = {n: core_seconds(n) for n in (1, 100)}
+        plan = [("REST (bare FastAPI)", "REST", bare_url, bare.pid, 1), ("REST", "REST", url, child.pid, 1),
+                ("zenoh JSON", "zenoh JSON", url, child.pid, 1), ("REST", "REST", url, child.pid, 100),
+                ("zenoh JSON", "zenoh JSON", url, child.pid, 100), ("zenoh binary", "zenoh binary", url, child.pid, 100),
+                ("REST (bare FastAPI)", "REST", bare_url, bare.pid, 1), ("REST", "REST", url, child.pid, 1),
+                ("zenoh JSON", "zenoh JSON", url, child.pid, 1)]  # fmt: skip
+        log("## Cases (alternating; each row is one run)")
+        log()
+        log("| transport | poses/request | requests | requests/s | poses/s | p50 ms | p99 ms | max ms | errors | "
+            "server CPU % | client CPU % | other CPU % | server VmHWM MiB | server VmRSS MiB | client peak RSS MiB |")  # fmt: skip
+        log("|---|" + "---:|" * 14)
+        cases: dict[tuple[str, int], list[Case]] = {}
+        for label, transport, target, pid, n in plan:
+            case = run_case(transport, bodies[n], target, session, args.clients, duration, pid)
+            case.transport = label
+            cases.setdefault((label, n), []).append(case)
+            log(case_row(case))
+            good &= not case.errors
+        log()
+
+        def pooled(label: str, n: int) -> tuple[float, float, float]:
+            runs = cases[(label, n)]
+            lat = np.concatenate([np.asarray(c.latencies) for c in runs]) * 1e3
+            rps = sum(len(c.latencies) for c in runs) / sum(c.elapsed for c in runs)
+            return rps, float(np.percentile(lat, 50)), float(np.percentile(lat, 99))
+
+        bare_rps, bare_p50, bare_p99 = pooled("REST (bare FastAPI)", 1)
+        rest_rps, rest_p50, rest_p99 = pooled("REST", 1)
+        zen_rps, zen_p50, zen_p99 = pooled("zenoh JSON", 1)
+        log("## Against the targets")
+        log()
+        log(f"The core's own `score()` in this process, the map prepared and the sun's mask cached: 1 pose "
+            f"{core[1][0] * 1e3:.3f} ms (best {core[1][1] * 1e3:.3f}), 100 poses {core[100][0] * 1e3:.2f} ms "
+            f"(best {core[100][1] * 1e3:.2f}), medians of 30 calls.")  # fmt: skip
+        log()
+        log("| target | measured | p50 / p99 ms | met |")
+        log("|---|---:|---:|---|")
+        ratio = rest_rps / bare_rps if bare_rps else 0.0
+        log(f"| REST, 1 pose: ≥ 70 % of the bare FastAPI app's requests/s ({bare_rps:,.0f}/s; p50 {bare_p50:.2f}, "
+            f"p99 {bare_p99:.2f} ms) | {rest_rps:,.0f}/s = {100 * ratio:.0f} % | {rest_p50:.2f} / {rest_p99:.2f} | "
+            f"{'yes' if ratio >= 0.7 else 'no'} |")  # fmt: skip
+        log(f"| zenoh JSON, 1 pose: ≥ 2,500 requests/s | {zen_rps:,.0f}/s | {zen_p50:.2f} / {zen_p99:.2f} | "
+            f"{'yes' if zen_rps >= 2500 else 'no'} |")  # fmt: skip
+        for label in ("REST", "zenoh JSON", "zenoh binary"):
+            rps, p50, p99 = pooled(label, 100)
+            per_request = 1.0 / rps if rps else float("inf")
+            factor = per_request / core[100][0]
+            log(f"| {label}, 100 poses: ≤ 1.3 × the core's {core[100][0] * 1e3:.1f} ms | {per_request * 1e3:.1f} ms a "
+                f"request (1 / requests/s) = {factor:.2f} × | {p50:.1f} / {p99:.1f} | {'yes' if factor <= 1.3 else 'no'} |")  # fmt: skip
+        log()
+        log(f"{args.clients} closed-loop clients per case, {duration:g} s per run; requests/s, p50 and p99 pool the runs "
+            "of a row label. The clients, both servers and the core's timing share this machine's "
+            f"{os.cpu_count()} cores; 'other CPU %' is the load from other processes during each run.")  # fmt: skip
+    finally:
+        bare.terminate()
+        try:
+            bare.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            bare.kill()
+            bare.wait()
+        bare_log.close()
+    return good
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # Report
 # ----------------------------------------------------------------------------------------------------------------
 def mib(kib: int) -> str:
@@ -433,7 +581,9 @@ def main() -> int:
     parser.add_argument("--zenoh-workers", type=int, default=None, help="server's zenoh worker threads (default)")
     parser.add_argument("--no-wait", action="store_true", help="do not wait for other heavy processes (debugging)")
     parser.add_argument("--out", type=Path, default=Path(__file__).with_name("bench_service_results.md"))
+    parser.add_argument("--targets", action="store_true", help="the request-path targets (bare FastAPI, core; 5 s cases)")
     parser.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--serve-bare", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--zenoh-endpoint", help=argparse.SUPPRESS)
     parser.add_argument("--store", type=Path, help=argparse.SUPPRESS)
@@ -441,9 +591,14 @@ def main() -> int:
     if args.serve:
         serve(args.port, args.zenoh_endpoint, args.store, args.zenoh_workers)
         return 0
+    if args.serve_bare:
+        serve_bare(args.port)
+        return 0
 
-    duration = args.duration if args.duration is not None else (5.0 if args.quick else 30.0)
-    batches = QUICK_BATCHES if args.quick else FULL_BATCHES
+    duration = args.duration if args.duration is not None else (5.0 if args.quick or args.targets else 30.0)
+    batches = QUICK_BATCHES if args.quick or args.targets else FULL_BATCHES
+    if args.targets and args.out == parser.get_default("out"):
+        args.out = Path(__file__).with_name("bench_service_targets.md")
     lines: list[str] = []
 
     def log(line: str = "") -> None:
@@ -501,46 +656,49 @@ def main() -> int:
                 f"{len(rb):,} | {len(rj) / len(rb):.2f} |")  # fmt: skip
         log()
 
-        log("## Throughput and latency")
-        log()
-        log("| transport | poses/request | requests | requests/s | poses/s | p50 ms | p99 ms | max ms | errors | "
-            "server CPU % | client CPU % | other CPU % | server VmHWM MiB | server VmRSS MiB | client peak RSS MiB |")  # fmt: skip
-        log("|---|" + "---:|" * 14)
-        first_rows_status = proc_status(child.pid)
-        cases: list[Case] = []
-        retried: list[str] = []
-        for transport in TRANSPORTS:
-            for n in batches:
-                for attempt in range(1 + RETRIES):
-                    wait_for_quiet_machine(log, not args.no_wait)
-                    if child.poll() is not None:
-                        raise RuntimeError(f"the server exited with status {child.returncode}")
-                    case = run_case(transport, bodies[n], url, session, args.clients, duration, child.pid)
-                    other = 100.0 * case.other_cpu_s / case.elapsed
-                    if args.no_wait or other <= MAX_OTHER_CPU_PCT or attempt == RETRIES:
-                        break
-                    print(
-                        f"({transport}, {n} poses: other processes used {other:.0f} % CPU; running it again)",
-                        flush=True,
-                    )
-                    retried.append(f"{transport}/{n}")
-                cases.append(case)
-                log(case_row(case))
-        log()
-        errors = [c for c in cases if c.errors]
-        good &= not errors
-        for c in errors:
-            log(f"- {c.transport}, {c.batch} poses: {c.errors} errors; first: {c.first_error}")
-        if retried:
-            log(f"Cases run again because other processes used over {MAX_OTHER_CPU_PCT} % CPU: {', '.join(retried)}.")
-        log(f"Server memory: VmRSS {mib(first_rows_status['VmRSS'])} MiB before the load, "
-            f"{mib(cases[-1].server_rss_kib)} MiB after it; VmHWM {mib(cases[-1].server_hwm_kib)} MiB.")  # fmt: skip
-        log(
-            "requests/s counts every request; poses/s only those answered correctly. Server CPU % is the server "
-            f"process's CPU time over the case's wall time ({os.cpu_count()} cores = {100 * os.cpu_count()} %); "
-            "client CPU % the same for this process; other CPU % the rest of the machine's busy time (other "
-            "processes: interference)."
-        )
+        if args.targets:
+            good &= run_targets(args, log, url, session, child, bodies, duration, tmp)
+        else:
+            log("## Throughput and latency")
+            log()
+            log("| transport | poses/request | requests | requests/s | poses/s | p50 ms | p99 ms | max ms | errors | "
+                "server CPU % | client CPU % | other CPU % | server VmHWM MiB | server VmRSS MiB | client peak RSS MiB |")  # fmt: skip
+            log("|---|" + "---:|" * 14)
+            first_rows_status = proc_status(child.pid)
+            cases: list[Case] = []
+            retried: list[str] = []
+            for transport in TRANSPORTS:
+                for n in batches:
+                    for attempt in range(1 + RETRIES):
+                        wait_for_quiet_machine(log, not args.no_wait)
+                        if child.poll() is not None:
+                            raise RuntimeError(f"the server exited with status {child.returncode}")
+                        case = run_case(transport, bodies[n], url, session, args.clients, duration, child.pid)
+                        other = 100.0 * case.other_cpu_s / case.elapsed
+                        if args.no_wait or other <= MAX_OTHER_CPU_PCT or attempt == RETRIES:
+                            break
+                        print(
+                            f"({transport}, {n} poses: other processes used {other:.0f} % CPU; running it again)",
+                            flush=True,
+                        )
+                        retried.append(f"{transport}/{n}")
+                    cases.append(case)
+                    log(case_row(case))
+            log()
+            errors = [c for c in cases if c.errors]
+            good &= not errors
+            for c in errors:
+                log(f"- {c.transport}, {c.batch} poses: {c.errors} errors; first: {c.first_error}")
+            if retried:
+                log(f"Cases run again because other processes used over {MAX_OTHER_CPU_PCT} % CPU: {', '.join(retried)}.")
+            log(f"Server memory: VmRSS {mib(first_rows_status['VmRSS'])} MiB before the load, "
+                f"{mib(cases[-1].server_rss_kib)} MiB after it; VmHWM {mib(cases[-1].server_hwm_kib)} MiB.")  # fmt: skip
+            log(
+                "requests/s counts every request; poses/s only those answered correctly. Server CPU % is the server "
+                f"process's CPU time over the case's wall time ({os.cpu_count()} cores = {100 * os.cpu_count()} %); "
+                "client CPU % the same for this process; other CPU % the rest of the machine's busy time (other "
+                "processes: interference)."
+            )
     finally:
         if session is not None:
             session.close()

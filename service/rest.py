@@ -67,7 +67,8 @@ router = APIRouter(responses=PROBLEMS)
 MapId = Annotated[str, PathParam(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$", description="map name (a slug), or 'demo'")]
 
 
-def get_engine(request: Request) -> Engine:
+async def get_engine(request: Request) -> Engine:
+    # async: FastAPI runs a plain-def dependency in the threadpool, a thread hop per request for an attribute read.
     return request.app.state.engine
 
 
@@ -245,8 +246,11 @@ def create_map(
     summary="Predict the localization quality of a batch of poses (LIDIA and FIF)",
     description=POSE_CONVENTIONS,
 )
-def score_poses(map_id: MapId, request: QualityRequest, engine: EngineDep) -> QualityResponse:
-    return _timed(engine, "quality", lambda: engine.score(map_id, request))
+def score_poses(map_id: MapId, request: QualityRequest, engine: EngineDep) -> Response:
+    # The response model is ours and valid by construction: encode it here, once, in this worker thread. Returned
+    # as a model, FastAPI would validate it again and encode it in a second trip through the threadpool.
+    response = _timed(engine, "quality", lambda: engine.score(map_id, request))
+    return Response(response.model_dump_json(), media_type="application/json")
 
 
 @router.post(
