@@ -96,6 +96,13 @@ def _timed(engine: Engine, operation: str, work):
         engine.observe(operation, "rest", time.perf_counter() - start, outcome)
 
 
+def _json_response(model) -> Response:
+    """A response model of ours (valid by construction) encoded once, here, in the route's worker thread. Returned
+    as a model, FastAPI would validate it again and encode it in a second trip through the threadpool; the route's
+    ``response_model`` still documents it in the OpenAPI document."""
+    return Response(model.model_dump_json(), media_type="application/json")
+
+
 @router.get("/healthz", operation_id="healthz", tags=["health"], summary="The process is up")
 def healthz() -> dict:
     return {"status": "ok"}
@@ -247,10 +254,7 @@ def create_map(
     description=POSE_CONVENTIONS,
 )
 def score_poses(map_id: MapId, request: QualityRequest, engine: EngineDep) -> Response:
-    # The response model is ours and valid by construction: encode it here, once, in this worker thread. Returned
-    # as a model, FastAPI would validate it again and encode it in a second trip through the threadpool.
-    response = _timed(engine, "quality", lambda: engine.score(map_id, request))
-    return Response(response.model_dump_json(), media_type="application/json")
+    return _json_response(_timed(engine, "quality", lambda: engine.score(map_id, request)))
 
 
 @router.post(
@@ -261,8 +265,8 @@ def score_poses(map_id: MapId, request: QualityRequest, engine: EngineDep) -> Re
     summary="The best viewing direction from a position under LIDIA and under FIF",
     description=POSE_CONVENTIONS,
 )
-def best_view(map_id: MapId, request: BestViewRequest, engine: EngineDep) -> BestViewResponse:
-    return _timed(engine, "best_view", lambda: engine.best_view(map_id, request))
+def best_view(map_id: MapId, request: BestViewRequest, engine: EngineDep) -> Response:
+    return _json_response(_timed(engine, "best_view", lambda: engine.best_view(map_id, request)))
 
 
 @router.post(
@@ -273,5 +277,5 @@ def best_view(map_id: MapId, request: BestViewRequest, engine: EngineDep) -> Bes
     summary="Plan a path with RRT* that keeps the camera localizable (cost eq. 31), under LIDIA or FIF",
     description=POSE_CONVENTIONS + " step_deg applies to the sphere mode, step_m to the box mode.",
 )
-def plan_path(map_id: MapId, request: PlanRequest, engine: EngineDep) -> PlanResponse:
-    return _timed(engine, "plan", lambda: engine.plan(map_id, request))
+def plan_path(map_id: MapId, request: PlanRequest, engine: EngineDep) -> Response:
+    return _json_response(_timed(engine, "plan", lambda: engine.plan(map_id, request)))
