@@ -127,9 +127,13 @@ def serve_bare(port: int) -> None:
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning")
 
 
-def core_seconds(n: int, repeats: int = 30) -> tuple[float, float]:
-    """The core's own time for ``score()`` of the benchmark's n poses on the demo map, as the service calls it
-    (the map prepared, the sun's mask cached): (median, best) seconds per call, in this process."""
+#: Callables scoring the benchmark's n poses with the core directly, as the service calls it (``"core"`` cases).
+CORE_CALLS: dict = {}
+
+
+def prepare_core(n: int):
+    """``score()`` of the benchmark's n poses on the demo map in this process, the map prepared and the sun's mask
+    cached as in the service; returns a callable giving the number of results."""
     from lidia_core import Sun, score
     from lidia_core.demo import demo_map, demo_ring
     from lidia_core.lights import illumination_cache_key, illumination_mask
@@ -147,13 +151,13 @@ def core_seconds(n: int, repeats: int = 30) -> tuple[float, float]:
         return masks[key]
 
     T_cw, lights = demo_ring(n), [Sun(tuple(SUN["direction"]))]
-    times = []
-    for i in range(repeats + 3):
-        t0 = time.perf_counter()
-        score(stored.landmarks, stored.scene, stored.camera, T_cw, lights, light_masks=provide, normals=stored.normals)
-        if i >= 3:  # the first calls warm the caches
-            times.append(time.perf_counter() - t0)
-    return float(np.median(times)), float(min(times))
+
+    def call() -> int:
+        return len(score(stored.landmarks, stored.scene, stored.camera, T_cw, lights, light_masks=provide,
+                         normals=stored.normals))  # fmt: skip
+
+    call()
+    return call
 
 
 def free_port() -> int:
@@ -428,6 +432,8 @@ def run_case(transport: str, bodies: Bodies, url: str, session, clients: int, du
                         r = client.post(QUALITY_PATH, content=bodies.json, headers={"Content-Type": "application/json"})
                         ok = r.status_code == 200 and valid_json(r.content)
                         why = f"HTTP {r.status_code}: {r.content[:200]!r}"
+                    elif transport == "core":
+                        ok, why = CORE_CALLS[bodies.n]() == bodies.n, "the core returned another number of results"
                     elif transport == "zenoh JSON":
                         ok, payload, enc = zenoh_query(session, bodies.json, "application/json")
                         ok = ok and valid_json(payload)
@@ -487,12 +493,15 @@ def run_targets(args, log, url: str, session, child, bodies: dict, duration: flo
     good = True
     try:
         wait_ready(bare_url, bare, READY_TIMEOUT_S)
-        core = {n: core_seconds(n) for n in (1, 100)}
-        plan = [("REST (bare FastAPI)", "REST", bare_url, bare.pid, 1), ("REST", "REST", url, child.pid, 1),
-                ("zenoh JSON", "zenoh JSON", url, child.pid, 1), ("REST", "REST", url, child.pid, 100),
-                ("zenoh JSON", "zenoh JSON", url, child.pid, 100), ("zenoh binary", "zenoh binary", url, child.pid, 100),
-                ("REST (bare FastAPI)", "REST", bare_url, bare.pid, 1), ("REST", "REST", url, child.pid, 1),
-                ("zenoh JSON", "zenoh JSON", url, child.pid, 1)]  # fmt: skip
+        for n in (1, 100):
+            CORE_CALLS[n] = prepare_core(n)
+        me = os.getpid()
+        bare_case, rest, zjson = ("REST (bare FastAPI)", "REST", bare_url, bare.pid), ("REST", "REST", url, child.pid), \
+            ("zenoh JSON", "zenoh JSON", url, child.pid)  # fmt: skip
+        core_case, zbin = ("core (in process)", "core", url, me), ("zenoh binary", "zenoh binary", url, child.pid)
+        plan = [(*bare_case, 1), (*rest, 1), (*zjson, 1), (*core_case, 1),
+                (*core_case, 100), (*rest, 100), (*zjson, 100), (*zbin, 100), (*core_case, 100),
+                (*bare_case, 1), (*rest, 1), (*zjson, 1), (*core_case, 1)]  # fmt: skip
         log("## Cases (alternating; each row is one run)")
         log()
         log("| transport | poses/request | requests | requests/s | poses/s | p50 ms | p99 ms | max ms | errors | "
@@ -518,9 +527,13 @@ def run_targets(args, log, url: str, session, child, bodies: dict, duration: flo
         zen_rps, zen_p50, zen_p99 = pooled("zenoh JSON", 1)
         log("## Against the targets")
         log()
-        log(f"The core's own `score()` in this process, the map prepared and the sun's mask cached: 1 pose "
-            f"{core[1][0] * 1e3:.3f} ms (best {core[1][1] * 1e3:.3f}), 100 poses {core[100][0] * 1e3:.2f} ms "
-            f"(best {core[100][1] * 1e3:.2f}), medians of 30 calls.")  # fmt: skip
+        core_rps = {n: pooled("core (in process)", n)[0] for n in (1, 100)}
+        pairs = [a.latencies and b.latencies and _rps(b) / _rps(a)
+                 for a, b in zip(cases[("REST (bare FastAPI)", 1)], cases[("REST", 1)])]  # fmt: skip
+        log(f"The core's own `score()` with the same poses, called by the same {args.clients} closed-loop threads in "
+            f"this process (the map prepared, the sun's mask cached, as in the service): {core_rps[1]:,.0f} calls/s "
+            f"with 1 pose, {core_rps[100]:,.1f} calls/s with 100. REST / bare FastAPI in each adjacent pair of runs: "
+            f"{', '.join(f'{100 * r:.0f} %' for r in pairs)}.")  # fmt: skip
         log()
         log("| target | measured | p50 / p99 ms | met |")
         log("|---|---:|---:|---|")
@@ -530,12 +543,13 @@ def run_targets(args, log, url: str, session, child, bodies: dict, duration: flo
             f"{'yes' if ratio >= 0.7 else 'no'} |")  # fmt: skip
         log(f"| zenoh JSON, 1 pose: ≥ 2,500 requests/s | {zen_rps:,.0f}/s | {zen_p50:.2f} / {zen_p99:.2f} | "
             f"{'yes' if zen_rps >= 2500 else 'no'} |")  # fmt: skip
+        core_rps100, core_p50, core_p99 = pooled("core (in process)", 100)
         for label in ("REST", "zenoh JSON", "zenoh binary"):
             rps, p50, p99 = pooled(label, 100)
-            per_request = 1.0 / rps if rps else float("inf")
-            factor = per_request / core[100][0]
-            log(f"| {label}, 100 poses: ≤ 1.3 × the core's {core[100][0] * 1e3:.1f} ms | {per_request * 1e3:.1f} ms a "
-                f"request (1 / requests/s) = {factor:.2f} × | {p50:.1f} / {p99:.1f} | {'yes' if factor <= 1.3 else 'no'} |")  # fmt: skip
+            factor = core_rps100 / rps if rps else float("inf")
+            log(f"| {label}, 100 poses: ≤ 1.3 × the core's time ({1e3 / core_rps100:.1f} ms a call: 1 / calls/s; p50 "
+                f"{core_p50:.1f}, p99 {core_p99:.1f} ms) | {1e3 / rps:.1f} ms a request = {factor:.2f} × | {p50:.1f} / "
+                f"{p99:.1f} | {'yes' if factor <= 1.3 else 'no'} |")  # fmt: skip
         log()
         log(f"{args.clients} closed-loop clients per case, {duration:g} s per run; requests/s, p50 and p99 pool the runs "
             "of a row label. The clients, both servers and the core's timing share this machine's "
@@ -625,7 +639,9 @@ def main() -> int:
         wait_for_quiet_machine(log, not args.no_wait)
         log(f"# LIDIA service load benchmark: {os.cpu_count()} cores, {duration:g} s per case, {args.clients} clients")
         log()
-        log(f"{'quick' if args.quick else 'full'} run, {time.strftime('%Y-%m-%d %H:%M:%S')}; Python "
+        kind = "targets" if args.targets else "quick" if args.quick else "full"
+        load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+        log(f"{kind} run, {time.strftime('%Y-%m-%d %H:%M:%S')}, load average {load}; Python "
             f"{platform.python_version()}, eclipse-zenoh {importlib.metadata.version('eclipse-zenoh')}; server: uvicorn in a child process "
             f"(pid {child.pid}, ready after {ready_s:.1f} s), demo map, one sun {json.dumps(SUN['direction'])}, "
             f"poses from `demo_ring(n)`; closed-loop clients (one request in flight each).")  # fmt: skip
