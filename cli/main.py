@@ -106,9 +106,12 @@ def read_lights_file(path: Path) -> list:
 
 def _store(path: Path | None):
     from lidia_core.store import MapStore
-    from lidia_service.settings import default_store_root
 
-    return MapStore(path if path is not None else default_store_root())
+    if path is None:
+        from lidia_service.settings import default_store_root  # pydantic-settings: only when the default is needed
+
+        path = default_store_root()
+    return MapStore(path)
 
 
 def open_map(name: str, store: Path | None):
