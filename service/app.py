@@ -13,6 +13,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from lidia_core import __version__
 from lidia_core.errors import LidiaError, TooLarge
+from lidia_core.geometry import quat_wxyz_to_matrix
 from lidia_core.quality import compile_kernels
 from lidia_service.engine import Engine
 from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for
@@ -89,6 +90,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         eng = engine or Engine(settings)
         app.state.engine = eng
         compile_kernels()  # the scoring kernels, compiled or loaded from disk now rather than on the first request
+        quat_wxyz_to_matrix([1.0, 0.0, 0.0, 0.0])  # SciPy's Rotation too (a third of a second to import)
         zenoh_side = None
         if settings.zenoh:
             from lidia_service.zenoh_api import ZenohService
