@@ -106,9 +106,12 @@ def read_lights_file(path: Path) -> list:
 
 def _store(path: Path | None):
     from lidia_core.store import MapStore
-    from lidia_service.settings import default_store_root
 
-    return MapStore(path if path is not None else default_store_root())
+    if path is None:
+        from lidia_service.settings import default_store_root  # pydantic-settings: only when the default is needed
+
+        path = default_store_root()
+    return MapStore(path)
 
 
 def open_map(name: str, store: Path | None):
@@ -739,6 +742,10 @@ def plan_cmd(
         if quality_floor is not None:
             doc["quality_floor"] = quality_floor
     request = parse_model(PlanRequest, doc, "plan")
+    if plot is not None:
+        from lidia_core.evaluation import require_extras
+
+        require_extras("matplotlib", what="lidia plan --plot")
     response = plan_request(stored, request)
     if plot is not None:
         _plan_plot(stored, request, plot, lights is not None)
@@ -825,9 +832,15 @@ def eval_cmd(
     ),
     seed: Annotated[int, typer.Option("--seed", help="Seed of every random choice.")] = 0,
 ) -> None:
-    """Reproduce the paper's study: render, build a map, localize, and measure LIDIA against FIF."""
+    """Reproduce the paper's study: render, build a map, localize, and measure LIDIA against FIF.
+
+    Needs the evaluation extra: pip install 'lidia[eval]' (OpenCV, matplotlib).
+    """
     from rich.progress import Progress
 
+    from lidia_core.evaluation import require_extras
+
+    require_extras("cv2", "matplotlib", what="lidia eval")
     from lidia_core.demo import demo_camera, spacecraft_mesh
     from lidia_core.evaluation.experiments import EvalConfig, make_scene, run
     from lidia_core.ingest import IngestOptions, read_mesh
