@@ -197,3 +197,16 @@ def test_fast_mode_with_camera_mounted_lights_and_the_graded_model(city):
     for key in ("lidia", "fif", "graded", "n_lidia"):
         np.testing.assert_array_equal(getattr(fast, key)[same], getattr(exact, key)[same])
     assert np.all(fast.n_lidia <= exact.n_lidia)
+
+
+def test_readme_fast_mode_snippet_runs_and_prints_both_modes(capsys):
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = readme.split('## Large open maps: `visibility="fast"`', 1)[1]
+    block = section.split("```python\n", 1)[1].split("```", 1)[0]
+    exec(compile(block, "README.md", "exec"), {})
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in lines] == ["exact", "fast"]
+    rays = [float(line.split(": ")[1].split(" rays")[0].replace(",", "")) for line in lines]
+    assert rays[1] < rays[0]
