@@ -10,6 +10,7 @@ from lidia_core import LandmarkMap
 
 #: The shared test data of the project (absent in a clone elsewhere: tests that need it skip).
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"  # written by examples/make_examples.py
 
 
 def grid_on_face(axis: int, value: float, n: int = 5, half: float = 0.8) -> np.ndarray:

@@ -20,7 +20,7 @@ from lidia_cli.main import (
 from lidia_core import Camera, LandmarkMap, Scene, Sun, best_view, look_at_T_cw, score
 from lidia_core.demo import demo_scene
 from lidia_service.schemas import T_cw_to_wire
-from tests.scenes import SHARED_DATA
+from tests.scenes import EXAMPLES, SHARED_DATA
 
 runner = CliRunner()
 
@@ -172,18 +172,21 @@ def test_bad_mesh_and_camera_files_exit_3(files, tmp_path):
     assert not (d / "store" / "maps" / "x").exists()
 
 
-@pytest.mark.skipif(not SHARED_DATA.is_dir(), reason="../shared/data is absent in this checkout")
 def test_ingest_colmap_models_from_the_cli(tmp_path):
     store = tmp_path / "store"
-    r = lidia("ingest", "colmap", SHARED_DATA / "colmap_maupertuis" / "reconstruction", "--name", "maupertuis",
-              "--store", store, "--json")  # fmt: skip
+    r = lidia("ingest", "colmap", EXAMPLES / "colmap" / "text", "--name", "lab-text", "--store", store, "--json")
     assert r.exit_code == 0, r.output
     manifest = json.loads(r.stdout)
-    assert manifest["counts"]["landmarks"] == 1039 and manifest["camera"]["fx"] == 1847.53
-    r = lidia("ingest", "colmap", SHARED_DATA / "colmap_sceaux" / "colmap_example_model_bin", "--name", "sceaux",
-              "--min-track-length", "3", "--store", store)  # fmt: skip
-    assert r.exit_code == 0 and "distortion is ignored" in r.stderr
-    r = lidia("ingest", "colmap", SHARED_DATA / "hubble", "--name", "nope", "--store", store)
+    points3d = [ln for ln in (EXAMPLES / "colmap" / "text" / "points3D.txt").read_text().splitlines() if ln[:1] != "#"]
+    assert manifest["counts"]["landmarks"] == len(points3d) and manifest["camera"]["fx"] == 500.0
+    assert manifest["has_mesh"] is False and "no mesh" in r.stderr
+    r = lidia("ingest", "colmap", EXAMPLES / "colmap" / "sparse" / "0", "--mesh", EXAMPLES / "craft.ply", "--name",
+              "lab", "--min-track-length", "3", "--store", store, "--json")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    shorter = sum(len(ln.split()[8:]) // 2 < 3 for ln in points3d)  # tracks of fewer than three images
+    assert json.loads(r.stdout)["counts"]["landmarks"] == len(points3d) - shorter
+    assert json.loads(r.stdout)["consistency"]["share_within_delta"] == 1.0  # the points lie on the mesh
+    r = lidia("ingest", "colmap", EXAMPLES, "--name", "nope", "--store", store)  # a folder without a model
     assert r.exit_code == EXIT_INVALID_INPUT and "cameras" in r.stderr
 
 

@@ -24,13 +24,19 @@ from lidia_core.ingest import (
     read_mesh,
     read_points,
 )
-from tests.scenes import SHARED_DATA
+from tests.scenes import EXAMPLES, SHARED_DATA
 
 MAUPERTUIS = SHARED_DATA / "colmap_maupertuis" / "reconstruction"
 SCEAUX = SHARED_DATA / "colmap_sceaux" / "colmap_example_model_bin"
 HUBBLE = SHARED_DATA / "hubble" / "hubble.obj"
 MUNICH = SHARED_DATA / "munich" / "munich_merged.ply"
 needs_shared = pytest.mark.skipif(not SHARED_DATA.is_dir(), reason="../shared/data is absent in this checkout")
+# The shipped example model (examples/make_examples.py): the same model as text and as binary, PINHOLE camera.
+EX_TEXT = EXAMPLES / "colmap" / "text"
+EX_BIN = EXAMPLES / "colmap" / "sparse" / "0"
+EX_CAMERA = Camera(500.0, 500.0, 320.0, 240.0, 640, 480)  # examples/camera.json, the camera it was written with
+TEXT_MODELS = [pytest.param(EX_TEXT, id="examples-text"), pytest.param(MAUPERTUIS, id="maupertuis", marks=needs_shared)]
+BIN_MODELS = [pytest.param(EX_BIN, id="examples-bin"), pytest.param(SCEAUX, id="sceaux", marks=needs_shared)]
 
 
 def parse_points3d_txt(path):
@@ -56,50 +62,76 @@ def parse_points3d_bin(path):
     return out
 
 
-@needs_shared
-def test_colmap_text_model_reads_every_point_with_its_id():
-    model = read_colmap(MAUPERTUIS)
-    expected = parse_points3d_txt(MAUPERTUIS / "points3D.txt")
-    assert len(model.ids) == len(expected) == 1039
+@pytest.mark.parametrize("model_dir", TEXT_MODELS)
+def test_colmap_text_model_reads_every_point_with_its_id(model_dir):
+    model = read_colmap(model_dir)
+    expected = parse_points3d_txt(model_dir / "points3D.txt")
+    assert len(model.ids) == len(expected) == {EX_TEXT: 423, MAUPERTUIS: 1039}[model_dir]
     for pid, xyz, err, track in zip(model.ids, model.points, model.errors, model.track_lengths):
         e_xyz, e_err, e_track = expected[int(pid)]
         np.testing.assert_allclose(xyz, e_xyz, rtol=1e-12)
         assert err == pytest.approx(e_err) and track == e_track
 
 
-@needs_shared
-def test_colmap_binary_model_reads_every_point_and_filters():
-    model = read_colmap(SCEAUX)
-    expected = parse_points3d_bin(SCEAUX / "points3D.bin")
-    assert len(model.ids) == len(expected) == 7862
+@pytest.mark.parametrize("model_dir", BIN_MODELS)
+def test_colmap_binary_model_reads_every_point_and_filters(model_dir):
+    model = read_colmap(model_dir)
+    expected = parse_points3d_bin(model_dir / "points3D.bin")
+    assert len(model.ids) == len(expected) == {EX_BIN: 423, SCEAUX: 7862}[model_dir]
     order = np.argsort(model.ids)
     np.testing.assert_allclose(model.points[order], np.array([expected[k][0] for k in sorted(expected)]), rtol=1e-12)
+    max_error = float(np.median([err for _, err, _ in expected.values()]))  # a filter that keeps about half
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        b = ingest_colmap(SCEAUX, options=IngestOptions(min_track_length=4, max_reprojection_error=1.0))
-    want = {k for k, (_, err, track) in expected.items() if track >= 4 and err <= 1.0}
-    assert set(b.landmarks.ids.tolist()) == want
+        b = ingest_colmap(model_dir, options=IngestOptions(min_track_length=4, max_reprojection_error=max_error))
+    want = {k for k, (_, err, track) in expected.items() if track >= 4 and err <= max_error}
+    assert 0 < len(want) < len(expected) and set(b.landmarks.ids.tolist()) == want
     messages = " ".join(str(w.message) for w in caught if issubclass(w.category, IngestWarning))
-    assert "SIMPLE_RADIAL" in messages and "distortion is ignored" in messages and "no mesh" in messages
+    assert "no mesh" in messages
+    if model_dir == SCEAUX:
+        assert "SIMPLE_RADIAL" in messages and "distortion is ignored" in messages
 
 
-@needs_shared
-def test_colmap_camera_simple_pinhole_becomes_the_pinhole_camera():
-    b = ingest_colmap(MAUPERTUIS)
-    assert b.camera == Camera(1847.53, 1847.53, 959.5, 539.5, 1919, 1079)
+def test_colmap_example_text_and_binary_models_are_the_same_model():
+    text, binary = read_colmap(EX_TEXT), read_colmap(EX_BIN)
+    np.testing.assert_array_equal(text.ids, binary.ids)
+    np.testing.assert_allclose(binary.points, text.points, rtol=1e-15)
+    np.testing.assert_array_equal(text.track_lengths, binary.track_lengths)
+    # the example landmarks are the CSV's points (to its six digits), ids aside: the model keeps those seen twice
+    csv_points = np.loadtxt(EXAMPLES / "landmarks.csv", delimiter=",", skiprows=1)[:, :3]
+    assert np.abs(text.points[:, None, :] - csv_points[None]).max(axis=2).min(axis=1).max() < 1e-9
+
+
+def test_colmap_radial_camera_warns_that_distortion_is_ignored(tmp_path):
+    d = _copy_model(EX_TEXT, tmp_path / "model")
+    (d / "cameras.txt").write_text("1 SIMPLE_RADIAL 640 480 500 320 240 0.01\n")
+    with pytest.warns(IngestWarning, match="SIMPLE_RADIAL.*distortion is ignored"):
+        b = ingest_colmap(d)
+    assert b.camera == EX_CAMERA
+
+
+@pytest.mark.parametrize(
+    ("model_dir", "camera"),
+    [pytest.param(EX_TEXT, EX_CAMERA, id="examples-pinhole"),
+     pytest.param(MAUPERTUIS, Camera(1847.53, 1847.53, 959.5, 539.5, 1919, 1079), id="maupertuis-simple-pinhole",
+                  marks=needs_shared)],
+)  # fmt: skip
+def test_colmap_pinhole_cameras_become_the_pinhole_camera(model_dir, camera):
+    b = ingest_colmap(model_dir)
+    assert b.camera == camera
     assert b.scene is None and b.normals is None
 
 
-@needs_shared
-def test_colmap_explicit_camera_json_wins(tmp_path):
+@pytest.mark.parametrize("model_dir", TEXT_MODELS)
+def test_colmap_explicit_camera_json_wins(tmp_path, model_dir):
     cam = tmp_path / "cam.json"
     cam.write_text(json.dumps({"fx": 800, "fy": 810, "cx": 320, "cy": 240, "width": 640, "height": 480}))
-    b = ingest_colmap(MAUPERTUIS, camera=read_camera_json(cam))
+    b = ingest_colmap(model_dir, camera=read_camera_json(cam))
     assert b.camera == Camera(800.0, 810.0, 320.0, 240.0, 640, 480)
     with pytest.raises(InvalidInput):
-        ingest_colmap(MAUPERTUIS, camera=read_camera_json(cam), camera_id=1)
+        ingest_colmap(model_dir, camera=read_camera_json(cam), camera_id=1)
     with pytest.raises(InvalidInput, match="camera_id"):
-        ingest_colmap(MAUPERTUIS, camera_id=7)
+        ingest_colmap(model_dir, camera_id=7)
 
 
 def _copy_model(src, dst):
@@ -110,16 +142,15 @@ def _copy_model(src, dst):
     return dst
 
 
-@needs_shared
 @pytest.mark.parametrize(
     ("model", "damage", "field_part"),
     [
-        (SCEAUX, lambda d: (d / "points3D.bin").unlink(), "points3D"),
-        (SCEAUX, lambda d: (d / "points3D.bin").write_bytes((d / "points3D.bin").read_bytes()[:4000]), "points3D.bin"),
-        (SCEAUX, lambda d: (d / "images.bin").write_bytes(bytes(range(256)) * 20), "images.bin"),
-        (SCEAUX, lambda d: (d / "cameras.bin").write_bytes(b""), "cameras.bin"),
-        (MAUPERTUIS, lambda d: (d / "points3D.txt").write_text((d / "points3D.txt").read_text() + "7 1 2 zz\n"), ""),
-        (MAUPERTUIS, lambda d: (d / "cameras.txt").write_text("1 NOT_A_MODEL 10 10 1 2 3\n"), ""),
+        (EX_BIN, lambda d: (d / "points3D.bin").unlink(), "points3D"),
+        (EX_BIN, lambda d: (d / "points3D.bin").write_bytes((d / "points3D.bin").read_bytes()[:4000]), "points3D.bin"),
+        (EX_BIN, lambda d: (d / "images.bin").write_bytes(bytes(range(256)) * 20), "images.bin"),
+        (EX_BIN, lambda d: (d / "cameras.bin").write_bytes(b""), "cameras.bin"),
+        (EX_TEXT, lambda d: (d / "points3D.txt").write_text((d / "points3D.txt").read_text() + "7 1 2 zz\n"), ""),
+        (EX_TEXT, lambda d: (d / "cameras.txt").write_text("1 NOT_A_MODEL 10 10 1 2 3\n"), ""),
     ],
     ids=["missing", "truncated", "garbage", "empty", "garbage-text-row", "unknown-camera-model"],
 )

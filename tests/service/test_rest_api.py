@@ -13,7 +13,7 @@ import pytest
 from lidia_core import Sun, best_view, look_at_T_cw, score
 from lidia_core.demo import demo_map, demo_scene
 from lidia_service.schemas import T_cw_to_wire
-from tests.scenes import SHARED_DATA
+from tests.scenes import EXAMPLES
 from tests.service.conftest import running
 
 SUN = {"type": "sun", "direction": [-1.0, 0.3, -0.2]}
@@ -155,15 +155,14 @@ def test_rest_bad_uploads_are_refused_and_leave_nothing(http, server, form, file
     )
 
 
-@pytest.mark.skipif(not SHARED_DATA.is_dir(), reason="../shared/data is absent in this checkout")
 def test_rest_zipped_colmap_upload_ignores_member_paths(http, server):
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as zf:
-        for f in (SHARED_DATA / "colmap_maupertuis" / "reconstruction").iterdir():
+        for f in (EXAMPLES / "colmap" / "text").iterdir():
             zf.write(f, arcname=f"../../escape/{f.name}")
     r = http.post("/v1/maps", data={"name": "maupertuis"}, files={"landmarks": ("model.zip", buf.getvalue())})
     assert r.status_code == 201, r.text
-    assert r.json()["counts"]["landmarks"] == 1039 and r.json()["has_mesh"] is False
+    assert r.json()["counts"]["landmarks"] == 423 and r.json()["has_mesh"] is False  # examples/colmap: 423 points
     assert not (server.settings.store.parent / "escape").exists()
     body = http.post("/v1/maps/maupertuis/quality", json={"poses": [{"q_cw": [1, 0, 0, 0], "t_cw": [0, 0, 0]}]}).json()
     assert body["occlusion_modelled"] is False
