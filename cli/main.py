@@ -631,9 +631,30 @@ def serve(
         raise InvalidInput(loc, msg) from None
     if settings.zenoh_config is not None and not settings.zenoh_config.is_file():
         raise InvalidInput(str(settings.zenoh_config), "zenoh config file does not exist")
-    typer.echo(f"lidia: serving on http://{settings.host}:{settings.port} (zenoh {'on' if settings.zenoh else 'off'}, "
-               f"store {settings.store})", err=True)  # fmt: skip
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    from lidia_cli.startup import StartupError, bind_http, http_address, open_zenoh
+
+    sock = session = None
+    try:  # everything that can refuse to start, before any "serving" line
+        sock = bind_http(settings.host, settings.port)
+        session, locators = open_zenoh(settings) if settings.zenoh else (None, [])
+    except StartupError as exc:
+        if sock is not None:
+            sock.close()
+        fail(str(exc), exc.code)
+    address = http_address(sock)
+    typer.echo(f"lidia: REST on {address} (API reference {address}/redoc, OpenAPI {address}/openapi.json)", err=True)
+    if session is not None:
+        where = ", ".join(locators) if locators else "no endpoint of its own (it connects out)"
+        typer.echo(f"lidia: zenoh {settings.zenoh_mode} session listening on {where}; keys lidia/v1/maps/**", err=True)
+    typer.echo(f"lidia: serving on {address} (zenoh {'on' if settings.zenoh else 'off'}, store {settings.store})",
+               err=True)  # fmt: skip
+    server = uvicorn.Server(uvicorn.Config(create_app(settings, zenoh_session=session), log_level="info"))
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+        if session is not None:
+            session.close()
 
 
 # ----------------------------------------------------------------------------------------------------------------

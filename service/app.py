@@ -80,8 +80,12 @@ class BodyLimit:
         return await self.app(scope, counting_receive, guarded_send)
 
 
-def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
-    """The service. ``settings`` default to ``LIDIA_*`` environment variables; tests pass their own."""
+def create_app(settings: Settings | None = None, engine: Engine | None = None, zenoh_session=None) -> FastAPI:
+    """The service. ``settings`` default to ``LIDIA_*`` environment variables; tests pass their own.
+
+    ``zenoh_session``: an open zenoh session to serve on (``lidia serve`` opens it before it starts, so that a
+    failure is reported first); the caller closes it. Without one the lifespan opens its own from the settings.
+    """
     settings = settings or Settings()
 
     @asynccontextmanager
@@ -93,7 +97,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         if settings.zenoh:
             from lidia_service.zenoh_api import ZenohService
 
-            zenoh_side = ZenohService(eng, settings)
+            zenoh_side = ZenohService(eng, settings, session=zenoh_session)
             zenoh_side.start()
             eng.zenoh_up = zenoh_side.is_up
         app.state.zenoh = zenoh_side
