@@ -28,15 +28,18 @@ ROS_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
 COLMAP_COLUMNS = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
 
 
-def _check(path: Path) -> Path:
-    return check_file(path, Settings().max_upload_bytes, "input")
+def _check(path: Path, what: str = "input") -> Path:
+    return check_file(path, Settings().max_upload_bytes, what)
 
 
-def _json(path: Path):
+def _json(path: Path, what: str = "input"):
+    text = _check(path, what).read_bytes()  # outside the try: a missing file says so, not "not valid JSON"
     try:
-        return json.loads(_check(path).read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InvalidInput(str(path), f"not valid JSON ({exc})") from None
+        return json.loads(text.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise InvalidInput(str(path), "not valid JSON (not UTF-8 text)") from None
+    except json.JSONDecodeError as exc:
+        raise InvalidInput(f"{path}:{exc.lineno}:{exc.colno}", f"not valid JSON ({exc.msg})") from None
 
 
 def read_poses_file(path: Path, camera_frame: str | None = None) -> dict:
@@ -44,7 +47,7 @@ def read_poses_file(path: Path, camera_frame: str | None = None) -> dict:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".json":
-        doc = _json(path)
+        doc = _json(path, "poses")
         if not isinstance(doc, dict) or "poses" not in doc:
             raise InvalidInput(str(path), 'a poses file is a JSON object with "poses"')
         if camera_frame is not None:
@@ -65,7 +68,7 @@ def read_poses_file(path: Path, camera_frame: str | None = None) -> dict:
 
 def _poses_from_csv(path: Path) -> list[dict]:
     try:
-        text = _check(path).read_text(encoding="utf-8")
+        text = _check(path, "poses").read_text(encoding="utf-8")
     except UnicodeDecodeError:
         raise InvalidInput(str(path), "not a text file") from None
     rows = list(csv.reader(io.StringIO(text)))
@@ -101,7 +104,7 @@ def _poses_from_csv(path: Path) -> list[dict]:
 
 def _poses_from_npz(path: Path) -> list[dict]:
     try:
-        with np.load(_check(path), allow_pickle=False) as z:
+        with np.load(_check(path, "poses"), allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
     except (ValueError, OSError, EOFError) as exc:
         raise InvalidInput(str(path), f"not a readable .npz file ({exc})") from None
@@ -129,7 +132,7 @@ def _poses_from_npz(path: Path) -> list[dict]:
 
 def read_lights_file(path: Path) -> list:
     """The ``lights`` list of a lights file (a JSON object with ``lights``, or a bare list)."""
-    doc = _json(Path(path))
+    doc = _json(Path(path), "lights")
     if isinstance(doc, dict) and "lights" in doc:
         return doc["lights"]
     if isinstance(doc, list):

@@ -26,7 +26,7 @@ import numpy as np
 import typer
 
 from lidia_core import InvalidInput, LidiaError, MapNotFound
-from lidia_core.errors import MapCorrupt, MapExists, TooLarge
+from lidia_core.errors import BuiltinMap, MapCorrupt, MapExists, TooLarge
 
 EXIT_FAILURE = 1
 EXIT_INVALID_INPUT = 3
@@ -34,8 +34,11 @@ EXIT_MAP_NOT_FOUND = 4
 EXIT_MAP_EXISTS = 5
 EXIT_MAP_CORRUPT = 6
 EXIT_TOO_LARGE = 7
+EXIT_ADDRESS = 8  # serve: the HTTP address cannot be listened on (lidia_cli.startup)
+EXIT_ZENOH = 9  # serve: the zenoh session cannot open (lidia_cli.startup)
+EXIT_NO_PATH = 10  # plan: no path was found (the message says why)
 
-_EXIT_CODES = ((MapNotFound, EXIT_MAP_NOT_FOUND), (MapExists, EXIT_MAP_EXISTS), (MapCorrupt, EXIT_MAP_CORRUPT),
+_EXIT_CODES = ((MapNotFound, EXIT_MAP_NOT_FOUND), (MapExists, EXIT_MAP_EXISTS), (BuiltinMap, EXIT_MAP_EXISTS), (MapCorrupt, EXIT_MAP_CORRUPT),
                (TooLarge, EXIT_TOO_LARGE), (InvalidInput, EXIT_INVALID_INPUT), (LidiaError, EXIT_FAILURE))  # fmt: skip
 
 app = typer.Typer(
@@ -61,10 +64,27 @@ def _root() -> None:
     """
 
 
+def warn_response(response) -> None:
+    """A response's warnings (e.g. "no light: nothing is lit"), one line each on stderr."""
+    for warning in getattr(response, "warnings", None) or []:
+        typer.echo(f"lidia: warning: {warning}", err=True)
+
+
 def fail(message: str, code: int) -> None:
     """Print one line on stderr and exit with ``code``."""
     typer.echo(f"lidia: error: {' '.join(str(message).split())}", err=True)
     raise typer.Exit(code)
+
+
+def check_choice(value: str | None, allowed: tuple[str, ...], flag: str) -> str | None:
+    """``value`` if it is one of ``allowed`` (or None); else InvalidInput naming the flag, not a file."""
+    if value is not None and value not in allowed:
+        raise InvalidInput(flag, f"must be one of {', '.join(allowed)}; got {value!r}")
+    return value
+
+
+METRIC_CHOICES = ("trace", "logdet", "min_eig")
+PERTURBATION_CHOICES = ("world", "camera")
 
 
 F = TypeVar("F", bound=Callable)
@@ -166,6 +186,7 @@ def demo(
     metric: Annotated[str, typer.Option(help="trace (the paper's), logdet or min_eig.")] = "trace",
 ) -> None:
     """Score a ring of poses around the built-in spacecraft under several suns; pick the best view at one spot."""
+    check_choice(metric, METRIC_CHOICES, "--metric")
     from lidia_core import best_view, score
     from lidia_core.demo import demo_ring, demo_scene, demo_suns
     from lidia_core.geometry import camera_centers
@@ -234,9 +255,11 @@ def _print_demo(doc: dict) -> None:
         ring.add_column(col, justify="right" if col != "sun" else "left")
     for row in doc["suns"]:
         r = row["ring"]
-        ratio = r["lidia_mean"] / r["fif_mean"] if r["lidia_mean"] is not None and r["fif_mean"] else float("nan")
+        # A ratio of log-dets means nothing (and a rank-deficient mean is -inf): ratios of trace and min_eig only.
+        meaningful = doc["metric"] != "logdet" and r["lidia_mean"] is not None and r["fif_mean"]
+        ratio = f"{r['lidia_mean'] / r['fif_mean']:.2f}" if meaningful else "–"
         ring.add_row(
-            row["sun"], _fmt(r["lidia_mean"]), _fmt(r["fif_mean"]), f"{ratio:.2f}",
+            row["sun"], _fmt(r["lidia_mean"]), _fmt(r["fif_mean"]), ratio,
             f"{r['n_fov_mean']:.0f}", f"{r['n_geo_mean']:.0f}", f"{r['n_lidia_mean']:.0f}",
         )  # fmt: skip
     console.print(ring)
@@ -254,7 +277,7 @@ def _print_demo(doc: dict) -> None:
 
 
 def _fmt(value: float | None) -> str:
-    return "-inf" if value is None else f"{value:.3f}"
+    return "rank-deficient" if value is None else f"{value:.3f}"  # None: a log-det of -inf
 
 
 def _vec(v) -> str:
@@ -459,8 +482,10 @@ def _read_json_file(path: Path):
     path = check_file(path, Settings().max_upload_bytes, "JSON")
     try:
         return json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InvalidInput(str(path), f"not valid JSON ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise InvalidInput(f"{path}:{exc.lineno}:{exc.colno}", f"not valid JSON ({exc.msg})") from None
+    except UnicodeDecodeError:
+        raise InvalidInput(str(path), "not valid JSON (not UTF-8 text)") from None
 
 
 @app.command("score")
@@ -482,6 +507,9 @@ def score_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """Score a batch of poses on a map; a summary table on stderr, results to --out or stdout."""
+    check_choice(metric, METRIC_CHOICES, "--metric")
+    check_choice(perturbation, PERTURBATION_CHOICES, "--perturbation")
+    check_choice(camera_frame, ("optical", "body"), "--camera-frame")
     from lidia_cli.files import read_poses_file, write_results
     from lidia_service.handlers import score_request
     from lidia_service.schemas import QualityRequest
@@ -500,6 +528,7 @@ def score_cmd(
     stored = open_map(name, store)
     response = _score_with_progress(stored, request, score_request)
     _summary(response)
+    warn_response(response)
     if out is not None:
         _write_atomic(out, lambda tmp: write_results(response, tmp, out.suffix.lower()))
         typer.echo(f"wrote {len(response.results)} results to {out}", err=True)
@@ -559,6 +588,8 @@ def best_view_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """The best viewing direction from a position, under LIDIA and under FIF."""
+    check_choice(metric, METRIC_CHOICES, "--metric")
+    check_choice(perturbation, PERTURBATION_CHOICES, "--perturbation")
     from lidia_service.handlers import best_view_request
     from lidia_service.schemas import BestViewRequest, parse_model
 
@@ -572,6 +603,7 @@ def best_view_cmd(
            "n_directions": directions, "metric": metric, "perturbation": perturbation}  # fmt: skip
     request = parse_model(BestViewRequest, doc, "best-view")
     response = best_view_request(open_map(name, store), request)
+    warn_response(response)
     if as_json:
         typer.echo(response.model_dump_json(indent=2))
         return
@@ -714,6 +746,8 @@ def plan_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """Plan a path with RRT* that keeps the camera localizable (eq. 31)."""
+    check_choice(mode, ("sphere", "box"), "--mode")
+    check_choice(model, ("lidia", "fif", "graded"), "--model")
     from lidia_service.handlers import plan_request
     from lidia_service.schemas import PlanRequest, parse_model
 
@@ -739,15 +773,29 @@ def plan_cmd(
         if quality_floor is not None:
             doc["quality_floor"] = quality_floor
     request = parse_model(PlanRequest, doc, "plan")
+    if plot is not None and lights is None:
+        # The figure plans under the paper's four suns: so does the summary (a plan without lights means nothing).
+        for title, response in _plan_plot(stored, request, plot, False):
+            typer.echo(f"{title}: {_plan_line(name, response)}")
+        return
     response = plan_request(stored, request)
+    warn_response(response)
     if plot is not None:
-        _plan_plot(stored, request, plot, lights is not None)
+        _plan_plot(stored, request, plot, True)
     if as_json:
         typer.echo(response.model_dump_json(indent=2))
-        return
-    typer.echo(f"{'found' if response.found else 'no'} path on {name!r} under {model.upper()}: {len(response.nodes)} "
-               f"poses, cost {response.cost}, length {response.length_m} m, tree {response.tree_size} nodes, "
-               f"{response.iterations} iterations, {response.seconds:.2f} s")  # fmt: skip
+    elif response.found:
+        typer.echo(_plan_line(name, response))
+    if not response.found:
+        fail(f"no path on {name!r}: {response.reason}", EXIT_NO_PATH)
+
+
+def _plan_line(name: str, response) -> str:
+    if not response.found:
+        return f"no path on {name!r} under {response.model.upper()}: {response.reason}"
+    return (f"path on {name!r} under {response.model.upper()}: {len(response.nodes)} poses, cost {response.cost:.6g}, "
+            f"length {response.length_m:.3f} m, tree {response.tree_size} nodes, {response.iterations} iterations, "
+            f"{response.seconds:.2f} s")  # fmt: skip
 
 
 def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
@@ -758,12 +806,13 @@ def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
 
     cases = {"given lights": request.lights} if given_lights else {
         k: [{"type": "sun", "direction": list(v)}] for k, v in PAPER_SUNS.items()}  # fmt: skip
-    panels = []
+    panels, responses = [], []
     for title, specs in cases.items():
         req = request.model_copy(update={"lights": parse_lights(specs)})
         paths = {}
         for model in ("fif", "lidia"):
             res = plan_request(stored, req.model_copy(update={"model": model}))
+            responses.append((title, res))
             paths[model.upper()] = np.array([[n.pose["position"][k] for k in "xyz"] for n in res.nodes]).reshape(-1, 3)
         lit = np.zeros(len(stored.landmarks), dtype=bool)
         for light in lights_from_specs(req.lights):
@@ -774,6 +823,7 @@ def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
         panels.append({"title": title, "landmarks": stored.landmarks.points, "lit": lit, "paths": paths, "center": c})
     plan_figure(panels, out, f"RRT* paths, {request.iterations} iterations, seed {request.seed}")
     typer.echo(f"wrote {out}", err=True)
+    return responses
 
 
 def parse_lights(specs: list):

@@ -48,3 +48,9 @@ class TooLarge(LidiaError, ValueError):
     """An input is over its size limit (bytes of a file, poses in a batch)."""
 
     code = "too_large"
+
+
+class BuiltinMap(LidiaError):
+    """The map is built in (``demo``): it cannot be removed or replaced."""
+
+    code = "map_builtin"

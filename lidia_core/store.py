@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lidia_core.errors import InvalidInput, MapCorrupt, MapExists, MapNotFound
+from lidia_core.errors import BuiltinMap, InvalidInput, MapCorrupt, MapExists, MapNotFound
 from lidia_core.geometry import Camera
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.raycast import Scene
@@ -88,6 +88,43 @@ class MapEntry:
     name: str
     manifest: dict | None
     error: str | None
+
+
+def _expected_shapes(manifest: dict) -> dict[str, tuple[int, ...]]:
+    c = manifest.get("counts") or {}
+    shapes = {"landmarks.npy": (c.get("landmarks"), 3), "landmark_ids.npy": (c.get("landmarks"),)}
+    if manifest.get("has_mesh"):
+        shapes.update({"mesh_vertices.npy": (c.get("mesh_vertices"), 3), "mesh_faces.npy": (c.get("mesh_faces"), 3)})
+    if manifest.get("has_normals"):
+        shapes["landmark_normals.npy"] = (c.get("landmarks"), 3)
+    return shapes
+
+
+def check_files(path: Path, name: str, manifest: dict) -> None:
+    """Every array file the manifest promises is there, with its counts' shape and its full size (MapCorrupt).
+
+    Cheap (a few bytes of each file's header, no checksum): what ``list`` runs; ``load`` verifies the checksums.
+    """
+    for filename, shape in _expected_shapes(manifest).items():
+        file = path / filename
+        try:
+            with open(file, "rb") as fh:
+                version = np.lib.format.read_magic(fh)
+                if version == (1, 0):
+                    stored_shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                else:
+                    stored_shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+                header = fh.tell()
+            size = file.stat().st_size
+        except FileNotFoundError:
+            raise MapCorrupt(f"map {name!r}: {filename} is missing") from None
+        except (OSError, ValueError) as exc:
+            raise MapCorrupt(f"map {name!r}: {filename} is unreadable ({exc})") from None
+        if tuple(stored_shape) != tuple(shape):
+            raise MapCorrupt(f"map {name!r}: {filename} holds {tuple(stored_shape)}, the manifest says {tuple(shape)}")
+        expected = header + int(np.prod(stored_shape)) * np.dtype(dtype).itemsize
+        if size != expected:
+            raise MapCorrupt(f"map {name!r}: {filename} is {size} bytes, {expected} expected (truncated or padded)")
 
 
 def _sha256(path: Path) -> str:
@@ -306,13 +343,17 @@ class MapStore:
             if not path.is_dir() or not SLUG.match(path.name):
                 continue
             try:
-                entries.append(MapEntry(path.name, self.manifest(path.name), None))
+                manifest = self.manifest(path.name)
+                check_files(path, path.name, manifest)
+                entries.append(MapEntry(path.name, manifest, None))
             except MapCorrupt as exc:
                 entries.append(MapEntry(path.name, None, str(exc)))
         return entries
 
     def delete(self, name: str) -> None:
-        """Remove a map (MapNotFound if there is none)."""
+        """Remove a map (MapNotFound if there is none, BuiltinMap for ``demo``)."""
+        if name in RESERVED_NAMES:
+            raise BuiltinMap(f"{name!r} is the built-in demo map: it cannot be removed")
         path = self._path(name)
         (self.root / ".trash").mkdir(parents=True, exist_ok=True)
         trash = self.root / ".trash" / f"{name}-{uuid.uuid4().hex}"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lidia_core.errors import InvalidInput, LidiaError, MapCorrupt, MapExists, MapNotFound, TooLarge
+from lidia_core.errors import BuiltinMap, InvalidInput, LidiaError, MapCorrupt, MapExists, MapNotFound, TooLarge
 
 PROBLEM_JSON = "application/problem+json"
 TYPE_PREFIX = "urn:lidia:problem:"
@@ -31,6 +31,7 @@ class ProblemClass:
 PROBLEM_CLASSES: tuple[tuple[type[BaseException], ProblemClass], ...] = (
     (MapNotFound, ProblemClass(404, "map-not-found", "Unknown map")),
     (MapExists, ProblemClass(409, "map-exists", "Map name taken")),
+    (BuiltinMap, ProblemClass(409, "map-builtin", "Built-in map")),
     (TooLarge, ProblemClass(413, "too-large", "Request over its size limit")),
     (InvalidInput, ProblemClass(422, "invalid-input", "Invalid input")),
     (Unauthorized, ProblemClass(401, "unauthorized", "Missing or wrong bearer token")),

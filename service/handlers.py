@@ -31,6 +31,14 @@ from lidia_service.schemas import (
 MaskProvider = Callable | None
 
 
+NO_LIGHT = "no light: nothing is lit"
+
+
+def light_warnings(light_specs: list) -> list[str]:
+    """The warnings a response carries about its lights: none at all means every LIDIA and graded value is 0."""
+    return [NO_LIGHT] if not light_specs else []
+
+
 def _finite_or_none(value: float) -> float | None:
     return float(value) if value == value and abs(value) != float("inf") else None
 
@@ -84,7 +92,9 @@ def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskP
     options = request_options(request)
     T_cw = poses_to_T_cw(request.poses, request.camera_frame)
     result = score_arrays(stored, T_cw, request.lights, options, light_masks)
-    return quality_response(stored, result, options, request.camera_frame)
+    response = quality_response(stored, result, options, request.camera_frame)
+    response.warnings.extend(light_warnings(request.lights))
+    return response
 
 
 def best_view_request(
@@ -117,6 +127,7 @@ def best_view_request(
         n_directions=int(view.directions.shape[0]),
         n_orientations=int(view.lidia.size),
         best=best,
+        warnings=light_warnings(request.lights),
     )
 
 
@@ -147,4 +158,14 @@ def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
         map_id=stored.name, map_checksum=stored.checksum, found=result.found, model=result.model,
         cost=_finite_or_none(result.cost), length_m=_finite_or_none(result.length), tree_size=result.tree_size,
         iterations=result.iterations, seconds=round(result.seconds, 4), nodes=nodes,
+        warnings=light_warnings(request.lights), reason=None if result.found else no_path_reason(request, result),
     )  # fmt: skip
+
+
+def no_path_reason(request: PlanRequest, result) -> str:
+    """Why RRT* returned no path (start and goal in collision are refused before planning, as invalid input)."""
+    if request.mode == "box" and request.quality_floor is not None:
+        return (f"no path within {result.iterations} iterations whose every pose meets the quality floor "
+                f"{request.quality_floor:g} (lower the floor, add light or raise the iterations)")  # fmt: skip
+    return (f"the tree ({result.tree_size} nodes) did not reach the goal within {result.iterations} iterations "
+            "(raise the iterations or the step)")  # fmt: skip

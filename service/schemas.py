@@ -166,6 +166,9 @@ class QualityResponse(BaseModel):
     options: Options
     camera_frame: CameraFrame
     results: list[PoseQuality]
+    warnings: list[str] = Field(
+        default_factory=list, description='what makes the values less than they seem, e.g. "no light: nothing is lit"'
+    )
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -325,6 +328,9 @@ class BestViewResponse(BaseModel):
     n_directions: int
     n_orientations: int
     best: dict[str, ViewChoiceOut]
+    warnings: list[str] = Field(
+        default_factory=list, description='what makes the values less than they seem, e.g. "no light: nothing is lit"'
+    )
 
 
 class MapListEntry(BaseModel):
@@ -413,3 +419,7 @@ class PlanResponse(BaseModel):
     iterations: int
     seconds: float
     nodes: list[PlanNode]
+    warnings: list[str] = Field(
+        default_factory=list, description='what makes the values less than they seem, e.g. "no light: nothing is lit"'
+    )
+    reason: str | None = Field(default=None, description="why no path was found (null when one was)")
