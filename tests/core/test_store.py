@@ -111,7 +111,8 @@ def test_store_corrupted_entry_is_reported_and_hides_nothing(tmp_path):
     (tmp_path / "maps" / "gamma" / "manifest.json").write_text("{not json")
     entries = {e.name: e for e in store.list()}
     assert entries["alpha"].error is None and entries["alpha"].manifest["counts"]["landmarks"] == 20
-    assert entries["beta"].error is None  # its manifest reads; its array does not
+    # its manifest reads, but list() checks each file's size against the manifest's counts (cheap, no checksum)
+    assert entries["beta"].manifest is None and "landmarks.npy is 592 bytes, 608 expected" in entries["beta"].error
     assert "manifest.json" in entries["gamma"].error
     with pytest.raises(MapCorrupt, match="landmarks.npy"):
         store.load("beta")

@@ -1,0 +1,135 @@
+"""What a newcomer hits first: results that would mislead say so, and every failure names its cause."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from lidia_cli.main import EXIT_INVALID_INPUT, EXIT_MAP_EXISTS, EXIT_NO_PATH, app
+from lidia_core import score
+from lidia_core.demo import demo_ring, demo_scene
+from tests.scenes import EXAMPLES
+
+runner = CliRunner()
+POSES = EXAMPLES / "poses.json"
+
+
+def lidia(*args, env=None):
+    return runner.invoke(app, [str(a) for a in args], env={"COLUMNS": "200", "NO_COLOR": "1", **(env or {})})
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """A store holding the example map 'craft' (examples/landmarks.csv on examples/craft.ply)."""
+    root = tmp_path_factory.mktemp("store")
+    r = lidia("ingest", "points", EXAMPLES / "landmarks.csv", "--camera", EXAMPLES / "camera.json", "--mesh",
+              EXAMPLES / "craft.ply", "--name", "craft", "--store", root)  # fmt: skip
+    assert r.exit_code == 0, r.output
+    return root
+
+
+def test_score_without_lights_warns_on_stderr_and_in_the_response(store):
+    r = lidia("score", "craft", "--poses", POSES, "--lights", EXAMPLES / "lights_none.json", "--store", store, "--json")
+    assert r.exit_code == 0 and "lidia: warning: no light: nothing is lit" in r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["warnings"] == ["no light: nothing is lit"]
+    assert all(p["lidia"] == 0 and p["n_lidia"] == 0 and p["fif"] > 0 for p in doc["results"])  # why it warns
+    r = lidia("score", "craft", "--poses", POSES, "--lights", EXAMPLES / "lights.json", "--store", store, "--json")
+    assert json.loads(r.stdout)["warnings"] == [] and "warning" not in r.stderr
+
+
+def test_best_view_and_plan_without_lights_warn(store):
+    r = lidia("best-view", "craft", "--position", "14,0,4", "--directions", "20", "--store", store, "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["warnings"] == ["no light: nothing is lit"]
+    assert "no light" in r.stderr
+
+
+def test_plan_without_a_path_gives_the_reason_and_exits_no_path():
+    r = lidia("plan", "demo", "--iterations", "2", "--json")
+    assert r.exit_code == EXIT_NO_PATH
+    doc = json.loads(r.stdout)
+    assert doc["found"] is False and doc["cost"] is None and "within 2 iterations" in doc["reason"]
+    assert r.stderr.strip().splitlines()[-1] == f"lidia: error: no path on 'demo': {doc['reason']}"
+
+
+def test_plan_with_a_path_exits_zero_and_prints_no_reason():
+    r = lidia("plan", "demo", "--iterations", "300", "--lights", EXAMPLES / "lights.json", "--json")
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["found"] is True and doc["reason"] is None and doc["warnings"] == []
+
+
+def test_rm_demo_says_it_is_built_in(store):
+    r = lidia("maps", "rm", "demo", "--store", store)
+    assert r.exit_code == EXIT_MAP_EXISTS and "built-in" in r.stderr and "no map named" not in r.stderr
+
+
+@pytest.mark.parametrize(
+    ("damage", "words"),
+    [
+        (lambda d: (d / "mesh_faces.npy").unlink(), "mesh_faces.npy is missing"),
+        (lambda d: (d / "landmarks.npy").write_bytes((d / "landmarks.npy").read_bytes()[:-8]), "landmarks.npy is"),
+        (lambda d: np.save(d / "landmark_ids.npy", np.arange(5)), "landmark_ids.npy holds (5,)"),
+    ],
+    ids=["deleted", "truncated", "wrong-shape"],
+)
+def test_maps_list_checks_each_file_against_the_manifest(tmp_path, store, damage, words):
+    root = tmp_path / "store"
+    shutil.copytree(store, root)
+    damage(root / "maps" / "craft")
+    r = lidia("maps", "list", "--store", root, "--json")
+    assert r.exit_code == 0
+    (entry,) = json.loads(r.stdout)
+    assert entry["ok"] is False and words in entry["error"]
+    assert words in lidia("maps", "list", "--store", root).stderr  # the table's warning line
+    assert json.loads(lidia("maps", "list", "--store", store, "--json").stdout)[0]["ok"] is True  # the intact one
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (("--metric", "foo"), "--metric: must be one of trace, logdet, min_eig; got 'foo'"),
+        (("--perturbation", "left"), "--perturbation: must be one of world, camera"),
+        (("--camera-frame", "lens"), "--camera-frame: must be one of optical, body"),
+        (("--lights", "nope.json"), "nope.json: lights file does not exist"),
+    ],
+)
+def test_score_errors_name_the_flag_or_the_missing_file(args, says):
+    r = lidia("score", "demo", "--poses", POSES, *args)
+    assert r.exit_code == EXIT_INVALID_INPUT and r.stderr.startswith("lidia: error: ") and says in r.stderr
+    assert str(POSES) not in r.stderr  # the poses file is not blamed
+
+
+def test_missing_and_broken_json_files_say_so(tmp_path):
+    r = lidia("score", "demo", "--poses", tmp_path / "nope.json")
+    assert r.exit_code == EXIT_INVALID_INPUT and "poses file does not exist" in r.stderr and "JSON" not in r.stderr
+    broken = tmp_path / "broken.json"
+    broken.write_text('{\n  "poses": [\n    {"T_cw": [1, 2,, 3]}\n  ]\n}\n')  # the second comma of line 3, column 20
+    r = lidia("score", "demo", "--poses", broken)
+    assert r.exit_code == EXIT_INVALID_INPUT and f"{broken}:3:20: not valid JSON" in r.stderr
+
+
+def test_demo_logdet_prints_no_ratio_and_rank_deficient_for_minus_inf():
+    r = lidia("demo", "--metric", "logdet", "--n-directions", "10", "--json")
+    doc = json.loads(r.stdout)
+    scene = demo_scene()
+    suns = {row["sun"]: row for row in doc["suns"]}
+    from lidia_core.demo import demo_suns
+
+    expected = score(scene.landmarks, scene.scene, scene.camera, demo_ring(24), [demo_suns()["from -z"]], metric="logdet")
+    assert np.isneginf(expected.lidia).any()  # a pose under the sun from -z sees too few lit landmarks
+    assert suns["from -z"]["ring"]["lidia_mean"] is None
+    table = lidia("demo", "--metric", "logdet", "--n-directions", "10").stdout
+    row = next(line for line in table.splitlines() if "from -z" in line and "rank-deficient" in line)
+    assert "inf" not in row
+    lines = table.splitlines()
+    top = next(i for i, line in enumerate(lines) if "LIDIA/FIF" in line)
+    ratio_col = [c.strip() for c in lines[top].split("┃")].index("LIDIA/FIF")
+    ring_rows = [line for line in lines[top:] if "from " in line][:5]  # the ring table's five suns
+    assert len(ring_rows) == 5 and all([c.strip() for c in line.split("│")][ratio_col] == "–" for line in ring_rows)
+    trace = lidia("demo", "--n-directions", "10").stdout
+    assert any(c.strip() == "0.52" for line in trace.splitlines() if "from +x" in line for c in line.split("│"))
