@@ -30,3 +30,162 @@ def test_readme_wire_example_is_one_pose_in_three_forms():
     np.testing.assert_allclose(T[2], T[0], atol=1e-12)
     np.testing.assert_allclose(-T[0, :3, :3].T @ T[0, :3, 3], [14.0, 0.0, 4.0], atol=1e-12)
     np.testing.assert_allclose(T[0, 2, :3], [-1.0, 0.0, 0.0], atol=1e-12)  # looking along -x
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Every command block runs as written
+# ----------------------------------------------------------------------------------------------------------------
+# Each ```bash and ```python block of the README runs from a copy of the repository root (examples/ and all), with
+# the venv's `lidia` first on PATH and LIDIA_STORE=store, one block after the other in README order. A comment
+# just before a block says how it runs:
+#   <!-- readme-test: serve -->        each line starts a server: it must print "serving" and answer /healthz, or,
+#                                      when its comment says "exits N", exit N with one line on stderr;
+#   <!-- readme-test: with-server -->  the block runs against `lidia serve --demo --zenoh-config examples/zenoh.json5`;
+#   <!-- readme-test: slow: why -->    runs only with LIDIA_README_SLOW=1 (minutes of work);
+#   <!-- readme-test: skip: why -->    not run (the set-up itself, data not shipped), the reason says why.
+# Ports: 8000, 9000 and 7447 are replaced by free ones (in the commands and in the copied zenoh.json5).
+
+import os  # noqa: E402
+import shutil  # noqa: E402
+import socket  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import pytest  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BLOCK = re.compile(r"(?:<!-- readme-test: (?P<mark>[a-z-]+)(?::\s*(?P<why>[^>]*?))? -->\n)?```(?P<lang>bash|python)\n(?P<body>.*?)```", re.S)
+
+
+def readme_blocks() -> list[dict]:
+    blocks = []
+    for m in BLOCK.finditer(README):
+        line = README.count("\n", 0, m.start("lang")) + 1
+        blocks.append({"mark": m.group("mark"), "why": m.group("why"), "lang": m.group("lang"),
+                       "body": m.group("body"), "id": f"{m.group('lang')}-line{line}"})  # fmt: skip
+    return blocks
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    """A copy of the repository root's files the README uses, with free ports in place of the README's."""
+    d = tmp_path_factory.mktemp("readme")
+    shutil.copytree(ROOT / "examples", d / "examples")
+    ports = {"8000": str(_free_port()), "9000": str(_free_port()), "7447": str(_free_port())}
+    cfg = d / "examples" / "zenoh.json5"
+    cfg.write_text(cfg.read_text().replace("7447", ports["7447"]))
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
+           "LIDIA_STORE": str(d / "store"), "LIDIA_PORT": ports["8000"], "NO_COLOR": "1", "COLUMNS": "160"}  # fmt: skip
+    env.pop("LIDIA_API_TOKEN", None)
+    env.pop("ZENOH_CONFIG", None)
+    # `lidia serve` lines that name no zenoh config: a loopback peer without scouting (the machine is shared)
+    quiet = d / "zenoh-test.json5"
+    quiet.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{_free_port()}"]},
+                                 "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))  # fmt: skip
+    env["LIDIA_ZENOH_CONFIG"] = str(quiet)
+    return {"dir": d, "env": env, "ports": ports}
+
+
+def _ported(text: str, ports: dict) -> str:
+    for old, new in ports.items():
+        text = re.sub(rf"(?<=[:= ]){old}\b", new, text)
+    return text
+
+
+def _run_block(block: dict, wd: dict, timeout: float = 240) -> subprocess.CompletedProcess:
+    body = _ported(block["body"], wd["ports"])
+    argv = ["bash", "-e", "-o", "pipefail", "-c", body] if block["lang"] == "bash" else [sys.executable, "-c", body]
+    return subprocess.run(argv, cwd=wd["dir"], env=wd["env"], capture_output=True, text=True, timeout=timeout)
+
+
+def _wait_healthy(proc: subprocess.Popen, url: str, seconds: float = 60) -> None:
+    import httpx
+
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"the server exited with {proc.returncode}"
+        try:
+            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    raise AssertionError(f"{url} did not answer")
+
+
+def _serve_line(line: str, wd: dict) -> None:
+    command = _ported(line.split("#", 1)[0].strip(), wd["ports"])
+    expected = re.search(r"exits (\d+)", line.split("#", 1)[1] if "#" in line else "")
+    proc = subprocess.Popen(["bash", "-c", f"exec {command}"], cwd=wd["dir"], env=wd["env"], text=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        if expected:
+            _, err = proc.communicate(timeout=60)
+            lines = [ln for ln in err.splitlines() if ln.strip()]
+            assert proc.returncode == int(expected.group(1)), err
+            assert len(lines) == 1 and lines[0].startswith("lidia: error: ") and "serving" not in err, err
+            return
+        port = re.search(r"--port (\d+)", command)
+        url = f"http://127.0.0.1:{port.group(1) if port else wd['ports']['8000']}"
+        _wait_healthy(proc, url)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.communicate(timeout=30)
+
+
+BLOCKS = readme_blocks()
+
+
+def test_readme_has_its_command_blocks_and_every_mark_is_known():
+    assert len(BLOCKS) >= 8
+    assert {b["mark"] for b in BLOCKS} <= {None, "serve", "with-server", "slow", "skip"}
+    assert all(b["why"] for b in BLOCKS if b["mark"] in ("slow", "skip"))  # a reason for each block not run
+
+
+@pytest.fixture(scope="module")
+def demo_server(workdir):
+    """`lidia serve --demo --zenoh-config examples/zenoh.json5` on the free ports, for the with-server blocks."""
+    proc = subprocess.Popen(["lidia", "serve", "--demo", "--zenoh-config", "examples/zenoh.json5"], cwd=workdir["dir"],
+                            env=workdir["env"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        _wait_healthy(proc, f"http://127.0.0.1:{workdir['ports']['8000']}")
+        time.sleep(0.5)  # the zenoh queryables are declared in the app's start-up, before /healthz answers
+        yield proc
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=30)
+
+
+@pytest.mark.parametrize("block", BLOCKS, ids=[b["id"] for b in BLOCKS])
+def test_readme_block_runs_as_written(block, workdir, request):
+    if block["mark"] == "skip":
+        pytest.skip(f"README says: {block['why']}")
+    if block["mark"] == "slow" and os.environ.get("LIDIA_README_SLOW") != "1":
+        pytest.skip(f"slow ({block['why']}); LIDIA_README_SLOW=1 runs it")
+    if block["mark"] == "serve":
+        for line in block["body"].splitlines():
+            if line.strip() and not line.startswith("#"):
+                _serve_line(line, workdir)
+        return
+    if block["mark"] == "with-server":
+        request.getfixturevalue("demo_server")
+    r = _run_block(block, workdir)
+    assert r.returncode == 0, f"stdout:\n{r.stdout[-3000:]}\nstderr:\n{r.stderr[-3000:]}"
+    assert "Traceback" not in r.stderr
+    if block["mark"] == "with-server":
+        docs, text = [], r.stdout.strip()
+        while text and block["lang"] == "bash":  # each curl answers one JSON document: none is a problem
+            doc, end = json.JSONDecoder().raw_decode(text)
+            docs.append(doc)
+            text = text[end:].strip()
+        assert not any(isinstance(d, dict) and str(d.get("type", "")).startswith("urn:lidia:problem") for d in docs), docs
+        if block["lang"] == "python":
+            assert "error:" not in r.stdout and "alive: ['lidia/v1/alive/" in r.stdout, r.stdout
