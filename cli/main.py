@@ -548,6 +548,15 @@ def _score_with_progress(stored, request, handler):
         return handler(stored, request)
     console = _stderr_console()
     parts = []
+    if not console.is_terminal:  # a log: one line at the start and one at the end
+        from lidia_cli.progress import StageLines
+
+        lines = StageLines("score")
+        lines(f"scoring {n} poses", 0, n)
+        for a in range(0, n, PROGRESS_CHUNK):
+            parts.append(handler(stored, request.model_copy(update={"poses": request.poses[a : a + PROGRESS_CHUNK]})))
+        lines(f"scoring {n} poses", n, n)
+        return parts[0].model_copy(update={"results": [r for p in parts for r in p.results]})
     with Progress(console=console, transient=True, disable=not console.is_terminal) as progress:
         task = progress.add_task(f"scoring {n} poses", total=n)
         for a in range(0, n, PROGRESS_CHUNK):
@@ -806,12 +815,19 @@ def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
 
     cases = {"given lights": request.lights} if given_lights else {
         k: [{"type": "sun", "direction": list(v)}] for k, v in PAPER_SUNS.items()}  # fmt: skip
+    from lidia_cli.progress import StageLines
+
     panels, responses = [], []
+    lines = StageLines("plan --plot") if not _stderr_console().is_terminal else None
     for title, specs in cases.items():
         req = request.model_copy(update={"lights": parse_lights(specs)})
         paths = {}
+        if lines is not None:
+            lines(f"plans under {title}", 0, 2)
         for model in ("fif", "lidia"):
             res = plan_request(stored, req.model_copy(update={"model": model}))
+            if lines is not None:
+                lines(f"plans under {title}", len(paths) + 1, 2)
             responses.append((title, res))
             paths[model.upper()] = np.array([[n.pose["position"][k] for k in "xyz"] for n in res.nodes]).reshape(-1, 3)
         lit = np.zeros(len(stored.landmarks), dtype=bool)
@@ -822,6 +838,8 @@ def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
         c = [center.x, center.y, center.z] if center else stored.landmarks.points.mean(axis=0)
         panels.append({"title": title, "landmarks": stored.landmarks.points, "lit": lit, "paths": paths, "center": c})
     plan_figure(panels, out, f"RRT* paths, {request.iterations} iterations, seed {request.seed}")
+    if lines is not None:
+        lines.finish()
     typer.echo(f"wrote {out}", err=True)
     return responses
 
@@ -863,6 +881,15 @@ def eval_cmd(
         name = re.sub(r"[^a-z0-9_-]", "-", path.stem.lower()) or "scene"
     es = make_scene(name, mesh, demo_camera())
     console = _stderr_console()
+    if not console.is_terminal:  # a log: one line per stage (bars on a terminal only)
+        from lidia_cli.progress import StageLines
+
+        lines = StageLines("eval")
+        results = run(es, EvalConfig.make(quick=quick, seed=seed), out, progress=lines)
+        lines.finish()
+        typer.echo((out / "table.md").read_text())
+        typer.echo(f"wrote {out / 'results.json'}, {out / 'table.md'} and the plots in {results['seconds']} s", err=True)
+        return
     with Progress(console=console, transient=True, disable=not console.is_terminal) as progress:
         tasks: dict[str, int] = {}
 

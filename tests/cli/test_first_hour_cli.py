@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -133,3 +134,34 @@ def test_demo_logdet_prints_no_ratio_and_rank_deficient_for_minus_inf():
     assert len(ring_rows) == 5 and all([c.strip() for c in line.split("│")][ratio_col] == "–" for line in ring_rows)
     trace = lidia("demo", "--n-directions", "10").stdout
     assert any(c.strip() == "0.52" for line in trace.splitlines() if "from +x" in line for c in line.split("│"))
+
+
+def test_plan_plot_summarizes_the_plots_plans_and_logs_progress_off_a_terminal(tmp_path):
+    pytest.importorskip("matplotlib")
+    r = lidia("plan", "demo", "--iterations", "40", "--plot", tmp_path / "plan.png")
+    assert r.exit_code == 0, r.output
+    summary = [line for line in r.stdout.splitlines() if line.startswith("sun from ")]
+    assert len(summary) == 8  # the plot's four suns × LIDIA and FIF, not one plan without lights
+    assert {line.split(":")[0] for line in summary} == {"sun from +x", "sun from -x", "sun from +z", "sun from -z"}
+    assert "no light" not in r.stderr
+    ends = [line for line in r.stderr.splitlines() if re.fullmatch(r"lidia: plan --plot: plans under .* 2/2 in [\d.]+ s", line)]
+    assert len(ends) == 4 and re.search(r"lidia: plan --plot: done in [\d.]+ s", r.stderr)
+    assert (tmp_path / "plan.png").stat().st_size > 10_000
+
+
+def test_stage_lines_print_one_line_per_stage_start_and_end():
+    import io
+
+    from lidia_cli.progress import StageLines
+
+    out = io.StringIO()
+    lines = StageLines("eval", stream=out)
+    for stage, n in (("map", 1), ("views", 3)):
+        for i in range(n + 1):
+            lines(stage, i, n)
+    lines.finish()
+    got = out.getvalue().splitlines()
+    assert [g.rsplit(" in ", 1)[0] for g in got] == [
+        "lidia: eval: map 0/1 ...", "lidia: eval: map 1/1", "lidia: eval: views 0/3 ...", "lidia: eval: views 3/3",
+        "lidia: eval: done",
+    ]  # fmt: skip
