@@ -6,8 +6,10 @@ stderr. The store is ``--store DIR``, else ``$LIDIA_STORE``, else the user's dat
 Exit codes
 ----------
 0 success · 1 any other failure · 2 usage error (bad option or argument, from click) · 3 invalid input (a file,
-field or value that is refused; the message names it) · 4 unknown map · 5 map name taken (use ``--replace``) ·
-6 a stored map is corrupted · 7 an input is over its size limit.
+field, flag or value that is refused; the message names it) · 4 unknown map · 5 map name taken (use
+``--replace``), or the built-in ``demo`` · 6 a stored map is corrupted · 7 an input is over its size limit ·
+8 ``serve``: the HTTP address cannot be listened on · 9 ``serve``: the zenoh session cannot open · 10 ``plan``:
+no path was found. ``lidia --help`` shows the same table (:data:`EXIT_CODES_HELP`).
 """
 
 from __future__ import annotations
@@ -55,13 +57,29 @@ app.add_typer(ingest_app, name="ingest")
 app.add_typer(maps_app, name="maps")
 
 
-@app.callback()
-def _root() -> None:
-    """LIDIA: illumination-aware localization-quality prediction.
+EXIT_CODES_HELP = (
+    "Exit codes: 0 success · 1 any other failure · 2 usage error · 3 invalid input (the message names the file, "
+    "field or flag) · 4 unknown map · 5 map name taken, or the built-in demo · 6 a stored map is corrupted · "
+    "7 over a size limit · 8 serve: the address cannot be listened on · 9 serve: zenoh cannot start · "
+    "10 plan: no path found."
+)
 
-    Exit codes: 0 ok, 1 failure, 2 usage, 3 invalid input, 4 unknown map, 5 name taken, 6 corrupted map,
-    7 over a size limit.
-    """
+
+def _print_version(value: bool) -> None:
+    if value:
+        from lidia_core import __version__
+
+        typer.echo(f"lidia {__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback(epilog=EXIT_CODES_HELP)
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", metavar="", is_eager=True, callback=_print_version, help="Print the version.")
+    ] = False,
+) -> None:
+    """LIDIA: illumination-aware localization-quality prediction."""
 
 
 def warn_response(response) -> None:
@@ -115,7 +133,7 @@ def translate_errors(command: F) -> F:
 StoreOption = Annotated[
     Path | None, typer.Option("--store", help="Map store root (default $LIDIA_STORE or the user data dir).")
 ]
-JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON document on stdout.")]
+JsonOption = Annotated[bool, typer.Option("--json", metavar="", help="Print one JSON document on stdout.")]
 
 
 def read_lights_file(path: Path) -> list:
@@ -351,13 +369,13 @@ def _report_ingest(name: str, manifest: dict, as_json: bool) -> None:
     typer.echo(line)
 
 
-NameOption = Annotated[str, typer.Option("--name", help="Map name: [a-z0-9][a-z0-9_-]{0,63}.")]
+NameOption = Annotated[str, typer.Option("--name", help="Map name, a slug: \\[a-z0-9]\\[a-z0-9_-]{0,63}.")]
 MeshOption = Annotated[Path | None, typer.Option("--mesh", help="Scene mesh: PLY, OBJ, STL, GLB/glTF or OFF.")]
 ScaleOption = Annotated[float, typer.Option("--scale", help="Multiply landmarks and mesh by this (model units → m).")]
 TransformOption = Annotated[str | None, typer.Option("--transform", help="4 × 4 similarity taking the mesh into the map frame: a JSON file or 16 comma-separated numbers.")]  # fmt: skip
 SigmaOption = Annotated[float, typer.Option("--sigma", help="Bearing noise σ, radians.")]
 DeltaOption = Annotated[float | None, typer.Option("--delta", help="δ of the map/mesh consistency check, m (default 1% of the mesh diagonal).")]  # fmt: skip
-ReplaceOption = Annotated[bool, typer.Option("--replace", help="Overwrite a map of the same name.")]
+ReplaceOption = Annotated[bool, typer.Option("--replace", metavar="", help="Overwrite a map of the same name.")]
 
 
 @ingest_app.command("colmap")
@@ -501,7 +519,7 @@ def score_cmd(
     camera_frame: Annotated[
         str | None, typer.Option("--camera-frame", help="optical or body (CSV / NPZ poses).")
     ] = None,
-    include_landmark_ids: Annotated[bool, typer.Option("--include-landmark-ids", help="Report P_LIDIA's ids.")] = False,
+    include_landmark_ids: Annotated[bool, typer.Option("--include-landmark-ids", metavar="", help="Report P_LIDIA's ids.")] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Write results to FILE (.json, .csv or .npz).")] = None,
     store: StoreOption = None,
     as_json: JsonOption = False,
@@ -590,7 +608,7 @@ def best_view_cmd(
     name: Annotated[str, typer.Argument(help="Map name (or 'demo').")],
     position: Annotated[str, typer.Option("--position", help="Camera position X,Y,Z in the map frame, metres.")],
     lights: Annotated[Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}).')] = None,
-    directions: Annotated[int, typer.Option("--directions", min=1, max=1_000_000, help="Fibonacci directions.")] = 1000,
+    directions: Annotated[int, typer.Option("--directions", min=1, max=200_000, help="Fibonacci directions (1 to 200,000).")] = 1000,
     metric: Annotated[str, typer.Option(help="trace, logdet or min_eig.")] = "trace",
     perturbation: Annotated[str, typer.Option(help="world or camera.")] = "world",
     store: StoreOption = None,
@@ -646,8 +664,8 @@ def serve(
         list[str] | None, typer.Option("--zenoh-connect", help="zenoh endpoint to connect to (repeatable).")
     ] = None,  # fmt: skip
     zenoh_mode: Annotated[str | None, typer.Option("--zenoh-mode", help="peer, client or router.")] = None,
-    no_zenoh: Annotated[bool, typer.Option("--no-zenoh", help="Serve REST only.")] = False,
-    demo_map_: Annotated[bool, typer.Option("--demo", help="Serve the built-in demo map as 'demo'.")] = False,
+    no_zenoh: Annotated[bool, typer.Option("--no-zenoh", metavar="", help="Serve REST only.")] = False,
+    demo_map_: Annotated[bool, typer.Option("--demo", metavar="", help="Serve the built-in demo map as 'demo'.")] = False,
 ) -> None:
     """Run the REST API (uvicorn) and the zenoh queryables in one process over one engine."""
     import uvicorn
@@ -742,8 +760,8 @@ def plan_cmd(
         float | None, typer.Option("--quality-floor", help="Box mode: least quality of every pose.")
     ] = None,  # fmt: skip
     model: Annotated[str, typer.Option(help="lidia, fif or graded.")] = "lidia",
-    iterations: Annotated[int, typer.Option(min=1, max=20000)] = 500,
-    seed: Annotated[int, typer.Option()] = 0,
+    iterations: Annotated[int, typer.Option(min=1, max=20000, help="RRT* iterations (samples drawn), 1 to 20,000.")] = 500,
+    seed: Annotated[int, typer.Option(help="Seed of the samples (LIDIA and FIF draw the same ones).")] = 0,
     plot: Annotated[
         Path | None,
         typer.Option(
@@ -858,7 +876,7 @@ def parse_lights(specs: list):
 def eval_cmd(
     scene: Annotated[str, typer.Option("--scene", help="'demo' or a mesh file (PLY, OBJ, STL, GLB, OFF).")] = "demo",
     scale: Annotated[float, typer.Option("--scale", help="Multiply the mesh by this (model units → metres).")] = 1.0,
-    quick: Annotated[bool, typer.Option("--quick", help="A small run (under two minutes on two cores).")] = False,
+    quick: Annotated[bool, typer.Option("--quick", metavar="", help="A small run (under two minutes on two cores).")] = False,
     out: Annotated[Path, typer.Option("--out", help="Output folder: results.json, table.md, PNGs, the map.")] = Path(
         "eval-out"
     ),

@@ -165,3 +165,42 @@ def test_stage_lines_print_one_line_per_stage_start_and_end():
         "lidia: eval: map 0/1 ...", "lidia: eval: map 1/1", "lidia: eval: views 0/3 ...", "lidia: eval: views 3/3",
         "lidia: eval: done",
     ]  # fmt: skip
+
+
+def test_version_and_the_exit_code_table_in_help():
+    import lidia_cli.main as cli
+    from lidia_core import __version__
+
+    r = lidia("--version")
+    assert r.exit_code == 0 and r.stdout.strip() == f"lidia {__version__}"
+    text = " ".join(lidia("--help").stdout.split())
+    codes = {v for k, v in vars(cli).items() if k.startswith("EXIT_") and isinstance(v, int)}
+    assert codes == set(range(1, 11)) - {2}
+    for code in sorted(codes | {0, 2}):
+        assert re.search(rf"(?<![\d.]){code} [a-z]", text.split("Exit codes:", 1)[1]), code
+
+
+def test_every_option_is_described_and_flags_show_no_metavar():
+    import click
+    import typer.main
+
+    def commands(cmd, path=()):
+        if isinstance(cmd, click.Group):
+            for name, sub in cmd.commands.items():
+                yield from commands(sub, (*path, name))
+        else:
+            yield path, cmd
+
+    for path, cmd in commands(typer.main.get_command(app)):
+        for param in cmd.params:
+            if isinstance(param, click.Option):
+                assert param.help, f"lidia {' '.join(path)} {param.opts[0]} has no help"
+        text = lidia(*path, "--help").stdout
+        flags = [p.opts[0] for p in cmd.params if isinstance(p, click.Option) and p.is_flag]
+        for flag in flags:
+            line = next(ln for ln in text.splitlines() if re.search(rf"\s{re.escape(flag)}\s", ln))
+            assert "<bool>" not in line, line
+    name_help = lidia("ingest", "points", "--help").stdout
+    assert "[a-z0-9][a-z0-9_-]{0,63}" in name_help
+    assert "200,000" in lidia("best-view", "--help").stdout
+    assert lidia("best-view", "demo", "--position", "1,2,3", "--directions", "200001").exit_code == 2
