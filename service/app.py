@@ -17,9 +17,21 @@ from lidia_core.quality import compile_kernels
 from lidia_service.engine import Engine
 from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for
 from lidia_service.rest import POSE_CONVENTIONS, router
+from lidia_service.schemas import field_path
 from lidia_service.settings import Settings
 
 log = logging.getLogger("lidia.service")
+
+
+def json_position(text: bytes, offset: int) -> tuple[int, int]:
+    """Line and column (both from 1) of a character offset into a JSON body, as Python's json module counts them."""
+    try:
+        decoded = text.decode("utf-8")
+    except UnicodeDecodeError:
+        return 1, 1
+    offset = max(0, min(offset, len(decoded)))
+    line = decoded.count("\n", 0, offset) + 1
+    return line, offset - (decoded.rfind("\n", 0, offset) + 1) + 1
 
 
 def _problem_response(body: dict, headers: dict | None = None) -> JSONResponse:
@@ -134,9 +146,15 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None, z
     async def validation_error(request: Request, exc: RequestValidationError):
         errors = exc.errors()
         first = errors[0] if errors else {}
-        loc = ".".join(str(p) for p in first.get("loc", ()) if p != "body") or "body"
+        loc = field_path(first.get("loc", ())) or "body"
         detail = f"{loc}: {first.get('msg', 'invalid request')}"
-        issues = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg", ""))} for e in errors[:20]]
+        if first.get("type") == "json_invalid":  # FastAPI puts the character offset where the field would be
+            offset = first.get("loc", ())[-1] if first.get("loc") else 0
+            line, column = json_position(await request.body(), int(offset) if str(offset).isdigit() else 0)
+            reason = (first.get("ctx") or {}).get("error", "JSON decode error")
+            loc, detail = "body", f"body: not valid JSON at line {line}, column {column} ({reason})"
+        issues = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg", ""))} for e in errors[:20]
+                  if e.get("type") != "json_invalid"]  # fmt: skip
         body = problem_body(422, "invalid-input", "Invalid input", detail, request.url.path, field=loc, errors=issues)
         return _problem_response(json.loads(json.dumps(body, default=str)))
 

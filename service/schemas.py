@@ -275,13 +275,28 @@ def lights_from_specs(specs: list, field: str = "lights") -> list[Sun | Spotligh
     return [light_from_spec(s, f"{field}[{i}]") for i, s in enumerate(specs)]
 
 
+def field_path(loc) -> str:
+    """A pydantic error location as the one field path every transport prints: ``poses[0].position.z``.
+
+    REST's leading ``"body"`` is dropped; list indices (ints, or digit strings in FastAPI's locations) go in
+    brackets. ``""`` for an empty location.
+    """
+    path = ""
+    parts = list(loc or ())
+    if parts[:1] == ["body"]:
+        parts = parts[1:]
+    for part in parts:
+        if isinstance(part, int) or (isinstance(part, str) and part.isdigit()):
+            path += f"[{part}]"
+        else:
+            path += f".{part}" if path else str(part)
+    return path
+
+
 def validation_message(exc: ValidationError) -> tuple[str, str]:
     """The first error of a pydantic ValidationError as (field path, message), for one-line reports."""
     err = exc.errors()[0]
-    loc = ""
-    for part in err.get("loc", ()):
-        loc += f"[{part}]" if isinstance(part, int) else (f".{part}" if loc else str(part))
-    return loc or "body", err.get("msg", "invalid")
+    return field_path(err.get("loc", ())) or "body", err.get("msg", "invalid")
 
 
 def parse_model(model: type[BaseModel], document, source: str):

@@ -3,6 +3,7 @@
 Key expressions
 ---------------
 - ``lidia/v1/maps``: the map list (JSON);
+- ``lidia/v1/maps/{map_id}``: one map's manifest (JSON), as ``GET /v1/maps/{map_id}``;
 - ``lidia/v1/maps/{map_id}/quality``: the body of ``POST /v1/maps/{map_id}/quality`` as JSON, or a binary
   ``lidia.PoseBatch`` (see :mod:`lidia_service.binary`), answered in the same form;
 - ``lidia/v1/maps/{map_id}/best-view``: the body of ``POST /v1/maps/{map_id}/best-view``;
@@ -83,6 +84,7 @@ class ZenohService:
         s = self.session
         self._declared = [
             s.declare_queryable(f"{PREFIX}/maps", self._dispatch(self._list)),
+            s.declare_queryable(f"{PREFIX}/maps/*", self._dispatch(self._manifest)),
             s.declare_queryable(f"{PREFIX}/maps/*/quality", self._dispatch(self._quality)),
             s.declare_queryable(f"{PREFIX}/maps/*/best-view", self._dispatch(self._best_view)),
             s.declare_queryable(f"{PREFIX}/maps/*/plan", self._dispatch(self._plan)),
@@ -156,6 +158,12 @@ class ZenohService:
     # ------------------------------------------------------------------------------------------------------------
     def _list(self, query):
         return json.dumps(self.engine.list_maps()).encode(), JSON
+
+    def _manifest(self, query):
+        from lidia_core.store import check_name
+
+        map_id = check_name(self._map_id(query))
+        return json.dumps(self.engine.manifest(map_id)).encode(), JSON
 
     def _quality(self, query):
         map_id = self._map_id(query)

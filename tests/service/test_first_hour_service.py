@@ -59,3 +59,48 @@ def test_rest_delete_demo_is_409_built_in(service):
     assert "built-in" in body["detail"] and "no map named" not in body["detail"]
     assert "demo" in [m["name"] for m in http.get("/v1/maps").json()]  # still there
     assert_problem(http.delete("/v1/maps/nothing-here"), 404, "map-not-found")
+
+
+BAD_Y = {"poses": [{"position": {"x": 1, "y": "a", "z": 2}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}]}
+BAD_YZ = {"poses": [POSE, {"position": {"x": 1, "y": "a", "z": None}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}]}
+
+
+@pytest.mark.parametrize(("body", "field"), [(BAD_Y, "poses[0].position.y"), (BAD_YZ, "poses[1].position.y")])
+def test_one_field_path_over_rest_zenoh_and_the_cli(service, tmp_path, body, field):
+    from typer.testing import CliRunner
+
+    from lidia_cli.main import app
+
+    http, session = service
+    rest = assert_problem(http.post("/v1/maps/demo/quality", json=body), 422, "invalid-input")
+    (reply,) = list(session.get("lidia/v1/maps/demo/quality", payload=json.dumps(body).encode(), timeout=30))
+    zen = json.loads(reply.err.payload.to_bytes())
+    assert rest["field"] == zen["field"] == field
+    assert rest["detail"].startswith(f"{field}: ") and zen["detail"].startswith(f"{field}: ")
+    (tmp_path / "p.json").write_text(json.dumps(body))
+    r = CliRunner().invoke(app, ["score", "demo", "--poses", str(tmp_path / "p.json")])
+    assert r.exit_code == 3 and f"p.json: {field}: " in r.stderr
+
+
+def test_rest_broken_json_says_line_and_column_and_puts_no_offset_in_field(service):
+    http, _ = service
+    text = '{\n  "poses": [\n    {"T_cw": [1,, 2]}\n  ]\n}'
+    try:
+        json.loads(text)
+    except json.JSONDecodeError as exc:
+        expected = (exc.lineno, exc.colno)  # Python's own count: line 3, column 17
+    body = assert_problem(http.post("/v1/maps/demo/quality", content=text.encode(),
+                                    headers={"content-type": "application/json"}), 422, "invalid-input")  # fmt: skip
+    assert body["field"] == "body"
+    assert f"line {expected[0]}, column {expected[1]}" in body["detail"] and not any(c.isdigit() for c in body["field"])
+
+
+def test_zenoh_answers_one_maps_manifest_like_rest(service):
+    http, session = service
+    (reply,) = list(session.get("lidia/v1/maps/demo", timeout=30))
+    manifest = json.loads(reply.ok.payload.to_bytes())
+    assert manifest == http.get("/v1/maps/demo").json() and manifest["counts"]["landmarks"] == 3000
+    (reply,) = list(session.get("lidia/v1/maps/nothing-here", timeout=30))
+    assert json.loads(reply.err.payload.to_bytes())["type"] == "urn:lidia:problem:map-not-found"
+    (reply,) = list(session.get("lidia/v1/maps/Bad_Name", timeout=30))
+    assert json.loads(reply.err.payload.to_bytes())["status"] == 422
