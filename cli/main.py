@@ -701,7 +701,7 @@ def serve(
             sock.close()
         fail(str(exc), exc.code)
     address = http_address(sock)
-    typer.echo(f"lidia: REST on {address} (API reference {address}/redoc, OpenAPI {address}/openapi.json)", err=True)
+    typer.echo(f"lidia: REST on {address} (OpenAPI {address}/openapi.json; /docs and /redoc need a network)", err=True)
     if session is not None:
         where = ", ".join(locators) if locators else "no endpoint of its own (it connects out)"
         typer.echo(f"lidia: zenoh {settings.zenoh_mode} session listening on {where}; keys lidia/v1/maps/**", err=True)
