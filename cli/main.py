@@ -510,7 +510,11 @@ def _read_json_file(path: Path):
 @translate_errors
 def score_cmd(
     name: Annotated[str, typer.Argument(help="Map name (or 'demo').")],
-    poses: Annotated[Path, typer.Option("--poses", help="Poses: the wire JSON, CSV or NPZ.")],
+    poses: Annotated[Path | None, typer.Option("--poses", help="Poses: the wire JSON, CSV or NPZ.")] = None,
+    poses_from_colmap: Annotated[
+        Path | None,
+        typer.Option("--poses-from-colmap", help="Score the registered images of a COLMAP model folder instead."),
+    ] = None,  # fmt: skip
     lights: Annotated[
         Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}); default: the poses file\'s.')
     ] = None,  # fmt: skip
@@ -532,7 +536,20 @@ def score_cmd(
     from lidia_service.handlers import score_request
     from lidia_service.schemas import QualityRequest
 
-    request_doc = read_poses_file(poses, camera_frame)
+    if (poses is None) == (poses_from_colmap is None):
+        raise InvalidInput("--poses", "give exactly one of --poses FILE or --poses-from-colmap DIR")
+    if poses_from_colmap is not None:
+        from lidia_core.ingest import read_colmap
+
+        model = read_colmap(poses_from_colmap)
+        if not model.image_names:
+            raise InvalidInput(str(poses_from_colmap), "the COLMAP model has no registered image")
+        request_doc = {"poses": [{"T_cw": T.tolist()} for T in model.image_T_cw], "camera_frame": "optical"}
+        typer.echo(f"scoring the {len(model.image_names)} registered images of {poses_from_colmap} "
+                   f"({model.image_names[0]} ... {model.image_names[-1]}), in image-id order", err=True)  # fmt: skip
+        poses = poses_from_colmap
+    else:
+        request_doc = read_poses_file(poses, camera_frame)
     if lights is not None:
         request_doc["lights"] = read_lights_file(lights)
     for key, value in (("metric", metric), ("perturbation", perturbation)):

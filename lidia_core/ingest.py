@@ -204,6 +204,9 @@ class ColmapModel:
     n_images: int
     n_points_total: int
     notes: list[str] = field(default_factory=list)
+    #: the registered images in image-id order: names ``[str]`` and world-to-camera poses ``(B, 4, 4) float64``
+    image_names: list[str] = field(default_factory=list)
+    image_T_cw: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
 
 
 def read_colmap(model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -> ColmapModel:
@@ -247,7 +250,12 @@ def read_colmap(model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYT
     tracks = np.array([p.track.length() for _, p in items], dtype=np.int64)
     if not np.all(np.isfinite(points)):
         raise InvalidInput(str(model_dir / f"points3D.{kind}"), "contains non-finite coordinates")
-    return ColmapModel(points, ids, tracks, errors, dict(recon.cameras), recon.num_images(), len(items))
+    registered = sorted((i, im) for i, im in recon.images.items() if im.has_pose)
+    T_cw = np.tile(np.eye(4), (len(registered), 1, 1))
+    for k, (_, image) in enumerate(registered):
+        T_cw[k, :3, :] = image.cam_from_world().matrix()
+    return ColmapModel(points, ids, tracks, errors, dict(recon.cameras), recon.num_images(), len(items),
+                       image_names=[im.name for _, im in registered], image_T_cw=T_cw)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -204,3 +204,23 @@ def test_every_option_is_described_and_flags_show_no_metavar():
     assert "[a-z0-9][a-z0-9_-]{0,63}" in name_help
     assert "200,000" in lidia("best-view", "--help").stdout
     assert lidia("best-view", "demo", "--position", "1,2,3", "--directions", "200001").exit_code == 2
+
+
+def test_score_poses_from_colmap_scores_each_registered_image(tmp_path):
+    text = EXAMPLES / "colmap" / "text"
+    root = tmp_path / "store"
+    r = lidia("ingest", "colmap", text, "--mesh", EXAMPLES / "craft.ply", "--name", "lab", "--store", root)
+    assert r.exit_code == 0, r.output
+    r = lidia("score", "lab", "--poses-from-colmap", text, "--lights", EXAMPLES / "lights.json", "--store", root,
+              "--json")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    results = json.loads(r.stdout)["results"]
+    # images.txt, read here by hand: a pose line, then a line of (x, y, point3D_id) observations per image
+    rows = [ln for ln in (text / "images.txt").read_text().splitlines() if not ln.startswith("#")]
+    observed = [len(rows[k + 1].split()) // 3 for k in range(0, len(rows), 2)]
+    assert len(results) == len(observed) == 12
+    # every landmark an image observes is one the model sees from that pose: in view and not occluded
+    assert [p["n_geo"] for p in results] == observed
+    assert "12 registered images" in r.stderr
+    r = lidia("score", "lab", "--store", root)
+    assert r.exit_code == EXIT_INVALID_INPUT and "exactly one of --poses" in r.stderr
