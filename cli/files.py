@@ -173,3 +173,38 @@ def write_results(response, path: Path, suffix: str) -> None:
 
 def _num(value: float | None) -> float:
     return -np.inf if value is None else value
+
+
+def path_document(response, frame_id: str = "map") -> dict:
+    """A planned path as a ``nav_msgs/Path``-shaped document, with the plan's figures beside it.
+
+    ``poses[i].pose`` is the camera's ROS pose in ``frame_id`` (T_wc of the optical frame: z forward, x right,
+    y down); ``T_cw`` (world-to-camera, row-major) and ``quality`` are per pose too.
+    """
+    return {
+        "header": {"frame_id": frame_id},
+        "poses": [{"header": {"frame_id": frame_id, "seq": i}, "pose": node.pose, "quality": node.quality,
+                   "T_cw": node.T_cw} for i, node in enumerate(response.nodes)],  # fmt: skip
+        "map_id": response.map_id,
+        "map_checksum": response.map_checksum,
+        "model": response.model,
+        "found": response.found,
+        "cost": response.cost,
+        "length_m": response.length_m,
+        "reason": response.reason,
+    }
+
+
+def write_path(response, path: Path, suffix: str) -> None:
+    """Write a PlanResponse's path as JSON (:func:`path_document`) or CSV (``x,y,z,qx,qy,qz,qw,quality``, ROS)."""
+    if suffix == ".json":
+        Path(path).write_text(json.dumps(path_document(response), indent=2, allow_nan=False), encoding="utf-8")
+    elif suffix == ".csv":
+        with open(path, "w", newline="", encoding="utf-8") as fh:
+            writer = csv.writer(fh)
+            writer.writerow([*ROS_COLUMNS, "quality"])
+            for node in response.nodes:
+                p, o = node.pose["position"], node.pose["orientation"]
+                writer.writerow([p["x"], p["y"], p["z"], o["x"], o["y"], o["z"], o["w"], node.quality])
+    else:
+        raise InvalidInput("--out", f"unsupported path file type {suffix!r} (use .json or .csv)")

@@ -786,10 +786,18 @@ def plan_cmd(
             help="Draw the LIDIA and FIF paths under each of the paper's four suns (or the given lights) into this PNG.",
         ),
     ] = None,  # fmt: skip
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Write the path to FILE: .json (nav_msgs/Path-shaped) or .csv (x,y,z,qx,qy,qz,qw,quality)."),
+    ] = None,  # fmt: skip
     store: StoreOption = None,
     as_json: JsonOption = False,
 ) -> None:
     """Plan a path with RRT* that keeps the camera localizable (eq. 31)."""
+    if out is not None and out.suffix.lower() not in (".json", ".csv"):
+        raise InvalidInput("--out", f"unsupported path file type {out.suffix!r} (use .json or .csv)")
+    if out is not None and plot is not None and lights is None:
+        raise InvalidInput("--out", "with --plot and no --lights the plot makes eight paths: give --lights for one")
     check_choice(mode, ("sphere", "box"), "--mode")
     check_choice(model, ("lidia", "fif", "graded"), "--model")
     from lidia_service.handlers import plan_request
@@ -826,6 +834,11 @@ def plan_cmd(
     warn_response(response)
     if plot is not None:
         _plan_plot(stored, request, plot, True)
+    if out is not None and response.found:
+        from lidia_cli.files import write_path
+
+        _write_atomic(out, lambda tmp: write_path(response, tmp, out.suffix.lower()))
+        typer.echo(f"wrote the path's {len(response.nodes)} poses to {out}", err=True)
     if as_json:
         typer.echo(response.model_dump_json(indent=2))
     elif response.found:

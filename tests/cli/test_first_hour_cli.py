@@ -224,3 +224,30 @@ def test_score_poses_from_colmap_scores_each_registered_image(tmp_path):
     assert "12 registered images" in r.stderr
     r = lidia("score", "lab", "--store", root)
     assert r.exit_code == EXIT_INVALID_INPUT and "exactly one of --poses" in r.stderr
+
+
+def test_plan_out_writes_a_nav_msgs_path_and_a_csv_of_the_same_poses(tmp_path):
+    from lidia_core.geometry import invert_pose, quat_wxyz_to_matrix
+
+    args = ("plan", "demo", "--iterations", "200", "--lights", EXAMPLES / "lights.json")
+    r = lidia(*args, "--json", "--out", tmp_path / "path.json")
+    assert r.exit_code == 0, r.output
+    plan = json.loads(r.stdout)
+    doc = json.loads((tmp_path / "path.json").read_text())
+    assert doc["header"]["frame_id"] == "map" and doc["found"] is True and doc["cost"] == plan["cost"]
+    assert [p["header"]["seq"] for p in doc["poses"]] == list(range(len(plan["nodes"])))
+    for stamped, node in zip(doc["poses"], plan["nodes"]):
+        o, pos = stamped["pose"]["orientation"], stamped["pose"]["position"]
+        T_wc = np.eye(4)
+        T_wc[:3, :3] = quat_wxyz_to_matrix([o["w"], o["x"], o["y"], o["z"]])
+        T_wc[:3, 3] = [pos["x"], pos["y"], pos["z"]]
+        np.testing.assert_allclose(invert_pose(T_wc[None])[0], node["T_cw"], atol=1e-9)  # ROS pose = T_cw⁻¹
+        assert stamped["quality"] == node["quality"]
+    assert lidia(*args, "--out", tmp_path / "path.csv").exit_code == 0
+    rows = (tmp_path / "path.csv").read_text().splitlines()
+    assert rows[0] == "x,y,z,qx,qy,qz,qw,quality" and len(rows) == len(doc["poses"]) + 1
+    first = [float(v) for v in rows[1].split(",")]
+    p0 = doc["poses"][0]["pose"]
+    assert first[:3] == [p0["position"][k] for k in "xyz"] and first[7] == doc["poses"][0]["quality"]
+    r = lidia(*args, "--out", tmp_path / "path.txt")
+    assert r.exit_code == EXIT_INVALID_INPUT and "--out" in r.stderr
