@@ -628,6 +628,10 @@ def best_view_cmd(
     directions: Annotated[int, typer.Option("--directions", min=1, max=200_000, help="Fibonacci directions (1 to 200,000).")] = 1000,
     metric: Annotated[str, typer.Option(help="trace, logdet or min_eig.")] = "trace",
     perturbation: Annotated[str, typer.Option(help="world or camera.")] = "world",
+    rolls: Annotated[
+        str | None,
+        typer.Option("--rolls", help="Rolls to try, degrees, comma-separated (default 0 for a square image, else 0,45,90,135)."),
+    ] = None,  # fmt: skip
     store: StoreOption = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -645,6 +649,11 @@ def best_view_cmd(
         raise InvalidInput("--position", f"expected three numbers X,Y,Z, got {len(xyz)}")
     doc = {"position": dict(zip("xyz", xyz)), "lights": read_lights_file(lights) if lights else [],
            "n_directions": directions, "metric": metric, "perturbation": perturbation}  # fmt: skip
+    if rolls is not None:
+        try:
+            doc["rolls_deg"] = [float(v) for v in rolls.split(",")]
+        except ValueError:
+            raise InvalidInput("--rolls", f"expected comma-separated degrees, got {rolls!r}") from None
     request = parse_model(BestViewRequest, doc, "best-view")
     response = best_view_request(open_map(name, store), request)
     warn_response(response)
@@ -777,6 +786,19 @@ def plan_cmd(
         float | None, typer.Option("--quality-floor", help="Box mode: least quality of every pose.")
     ] = None,  # fmt: skip
     model: Annotated[str, typer.Option(help="lidia, fif or graded.")] = "lidia",
+    orientation: Annotated[
+        str | None, typer.Option(help="Box mode: each pose looks at --target ('target', default) or its best view ('best_view').")
+    ] = None,  # fmt: skip
+    target: Annotated[
+        str | None, typer.Option("--target", help="Box mode: the point X,Y,Z every pose looks at (default: the box's centre).")
+    ] = None,  # fmt: skip
+    step_deg: Annotated[
+        float | None, typer.Option("--step-deg", help="Sphere mode: RRT* step, degrees (default 8.6).")
+    ] = None,  # fmt: skip
+    step_m: Annotated[float | None, typer.Option("--step-m", help="Box mode: RRT* step, m (default 1).")] = None,
+    epsilon: Annotated[
+        float | None, typer.Option("--epsilon", help="ε of the cost, eq. (31): length / (ε + Σ quality) (default 1e-3).")
+    ] = None,  # fmt: skip
     iterations: Annotated[int, typer.Option(min=1, max=20000, help="RRT* iterations (samples drawn), 1 to 20,000.")] = 500,
     seed: Annotated[int, typer.Option(help="Seed of the samples (LIDIA and FIF draw the same ones).")] = 0,
     plot: Annotated[
@@ -800,31 +822,29 @@ def plan_cmd(
         raise InvalidInput("--out", "with --plot and no --lights the plot makes eight paths: give --lights for one")
     check_choice(mode, ("sphere", "box"), "--mode")
     check_choice(model, ("lidia", "fif", "graded"), "--model")
-    from lidia_service.handlers import plan_request
+    check_choice(orientation, ("target", "best_view"), "--orientation")
+    from lidia_service.handlers import plan_request, resolve_plan_request
     from lidia_service.schemas import PlanRequest, parse_model
 
     stored = open_map(name, store)
-    lo, hi = stored.landmarks.points.min(axis=0), stored.landmarks.points.max(axis=0)
-    mid = (lo + hi) / 2
-    diag = float(np.linalg.norm(hi - lo))
-    c = _xyz_option(center, "--center") if center else dict(zip("xyz", (mid + [1.5, 0.0, 0.0]).tolist()))
-    r = radius if radius is not None else 0.9 * diag
-    c_arr = np.array([c["x"], c["y"], c["z"]])
-    doc = {
-        "mode": mode, "model": model, "iterations": iterations, "seed": seed,
-        "lights": read_lights_file(lights) if lights else [],
-        "start": _xyz_option(start, "--start") if start else dict(zip("xyz", (c_arr + [0, r, 0]).tolist())),
-        "goal": _xyz_option(goal, "--goal") if goal else dict(zip("xyz", (c_arr - [0, r, 0]).tolist())),
-    }  # fmt: skip
-    if mode == "sphere":
-        doc["sphere"] = {"center": c, "radius": r}
-    else:
-        doc["box"] = {"min": _xyz_option(box_min or ",".join(map(str, lo - 0.5 * diag)), "--box-min"),
-                      "max": _xyz_option(box_max or ",".join(map(str, hi + 0.5 * diag)), "--box-max")}  # fmt: skip
+    # Only what was given: the defaults (sphere, start, goal, box) are the service's (resolve_plan_request).
+    given = {"start": start and _xyz_option(start, "--start"), "goal": goal and _xyz_option(goal, "--goal"),
+             "target": target and _xyz_option(target, "--target"), "step_deg": step_deg, "step_m": step_m,
+             "epsilon": epsilon, "orientation": orientation}  # fmt: skip
+    doc = {"mode": mode, "model": model, "iterations": iterations, "seed": seed,
+           "lights": read_lights_file(lights) if lights else [], **{k: v for k, v in given.items() if v}}  # fmt: skip
+    sphere = {"center": center and _xyz_option(center, "--center"), "radius": radius}
+    if mode == "sphere" and any(v is not None for v in sphere.values()):
+        doc["sphere"] = {k: v for k, v in sphere.items() if v is not None}
+    if mode == "box":
+        if center or radius is not None:  # the sphere still gives the default start and goal
+            doc["sphere"] = {k: v for k, v in sphere.items() if v is not None}
+        box = {"min": box_min and _xyz_option(box_min, "--box-min"), "max": box_max and _xyz_option(box_max, "--box-max")}
+        doc["box"] = {k: v for k, v in box.items() if v}
         doc["robot_radius"] = robot_radius
         if quality_floor is not None:
             doc["quality_floor"] = quality_floor
-    request = parse_model(PlanRequest, doc, "plan")
+    request = resolve_plan_request(stored, parse_model(PlanRequest, doc, "plan"))
     if plot is not None and lights is None:
         # The figure plans under the paper's four suns: so does the summary (a plan without lights means nothing).
         for title, response in _plan_plot(stored, request, plot, False):

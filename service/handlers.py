@@ -135,10 +135,41 @@ def _xyz(p) -> list[float]:
     return [p.x, p.y, p.z]
 
 
+def resolve_plan_request(stored: StoredMap, request: PlanRequest) -> PlanRequest:
+    """The request with every default filled from the map: the one place the planner's defaults live.
+
+    With ``lo``, ``hi`` the map's box and ``d`` its diagonal: the sphere's centre is the box centre moved 1.5 m
+    along +x (the paper's Fig. 7), its radius 0.9 d; start and goal are centre ± radius · e_y; the box (box mode)
+    is ``[lo − d/2, hi + d/2]``.
+    """
+    from lidia_service.schemas import BoxSpec, Point, SphereSpec
+
+    lo, hi = stored.landmarks.points.min(axis=0), stored.landmarks.points.max(axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+
+    def point(v) -> Point:
+        return Point.model_validate(dict(zip("xyz", (float(x) for x in v))))
+
+    sphere = request.sphere or SphereSpec()
+    center = _xyz(sphere.center) if sphere.center is not None else ((lo + hi) / 2 + [1.5, 0.0, 0.0]).tolist()
+    radius = sphere.radius if sphere.radius is not None else 0.9 * diag
+    update = {
+        "start": request.start or point(np.add(center, [0.0, radius, 0.0])),
+        "goal": request.goal or point(np.subtract(center, [0.0, radius, 0.0])),
+    }
+    if request.mode == "sphere":
+        update["sphere"] = SphereSpec(center=point(center), radius=radius)
+    else:
+        box = request.box or BoxSpec()
+        update["box"] = BoxSpec(min=box.min or point(lo - 0.5 * diag), max=box.max or point(hi + 0.5 * diag))
+    return request.model_copy(update=update)
+
+
 def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
-    """Plan a path on a map under the request's lights."""
+    """Plan a path on a map under the request's lights (defaults filled by :func:`resolve_plan_request`)."""
     from lidia_core.planning import plan_in_box, plan_on_sphere
 
+    request = resolve_plan_request(stored, request)
     lights = lights_from_specs(request.lights)
     common = {"model": request.model, "metric": request.metric, "iterations": request.iterations,
               "epsilon": request.epsilon, "seed": request.seed,

@@ -372,13 +372,15 @@ class Problem(BaseModel):
 
 
 class SphereSpec(Strict):
-    center: Point
-    radius: Annotated[float, Field(gt=0.0, le=MAX_COORDINATE, allow_inf_nan=False)]
+    center: Point | None = Field(default=None, description="default: the map's box centre moved 1.5 m along +x")
+    radius: Annotated[float, Field(gt=0.0, le=MAX_COORDINATE, allow_inf_nan=False)] | None = Field(
+        default=None, description="default: 0.9 × the diagonal of the map's box"
+    )
 
 
 class BoxSpec(Strict):
-    min: Point
-    max: Point
+    min: Point | None = Field(default=None, description="default: the map's box minus half its diagonal")
+    max: Point | None = Field(default=None, description="default: the map's box plus half its diagonal")
 
 
 class PlanRequest(Strict):
@@ -389,10 +391,10 @@ class PlanRequest(Strict):
     )
     model: Literal["lidia", "fif", "graded"] = "lidia"
     lights: list[LightSpec] = []
-    start: Point
-    goal: Point
-    sphere: SphereSpec | None = None
-    box: BoxSpec | None = None
+    start: Point | None = Field(default=None, description="default: the sphere's centre + radius · e_y")
+    goal: Point | None = Field(default=None, description="default: the sphere's centre − radius · e_y")
+    sphere: SphereSpec | None = Field(default=None, description="the sphere (also gives the default start and goal)")
+    box: BoxSpec | None = Field(default=None, description="box mode: the box")
     orientation: Literal["target", "best_view"] = "target"
     target: Point | None = Field(
         default=None, description="box mode: the point every pose looks at (default: the box's centre)"
@@ -408,10 +410,8 @@ class PlanRequest(Strict):
 
     @model_validator(mode="after")
     def _mode_fields(self) -> PlanRequest:
-        if self.mode == "sphere" and self.sphere is None:
-            raise ValueError("mode 'sphere' needs 'sphere': {center, radius}")
-        if self.mode == "box" and self.box is None:
-            raise ValueError("mode 'box' needs 'box': {min, max}")
+        if self.mode == "sphere" and self.box is not None:
+            raise ValueError("mode 'sphere' takes no 'box'")
         return self
 
 

@@ -104,3 +104,40 @@ def test_zenoh_answers_one_maps_manifest_like_rest(service):
     assert json.loads(reply.err.payload.to_bytes())["type"] == "urn:lidia:problem:map-not-found"
     (reply,) = list(session.get("lidia/v1/maps/Bad_Name", timeout=30))
     assert json.loads(reply.err.payload.to_bytes())["status"] == 422
+
+
+@pytest.mark.parametrize("mode", ["sphere", "box"])
+def test_rest_plan_defaults_are_the_clis(service, mode):
+    from typer.testing import CliRunner
+
+    from lidia_cli.main import app
+    from tests.scenes import EXAMPLES
+
+    http, _ = service
+    extra = {"robot_radius": 0.5, "start": {"x": -9, "y": 4, "z": 2}, "goal": {"x": 9, "y": -4, "z": 2}} if mode == "box" else {}
+    rest = http.post("/v1/maps/demo/plan", json={"mode": mode, "lights": [SUN], "iterations": 150, **extra})
+    assert rest.status_code == 200, rest.text
+    args = ["--start=-9,4,2", "--goal=9,-4,2", "--robot-radius", "0.5"] if mode == "box" else []
+    r = CliRunner().invoke(app, ["plan", "demo", "--mode", mode, "--lights", str(EXAMPLES / "lights.json"),
+                                 "--iterations", "150", "--json", *args])  # fmt: skip
+    cli = json.loads(r.stdout)
+    assert (cli["found"], cli["cost"], cli["tree_size"]) == (rest.json()["found"], rest.json()["cost"], rest.json()["tree_size"])
+    assert [n["T_cw"] for n in cli["nodes"]] == [n["T_cw"] for n in rest.json()["nodes"]]
+
+
+def test_cli_best_view_rolls_are_rests_rolls_deg(service):
+    from typer.testing import CliRunner
+
+    from lidia_cli.main import app
+
+    http, _ = service
+    body = {"position": {"x": 14, "y": 0, "z": 4}, "lights": [SUN], "n_directions": 40, "rolls_deg": [0, 30, 90]}
+    rest = http.post("/v1/maps/demo/best-view", json=body).json()
+    from tests.scenes import EXAMPLES
+
+    r = CliRunner().invoke(app, ["best-view", "demo", "--position", "14,0,4", "--directions", "40", "--rolls",
+                                 "0,30,90", "--lights", str(EXAMPLES / "lights.json"), "--json"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    cli = json.loads(r.stdout)
+    assert cli["n_orientations"] == rest["n_orientations"] == 120  # 40 directions × 3 rolls
+    assert cli["best"] == rest["best"] and {v["roll_deg"] for v in cli["best"].values()} <= {0.0, 30.0, 90.0}

@@ -254,5 +254,5 @@ def test_rest_plan_equals_the_core_and_zenoh_agrees(http, zsession):
     ok, payload, _, _ = zget(zsession, "lidia/v1/maps/demo/plan", json.dumps(body).encode())
     zen = json.loads(payload)
     assert ok and zen["cost"] == rest["cost"] and zen["nodes"] == rest["nodes"]
-    bad = dict(body, mode="box")
+    bad = dict(body, box={"min": {"x": -1, "y": -1, "z": -1}})  # a box in sphere mode
     assert_problem(http.post("/v1/maps/demo/plan", json=bad), 422, "invalid-input")
