@@ -86,6 +86,30 @@ class IngestOptions:
             )
 
 
+def similarity_from_text(text: str, field: str = "transform") -> np.ndarray:
+    """A similarity from text: JSON (a 4 × 4 nested list) or 16 comma-separated numbers, row-major; ``(4, 4)``."""
+    import json
+
+    text = text.strip()
+    if text.startswith("["):
+        try:
+            matrix = json.loads(text)
+        except ValueError as exc:
+            raise InvalidInput(field, f"not valid JSON ({exc})") from None
+    else:
+        try:
+            numbers = [float(x) for x in text.split(",")]
+        except ValueError:
+            raise InvalidInput(field, "expected a JSON 4 × 4 or 16 comma-separated numbers") from None
+        if len(numbers) != 16:
+            raise InvalidInput(field, f"expected 16 numbers (a 4 × 4, row-major), got {len(numbers)}")
+        matrix = np.array(numbers).reshape(4, 4)
+    try:
+        return check_similarity(matrix)
+    except InvalidInput as exc:
+        raise InvalidInput(field, str(exc).split(": ", 1)[-1]) from None
+
+
 def check_similarity(transform) -> np.ndarray:
     """A 4 × 4 similarity (rotation × positive uniform scale, translation, last row 0 0 0 1), ``(4, 4) float64``."""
     T = as_finite_array(transform, "transform", (4, 4))

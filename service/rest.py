@@ -201,6 +201,15 @@ def create_map(
     sigma: Annotated[float, Form(ge=SIGMA_MIN, le=10)] = 1.0,
     min_track_length: Annotated[int, Form(ge=0, le=100000)] = 0,
     replace: Annotated[bool, Form()] = False,
+    transform: Annotated[
+        str | None, Form(description="4 × 4 similarity taking the mesh into the map frame: JSON or 16 numbers, row-major")
+    ] = None,  # fmt: skip
+    delta: Annotated[
+        float | None, Form(gt=0, le=1e6, description="δ of the map/mesh consistency check, m (default 1% of the mesh diagonal)")
+    ] = None,  # fmt: skip
+    max_reprojection_error: Annotated[
+        float | None, Form(gt=0, le=1e6, description="COLMAP: drop points with a larger mean reprojection error, px")
+    ] = None,  # fmt: skip
 ) -> dict:
     check_name(name)
     if name == "demo":
@@ -212,7 +221,13 @@ def create_map(
     def work():
         import json
 
-        options = IngestOptions(scale=scale, sigma=sigma, min_track_length=min_track_length, max_file_bytes=limit)
+        from lidia_core.ingest import similarity_from_text
+
+        options = IngestOptions(
+            scale=scale, sigma=sigma, min_track_length=min_track_length, max_file_bytes=limit, consistency_delta=delta,
+            transform=similarity_from_text(transform) if transform is not None else None,
+            max_reprojection_error=max_reprojection_error if max_reprojection_error is not None else float("inf"),
+        )  # fmt: skip
         cam = None
         if camera is not None:
             try:

@@ -141,3 +141,50 @@ def test_cli_best_view_rolls_are_rests_rolls_deg(service):
     cli = json.loads(r.stdout)
     assert cli["n_orientations"] == rest["n_orientations"] == 120  # 40 directions × 3 rolls
     assert cli["best"] == rest["best"] and {v["roll_deg"] for v in cli["best"].values()} <= {0.0, 30.0, 90.0}
+
+
+def test_rest_upload_takes_the_clis_ingest_options(service, tmp_path):
+    import io
+    import zipfile
+
+    import numpy as np
+    import trimesh
+    from typer.testing import CliRunner
+
+    from lidia_cli.main import app
+    from tests.scenes import EXAMPLES
+
+    http, _ = service
+    T = trimesh.transformations.rotation_matrix(0.4, (0, 0, 1))
+    T[:3, 3] = (2.0, -1.0, 0.5)
+    moved = trimesh.load(EXAMPLES / "craft.ply", force="mesh")
+    moved.apply_transform(np.linalg.inv(T))  # the mesh in its own frame: T takes it back onto the landmarks
+    moved.export(tmp_path / "moved.ply")
+    numbers = ",".join(repr(float(v)) for v in T.ravel())
+    form = {"name": "moved", "camera": (EXAMPLES / "camera.json").read_text(), "transform": numbers, "delta": "0.05"}
+    files = {"landmarks": ("landmarks.csv", (EXAMPLES / "landmarks.csv").read_bytes()),
+             "mesh": ("moved.ply", (tmp_path / "moved.ply").read_bytes())}  # fmt: skip
+    r = http.post("/v1/maps", data=form, files=files)
+    assert r.status_code == 201, r.text
+    rest = r.json()
+    cli = CliRunner().invoke(app, ["ingest", "points", str(EXAMPLES / "landmarks.csv"), "--camera",
+                                   str(EXAMPLES / "camera.json"), "--mesh", str(tmp_path / "moved.ply"), "--transform",
+                                   numbers, "--delta", "0.05", "--name", "moved", "--store", str(tmp_path / "s"), "--json"])  # fmt: skip
+    assert cli.exit_code == 0, cli.output
+    cli = json.loads(cli.stdout)
+    assert rest["mesh_checksum"] == cli["mesh_checksum"] and rest["map_checksum"] == cli["map_checksum"]
+    assert rest["consistency"]["delta_m"] == 0.05 and rest["consistency"]["share_within_delta"] == 1.0  # aligned
+    bad = http.post("/v1/maps", data={**form, "name": "bad", "transform": "1,2,3"}, files=files)
+    assert bad.status_code == 422 and bad.json()["field"] == "transform"
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for f in (EXAMPLES / "colmap" / "text").iterdir():
+            zf.write(f, arcname=f.name)
+    errors = [float(ln.split()[7]) for ln in (EXAMPLES / "colmap" / "text" / "points3D.txt").read_text().splitlines()
+              if not ln.startswith("#")]  # fmt: skip
+    limit = float(np.median(errors))
+    r = http.post("/v1/maps", data={"name": "lab-err", "max_reprojection_error": repr(limit)},
+                  files={"landmarks": ("model.zip", buf.getvalue())})  # fmt: skip
+    assert r.status_code == 201, r.text
+    assert r.json()["counts"]["landmarks"] == sum(e <= limit for e in errors)
