@@ -408,8 +408,9 @@ def ingest_colmap_cmd(
     target = _ingest_target(name, store, replace)
     options = _options(scale, transform, sigma, min_track_length, max_reprojection_error, delta)
     cam = read_camera_json(camera) if camera is not None else None
-    bundle = ingest_colmap(model_dir, mesh_path=mesh, camera=cam, camera_id=camera_id, options=options)
-    _report_ingest(name, target.save(name, bundle, replace=replace), as_json)
+    lines = _log_lines("ingest")
+    bundle = ingest_colmap(model_dir, mesh_path=mesh, camera=cam, camera_id=camera_id, options=options, progress=lines)
+    _report_ingest(name, _save_reported(target, name, bundle, replace, lines), as_json)
 
 
 @ingest_app.command("points")
@@ -432,8 +433,28 @@ def ingest_points_cmd(
 
     target = _ingest_target(name, store, replace)
     options = _options(scale, transform, sigma, delta=delta)
-    bundle = ingest_points(points, camera=read_camera_json(camera), mesh_path=mesh, options=options)
-    _report_ingest(name, target.save(name, bundle, replace=replace), as_json)
+    lines = _log_lines("ingest")
+    bundle = ingest_points(points, camera=read_camera_json(camera), mesh_path=mesh, options=options, progress=lines)
+    _report_ingest(name, _save_reported(target, name, bundle, replace, lines), as_json)
+
+
+def _log_lines(command: str):
+    """One line per stage on stderr when it is not a terminal (a log); None on a terminal."""
+    if _stderr_console().is_terminal:
+        return None
+    from lidia_cli.progress import StageLines
+
+    return StageLines(command)
+
+
+def _save_reported(target, name: str, bundle, replace: bool, lines) -> dict:
+    if lines is None:
+        return target.save(name, bundle, replace=replace)
+    lines("writing the map", 0, 1)
+    manifest = target.save(name, bundle, replace=replace)
+    lines("writing the map", 1, 1)
+    lines.finish()
+    return manifest
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -24,11 +24,13 @@ class StageLines:
         print(f"lidia: {self.command}: {text}", file=self.stream, flush=True)
 
     def __call__(self, stage: str, i: int, n: int) -> None:
+        counts = n > 1  # a one-step stage shows no "0/1"
         if stage != self.stage:
             self.stage, self.stage_started = stage, time.perf_counter()
-            self._line(f"{stage} {i}/{n} ...")
+            self._line(f"{stage} {i}/{n} ..." if counts else f"{stage} ...")
         if i >= n:
-            self._line(f"{stage} {n}/{n} in {time.perf_counter() - self.stage_started:.1f} s")
+            seconds = time.perf_counter() - self.stage_started
+            self._line(f"{stage} {n}/{n} in {seconds:.1f} s" if counts else f"{stage} done in {seconds:.1f} s")
             self.stage = None
 
     def finish(self) -> None:

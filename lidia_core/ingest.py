@@ -421,12 +421,16 @@ def build_bundle(
     options: IngestOptions,
     sources: dict,
     notes: list[str] | None = None,
+    progress=None,
 ) -> MapBundle:
     """Apply transform and scale, check map/mesh consistency, and assemble what the store keeps.
 
     points : (L, 3) float64 in the map's units; mesh : trimesh.Trimesh in the mesh's own frame, or None
+    progress : optional ``progress(stage, i, n)``, told when the consistency check starts and ends
     """
     import trimesh
+
+    report = progress or (lambda stage, i, n: None)
 
     notes = list(notes or [])
     points = np.asarray(points, dtype=np.float64) * options.scale
@@ -447,7 +451,9 @@ def build_bundle(
             notes.append(f"dropped {n_unused} mesh vertices no remaining face uses")
         clean = trimesh.Trimesh(scene.vertices, scene.faces, process=False)
         delta = options.consistency_delta or CONSISTENCY_DELTA_REL * scene.diameter
+        report("consistency check and normals", 0, 1)
         figures, normals = consistency(landmarks.points, clean, delta)
+        report("consistency check and normals", 1, 1)
         eps = options.surface_epsilon
         if eps is None:
             eps = min(delta, max(scene.surface_epsilon, 2.0 * figures["p90_distance_m"]))
@@ -495,9 +501,16 @@ def ingest_colmap(
     camera: Camera | None = None,
     camera_id: int | None = None,
     options: IngestOptions = IngestOptions(),
+    progress=None,
 ) -> MapBundle:
-    """A map from a COLMAP model: its points3D (filtered) and one of its cameras, or ``camera``."""
+    """A map from a COLMAP model: its points3D (filtered) and one of its cameras, or ``camera``.
+
+    ``progress(stage, i, n)``, if given, is told when each stage (reading, the mesh, the check) starts and ends.
+    """
+    report = progress or (lambda stage, i, n: None)
+    report("reading the COLMAP model", 0, 1)
     model = read_colmap(model_dir, options.max_file_bytes)
+    report("reading the COLMAP model", 1, 1)
     notes = []
     keep = (model.track_lengths >= options.min_track_length) & (model.errors <= options.max_reprojection_error)
     if not keep.any():
@@ -519,10 +532,19 @@ def ingest_colmap(
         notes += cam_notes
     elif camera_id is not None:
         raise InvalidInput("camera", "give either a camera id or a camera file, not both")
-    mesh = read_mesh(mesh_path, options.max_file_bytes) if mesh_path is not None else None
+    mesh = _read_mesh_reported(mesh_path, options, report)
     sources = {"kind": "colmap", "landmarks": _source(Path(model_dir)), "camera_id": camera_id,
                "mesh": _source(Path(mesh_path)) if mesh_path is not None else None}  # fmt: skip
-    return build_bundle(model.points[keep], model.ids[keep], camera, mesh, options, sources, notes)
+    return build_bundle(model.points[keep], model.ids[keep], camera, mesh, options, sources, notes, progress)
+
+
+def _read_mesh_reported(mesh_path, options: IngestOptions, report):
+    if mesh_path is None:
+        return None
+    report("reading the mesh", 0, 1)
+    mesh = read_mesh(mesh_path, options.max_file_bytes)
+    report("reading the mesh", 1, 1)
+    return mesh
 
 
 def ingest_points(
@@ -531,10 +553,14 @@ def ingest_points(
     camera: Camera,
     mesh_path: str | os.PathLike | None = None,
     options: IngestOptions = IngestOptions(),
+    progress=None,
 ) -> MapBundle:
-    """A map from a point file (PLY, NPY, CSV) and a camera."""
+    """A map from a point file (PLY, NPY, CSV) and a camera (``progress`` as in :func:`ingest_colmap`)."""
+    report = progress or (lambda stage, i, n: None)
+    report("reading the landmarks", 0, 1)
     points, ids = read_points(points_path, options.max_file_bytes)
-    mesh = read_mesh(mesh_path, options.max_file_bytes) if mesh_path is not None else None
+    report("reading the landmarks", 1, 1)
+    mesh = _read_mesh_reported(mesh_path, options, report)
     sources = {"kind": "points", "landmarks": _source(Path(points_path)),
                "mesh": _source(Path(mesh_path)) if mesh_path is not None else None}  # fmt: skip
-    return build_bundle(points, ids, camera, mesh, options, sources)
+    return build_bundle(points, ids, camera, mesh, options, sources, progress=progress)

@@ -162,7 +162,7 @@ def test_stage_lines_print_one_line_per_stage_start_and_end():
     lines.finish()
     got = out.getvalue().splitlines()
     assert [g.rsplit(" in ", 1)[0] for g in got] == [
-        "lidia: eval: map 0/1 ...", "lidia: eval: map 1/1", "lidia: eval: views 0/3 ...", "lidia: eval: views 3/3",
+        "lidia: eval: map ...", "lidia: eval: map done", "lidia: eval: views 0/3 ...", "lidia: eval: views 3/3",
         "lidia: eval: done",
     ]  # fmt: skip
 
@@ -251,3 +251,12 @@ def test_plan_out_writes_a_nav_msgs_path_and_a_csv_of_the_same_poses(tmp_path):
     assert first[:3] == [p0["position"][k] for k in "xyz"] and first[7] == doc["poses"][0]["quality"]
     r = lidia(*args, "--out", tmp_path / "path.txt")
     assert r.exit_code == EXIT_INVALID_INPUT and "--out" in r.stderr
+
+
+def test_ingest_off_a_terminal_logs_one_line_per_stage(tmp_path):
+    r = lidia("ingest", "points", EXAMPLES / "landmarks.csv", "--camera", EXAMPLES / "camera.json", "--mesh",
+              EXAMPLES / "craft.ply", "--name", "craft", "--store", tmp_path)  # fmt: skip
+    assert r.exit_code == 0, r.output
+    stages = re.findall(r"lidia: ingest: (.+?) done in [\d.]+ s", r.stderr)
+    assert stages == ["reading the landmarks", "reading the mesh", "consistency check and normals", "writing the map"]
+    assert re.search(r"lidia: ingest: done in [\d.]+ s", r.stderr) and r.stdout.startswith("ingested 'craft'")
