@@ -85,7 +85,9 @@ def decode_pose_batch(payload: bytes, max_poses: int) -> tuple[PoseBatchHeader, 
     return header, values
 
 
-def encode_quality_batch(map_id: str, checksum: str, result: ScoreResult, options: Options, camera_frame: str) -> bytes:
+def encode_quality_batch(
+    map_id: str, checksum: str, result: ScoreResult, options: Options, camera_frame: str, warnings: list | None = None
+) -> bytes:
     columns = [result.lidia, result.fif, result.n_fov, result.n_geo, result.n_lidia]
     names = list(RESULT_COLUMNS)
     if result.graded is not None:
@@ -93,7 +95,8 @@ def encode_quality_batch(map_id: str, checksum: str, result: ScoreResult, option
         names.append("graded")
     table = np.stack(columns, axis=1).astype(np.float64)
     header = {"map_id": map_id, "map_checksum": checksum, "occlusion_modelled": result.occlusion_modelled,
-              "options": options.model_dump(), "camera_frame": camera_frame, "n": len(result), "columns": names}  # fmt: skip
+              "options": options.model_dump(), "camera_frame": camera_frame, "n": len(result), "columns": names,
+              "warnings": list(warnings or [])}  # fmt: skip
     return _frame(b"LQB1", header, table)
 
 

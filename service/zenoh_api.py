@@ -178,7 +178,7 @@ class ZenohService:
             result = handlers.score_arrays(stored, T_cw, header.lights, options, self.engine.light_masks(stored))
             self.engine.poses.inc(len(result))
             return encode_quality_batch(
-                stored.name, stored.checksum, result, options, header.camera_frame
+                stored.name, stored.checksum, result, options, header.camera_frame, handlers.light_warnings(header.lights)
             ), QUALITY_BATCH_ENCODING
         request = self._json(query, QualityRequest)
         return self.engine.score(map_id, request).model_dump_json().encode(), JSON

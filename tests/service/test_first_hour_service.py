@@ -188,3 +188,20 @@ def test_rest_upload_takes_the_clis_ingest_options(service, tmp_path):
                   files={"landmarks": ("model.zip", buf.getvalue())})  # fmt: skip
     assert r.status_code == 201, r.text
     assert r.json()["counts"]["landmarks"] == sum(e <= limit for e in errors)
+
+
+def test_zenoh_binary_quality_without_lights_warns_in_its_header(service):
+    import numpy as np
+    import zenoh
+
+    from lidia_core import look_at_T_cw
+    from lidia_service.binary import POSE_BATCH_ENCODING, decode_quality_batch, encode_pose_batch
+
+    _, session = service
+    T = look_at_T_cw([[14.0, 0.0, 4.0]], [0.0, 0.0, 0.0])
+    for lights, warnings in (([], ["no light: nothing is lit"]), ([SUN], [])):
+        payload = encode_pose_batch("T_cw", T.reshape(1, 16), lights=lights)
+        (reply,) = list(session.get("lidia/v1/maps/demo/quality", payload=payload,
+                                    encoding=zenoh.Encoding(POSE_BATCH_ENCODING), timeout=30))  # fmt: skip
+        header, table = decode_quality_batch(reply.ok.payload.to_bytes())
+        assert header["warnings"] == warnings and (table[0, 0] == 0) == (not lights) and np.isfinite(table).all()
