@@ -562,6 +562,9 @@ def score_cmd(
     if poses_from_colmap is not None:
         from lidia_core.ingest import read_colmap
 
+        if camera_frame not in (None, "optical"):
+            raise InvalidInput("--camera-frame", "COLMAP poses are of the optical frame (cam_from_world)")
+
         model = read_colmap(poses_from_colmap)
         if not model.image_names:
             raise InvalidInput(str(poses_from_colmap), "the COLMAP model has no registered image")
@@ -853,7 +856,7 @@ def plan_cmd(
              "target": target and _xyz_option(target, "--target"), "step_deg": step_deg, "step_m": step_m,
              "epsilon": epsilon, "orientation": orientation}  # fmt: skip
     doc = {"mode": mode, "model": model, "iterations": iterations, "seed": seed,
-           "lights": read_lights_file(lights) if lights else [], **{k: v for k, v in given.items() if v}}  # fmt: skip
+           "lights": read_lights_file(lights) if lights else [], **{k: v for k, v in given.items() if v is not None}}  # fmt: skip
     sphere = {"center": center and _xyz_option(center, "--center"), "radius": radius}
     if mode == "sphere" and any(v is not None for v in sphere.values()):
         doc["sphere"] = {k: v for k, v in sphere.items() if v is not None}
@@ -868,8 +871,12 @@ def plan_cmd(
     request = resolve_plan_request(stored, parse_model(PlanRequest, doc, "plan"))
     if plot is not None and lights is None:
         # The figure plans under the paper's four suns: so does the summary (a plan without lights means nothing).
-        for title, response in _plan_plot(stored, request, plot, False):
-            typer.echo(f"{title}: {_plan_line(name, response)}")
+        plans = _plan_plot(stored, request, plot, False)
+        if as_json:
+            typer.echo(json.dumps([{"lights": title, **r.model_dump(mode="json")} for title, r in plans], indent=2))
+        else:
+            for title, response in plans:
+                typer.echo(f"{title}: {_plan_line(name, response)}")
         return
     response = plan_request(stored, request)
     warn_response(response)
