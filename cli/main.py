@@ -27,6 +27,7 @@ from typing import Annotated, TypeVar
 import numpy as np
 import typer
 
+from lidia_cli.startup import EXIT_ADDRESS, EXIT_ZENOH  # noqa: F401 (8 and 9: serve's start failures)
 from lidia_core import InvalidInput, LidiaError, MapNotFound
 from lidia_core.errors import BuiltinMap, MapCorrupt, MapExists, TooLarge
 
@@ -36,8 +37,6 @@ EXIT_MAP_NOT_FOUND = 4
 EXIT_MAP_EXISTS = 5
 EXIT_MAP_CORRUPT = 6
 EXIT_TOO_LARGE = 7
-EXIT_ADDRESS = 8  # serve: the HTTP address cannot be listened on (lidia_cli.startup)
-EXIT_ZENOH = 9  # serve: the zenoh session cannot open (lidia_cli.startup)
 EXIT_NO_PATH = 10  # plan: no path was found (the message says why)
 
 _EXIT_CODES = ((MapNotFound, EXIT_MAP_NOT_FOUND), (MapExists, EXIT_MAP_EXISTS), (BuiltinMap, EXIT_MAP_EXISTS), (MapCorrupt, EXIT_MAP_CORRUPT),

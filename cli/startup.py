@@ -13,7 +13,7 @@ import json
 import re
 import socket
 
-EXIT_INVALID_INPUT = 3
+EXIT_INVALID_INPUT = 3  # as lidia_cli.main.EXIT_INVALID_INPUT (main imports this module, not the reverse)
 EXIT_ADDRESS = 8  # the HTTP address cannot be listened on (in use, not this machine's, no permission)
 EXIT_ZENOH = 9  # the zenoh session cannot open (no router or peer answers, an endpoint cannot be listened on)
 

@@ -189,3 +189,12 @@ def test_readme_block_runs_as_written(block, workdir, request):
         assert not any(isinstance(d, dict) and str(d.get("type", "")).startswith("urn:lidia:problem") for d in docs), docs
         if block["lang"] == "python":
             assert "error:" not in r.stdout and "alive: ['lidia/v1/alive/" in r.stdout, r.stdout
+
+
+def test_readme_exit_code_table_is_the_clis():
+    import lidia_cli.main as cli
+
+    table = README.split("### Exit codes", 1)[1].split("\n\n", 2)[1]
+    documented = {int(m.group(1)) for m in re.finditer(r"^\| (\d+) \|", table, re.M)}
+    constants = {v for k, v in vars(cli).items() if k.startswith("EXIT_") and isinstance(v, int)}
+    assert documented == constants | {0, 2}  # 0 success and 2 click's usage error have no constant
