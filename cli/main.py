@@ -6,8 +6,10 @@ stderr. The store is ``--store DIR``, else ``$LIDIA_STORE``, else the user's dat
 Exit codes
 ----------
 0 success · 1 any other failure · 2 usage error (bad option or argument, from click) · 3 invalid input (a file,
-field or value that is refused; the message names it) · 4 unknown map · 5 map name taken (use ``--replace``) ·
-6 a stored map is corrupted · 7 an input is over its size limit.
+field, flag or value that is refused; the message names it) · 4 unknown map · 5 map name taken (use
+``--replace``), or the built-in ``demo`` · 6 a stored map is corrupted · 7 an input is over its size limit ·
+8 ``serve``: the HTTP address cannot be listened on · 9 ``serve``: the zenoh session cannot open · 10 ``plan``:
+no path was found. ``lidia --help`` shows the same table (:data:`EXIT_CODES_HELP`).
 """
 
 from __future__ import annotations
@@ -25,8 +27,9 @@ from typing import Annotated, TypeVar
 import numpy as np
 import typer
 
+from lidia_cli.startup import EXIT_ADDRESS, EXIT_ZENOH  # noqa: F401 (8 and 9: serve's start failures)
 from lidia_core import InvalidInput, LidiaError, MapNotFound
-from lidia_core.errors import MapCorrupt, MapExists, TooLarge
+from lidia_core.errors import BuiltinMap, MapCorrupt, MapExists, TooLarge
 
 EXIT_FAILURE = 1
 EXIT_INVALID_INPUT = 3
@@ -34,8 +37,9 @@ EXIT_MAP_NOT_FOUND = 4
 EXIT_MAP_EXISTS = 5
 EXIT_MAP_CORRUPT = 6
 EXIT_TOO_LARGE = 7
+EXIT_NO_PATH = 10  # plan: no path was found (the message says why)
 
-_EXIT_CODES = ((MapNotFound, EXIT_MAP_NOT_FOUND), (MapExists, EXIT_MAP_EXISTS), (MapCorrupt, EXIT_MAP_CORRUPT),
+_EXIT_CODES = ((MapNotFound, EXIT_MAP_NOT_FOUND), (MapExists, EXIT_MAP_EXISTS), (BuiltinMap, EXIT_MAP_EXISTS), (MapCorrupt, EXIT_MAP_CORRUPT),
                (TooLarge, EXIT_TOO_LARGE), (InvalidInput, EXIT_INVALID_INPUT), (LidiaError, EXIT_FAILURE))  # fmt: skip
 
 app = typer.Typer(
@@ -52,19 +56,52 @@ app.add_typer(ingest_app, name="ingest")
 app.add_typer(maps_app, name="maps")
 
 
-@app.callback()
-def _root() -> None:
-    """LIDIA: illumination-aware localization-quality prediction.
+EXIT_CODES_HELP = (
+    "Exit codes: 0 success · 1 any other failure · 2 usage error · 3 invalid input (the message names the file, "
+    "field or flag) · 4 unknown map · 5 map name taken, or the built-in demo · 6 a stored map is corrupted · "
+    "7 over a size limit · 8 serve: the address cannot be listened on · 9 serve: zenoh cannot start · "
+    "10 plan: no path found."
+)
 
-    Exit codes: 0 ok, 1 failure, 2 usage, 3 invalid input, 4 unknown map, 5 name taken, 6 corrupted map,
-    7 over a size limit.
-    """
+
+def _print_version(value: bool) -> None:
+    if value:
+        from lidia_core import __version__
+
+        typer.echo(f"lidia {__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback(epilog=EXIT_CODES_HELP)
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", metavar="", is_eager=True, callback=_print_version, help="Print the version.")
+    ] = False,
+) -> None:
+    """LIDIA: illumination-aware localization-quality prediction."""
+
+
+def warn_response(response) -> None:
+    """A response's warnings (e.g. "no light: nothing is lit"), one line each on stderr."""
+    for warning in getattr(response, "warnings", None) or []:
+        typer.echo(f"lidia: warning: {warning}", err=True)
 
 
 def fail(message: str, code: int) -> None:
     """Print one line on stderr and exit with ``code``."""
     typer.echo(f"lidia: error: {' '.join(str(message).split())}", err=True)
     raise typer.Exit(code)
+
+
+def check_choice(value: str | None, allowed: tuple[str, ...], flag: str) -> str | None:
+    """``value`` if it is one of ``allowed`` (or None); else InvalidInput naming the flag, not a file."""
+    if value is not None and value not in allowed:
+        raise InvalidInput(flag, f"must be one of {', '.join(allowed)}; got {value!r}")
+    return value
+
+
+METRIC_CHOICES = ("trace", "logdet", "min_eig")
+PERTURBATION_CHOICES = ("world", "camera")
 
 
 F = TypeVar("F", bound=Callable)
@@ -95,7 +132,7 @@ def translate_errors(command: F) -> F:
 StoreOption = Annotated[
     Path | None, typer.Option("--store", help="Map store root (default $LIDIA_STORE or the user data dir).")
 ]
-JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON document on stdout.")]
+JsonOption = Annotated[bool, typer.Option("--json", metavar="", help="Print one JSON document on stdout.")]
 
 
 def read_lights_file(path: Path) -> list:
@@ -169,6 +206,7 @@ def demo(
     metric: Annotated[str, typer.Option(help="trace (the paper's), logdet or min_eig.")] = "trace",
 ) -> None:
     """Score a ring of poses around the built-in spacecraft under several suns; pick the best view at one spot."""
+    check_choice(metric, METRIC_CHOICES, "--metric")
     from lidia_core import best_view, score
     from lidia_core.demo import demo_ring, demo_scene, demo_suns
     from lidia_core.geometry import camera_centers
@@ -237,9 +275,11 @@ def _print_demo(doc: dict) -> None:
         ring.add_column(col, justify="right" if col != "sun" else "left")
     for row in doc["suns"]:
         r = row["ring"]
-        ratio = r["lidia_mean"] / r["fif_mean"] if r["lidia_mean"] is not None and r["fif_mean"] else float("nan")
+        # A ratio of log-dets means nothing (and a rank-deficient mean is -inf): ratios of trace and min_eig only.
+        meaningful = doc["metric"] != "logdet" and r["lidia_mean"] is not None and r["fif_mean"]
+        ratio = f"{r['lidia_mean'] / r['fif_mean']:.2f}" if meaningful else "–"
         ring.add_row(
-            row["sun"], _fmt(r["lidia_mean"]), _fmt(r["fif_mean"]), f"{ratio:.2f}",
+            row["sun"], _fmt(r["lidia_mean"]), _fmt(r["fif_mean"]), ratio,
             f"{r['n_fov_mean']:.0f}", f"{r['n_geo_mean']:.0f}", f"{r['n_lidia_mean']:.0f}",
         )  # fmt: skip
     console.print(ring)
@@ -257,7 +297,7 @@ def _print_demo(doc: dict) -> None:
 
 
 def _fmt(value: float | None) -> str:
-    return "-inf" if value is None else f"{value:.3f}"
+    return "rank-deficient" if value is None else f"{value:.3f}"  # None: a log-det of -inf
 
 
 def _vec(v) -> str:
@@ -331,13 +371,13 @@ def _report_ingest(name: str, manifest: dict, as_json: bool) -> None:
     typer.echo(line)
 
 
-NameOption = Annotated[str, typer.Option("--name", help="Map name: [a-z0-9][a-z0-9_-]{0,63}.")]
+NameOption = Annotated[str, typer.Option("--name", help="Map name, a slug: \\[a-z0-9]\\[a-z0-9_-]{0,63}.")]
 MeshOption = Annotated[Path | None, typer.Option("--mesh", help="Scene mesh: PLY, OBJ, STL, GLB/glTF or OFF.")]
 ScaleOption = Annotated[float, typer.Option("--scale", help="Multiply landmarks and mesh by this (model units → m).")]
 TransformOption = Annotated[str | None, typer.Option("--transform", help="4 × 4 similarity taking the mesh into the map frame: a JSON file or 16 comma-separated numbers.")]  # fmt: skip
 SigmaOption = Annotated[float, typer.Option("--sigma", help="Bearing noise σ, radians.")]
 DeltaOption = Annotated[float | None, typer.Option("--delta", help="δ of the map/mesh consistency check, m (default 1% of the mesh diagonal).")]  # fmt: skip
-ReplaceOption = Annotated[bool, typer.Option("--replace", help="Overwrite a map of the same name.")]
+ReplaceOption = Annotated[bool, typer.Option("--replace", metavar="", help="Overwrite a map of the same name.")]
 
 
 @ingest_app.command("colmap")
@@ -370,8 +410,9 @@ def ingest_colmap_cmd(
     target = _ingest_target(name, store, replace)
     options = _options(scale, transform, sigma, min_track_length, max_reprojection_error, delta)
     cam = read_camera_json(camera) if camera is not None else None
-    bundle = ingest_colmap(model_dir, mesh_path=mesh, camera=cam, camera_id=camera_id, options=options)
-    _report_ingest(name, target.save(name, bundle, replace=replace), as_json)
+    lines = _log_lines("ingest")
+    bundle = ingest_colmap(model_dir, mesh_path=mesh, camera=cam, camera_id=camera_id, options=options, progress=lines)
+    _report_ingest(name, _save_reported(target, name, bundle, replace, lines), as_json)
 
 
 @ingest_app.command("points")
@@ -394,8 +435,28 @@ def ingest_points_cmd(
 
     target = _ingest_target(name, store, replace)
     options = _options(scale, transform, sigma, delta=delta)
-    bundle = ingest_points(points, camera=read_camera_json(camera), mesh_path=mesh, options=options)
-    _report_ingest(name, target.save(name, bundle, replace=replace), as_json)
+    lines = _log_lines("ingest")
+    bundle = ingest_points(points, camera=read_camera_json(camera), mesh_path=mesh, options=options, progress=lines)
+    _report_ingest(name, _save_reported(target, name, bundle, replace, lines), as_json)
+
+
+def _log_lines(command: str):
+    """One line per stage on stderr when it is not a terminal (a log); None on a terminal."""
+    if _stderr_console().is_terminal:
+        return None
+    from lidia_cli.progress import StageLines
+
+    return StageLines(command)
+
+
+def _save_reported(target, name: str, bundle, replace: bool, lines) -> dict:
+    if lines is None:
+        return target.save(name, bundle, replace=replace)
+    lines("writing the map", 0, 1)
+    manifest = target.save(name, bundle, replace=replace)
+    lines("writing the map", 1, 1)
+    lines.finish()
+    return manifest
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -462,15 +523,21 @@ def _read_json_file(path: Path):
     path = check_file(path, Settings().max_upload_bytes, "JSON")
     try:
         return json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InvalidInput(str(path), f"not valid JSON ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise InvalidInput(f"{path}:{exc.lineno}:{exc.colno}", f"not valid JSON ({exc.msg})") from None
+    except UnicodeDecodeError:
+        raise InvalidInput(str(path), "not valid JSON (not UTF-8 text)") from None
 
 
 @app.command("score")
 @translate_errors
 def score_cmd(
     name: Annotated[str, typer.Argument(help="Map name (or 'demo').")],
-    poses: Annotated[Path, typer.Option("--poses", help="Poses: the wire JSON, CSV or NPZ.")],
+    poses: Annotated[Path | None, typer.Option("--poses", help="Poses: the wire JSON, CSV or NPZ.")] = None,
+    poses_from_colmap: Annotated[
+        Path | None,
+        typer.Option("--poses-from-colmap", help="Score the registered images of a COLMAP model folder instead."),
+    ] = None,  # fmt: skip
     lights: Annotated[
         Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}); default: the poses file\'s.')
     ] = None,  # fmt: skip
@@ -479,7 +546,7 @@ def score_cmd(
     camera_frame: Annotated[
         str | None, typer.Option("--camera-frame", help="optical or body (CSV / NPZ poses).")
     ] = None,
-    include_landmark_ids: Annotated[bool, typer.Option("--include-landmark-ids", help="Report P_LIDIA's ids.")] = False,
+    include_landmark_ids: Annotated[bool, typer.Option("--include-landmark-ids", metavar="", help="Report P_LIDIA's ids.")] = False,
     visibility: Annotated[
         str, typer.Option("--visibility", help="exact, or fast: cull hidden landmarks in bulk first (large open maps).")
     ] = "exact",
@@ -488,11 +555,30 @@ def score_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """Score a batch of poses on a map; a summary table on stderr, results to --out or stdout."""
+    check_choice(metric, METRIC_CHOICES, "--metric")
+    check_choice(perturbation, PERTURBATION_CHOICES, "--perturbation")
+    check_choice(camera_frame, ("optical", "body"), "--camera-frame")
     from lidia_cli.files import read_poses_file, write_results
     from lidia_service.handlers import score_request
     from lidia_service.schemas import QualityRequest
 
-    request_doc = read_poses_file(poses, camera_frame)
+    if (poses is None) == (poses_from_colmap is None):
+        raise InvalidInput("--poses", "give exactly one of --poses FILE or --poses-from-colmap DIR")
+    if poses_from_colmap is not None:
+        from lidia_core.ingest import read_colmap
+
+        if camera_frame not in (None, "optical"):
+            raise InvalidInput("--camera-frame", "COLMAP poses are of the optical frame (cam_from_world)")
+
+        model = read_colmap(poses_from_colmap)
+        if not model.image_names:
+            raise InvalidInput(str(poses_from_colmap), "the COLMAP model has no registered image")
+        request_doc = {"poses": [{"T_cw": T.tolist()} for T in model.image_T_cw], "camera_frame": "optical"}
+        typer.echo(f"scoring the {len(model.image_names)} registered images of {poses_from_colmap} "
+                   f"({model.image_names[0]} ... {model.image_names[-1]}), in image-id order", err=True)  # fmt: skip
+        poses = poses_from_colmap
+    else:
+        request_doc = read_poses_file(poses, camera_frame)
     if lights is not None:
         request_doc["lights"] = read_lights_file(lights)
     for key, value in (("metric", metric), ("perturbation", perturbation)):
@@ -507,6 +593,7 @@ def score_cmd(
     stored = open_map(name, store)
     response = _score_with_progress(stored, request, score_request)
     _summary(response)
+    warn_response(response)
     if out is not None:
         _write_atomic(out, lambda tmp: write_results(response, tmp, out.suffix.lower()))
         typer.echo(f"wrote {len(response.results)} results to {out}", err=True)
@@ -526,6 +613,15 @@ def _score_with_progress(stored, request, handler):
         return handler(stored, request)
     console = _stderr_console()
     parts = []
+    if not console.is_terminal:  # a log: one line at the start and one at the end
+        from lidia_cli.progress import StageLines
+
+        lines = StageLines("score")
+        lines(f"scoring {n} poses", 0, n)
+        for a in range(0, n, PROGRESS_CHUNK):
+            parts.append(handler(stored, request.model_copy(update={"poses": request.poses[a : a + PROGRESS_CHUNK]})))
+        lines(f"scoring {n} poses", n, n)
+        return parts[0].model_copy(update={"results": [r for p in parts for r in p.results]})
     with Progress(console=console, transient=True, disable=not console.is_terminal) as progress:
         task = progress.add_task(f"scoring {n} poses", total=n)
         for a in range(0, n, PROGRESS_CHUNK):
@@ -559,16 +655,22 @@ def best_view_cmd(
     name: Annotated[str, typer.Argument(help="Map name (or 'demo').")],
     position: Annotated[str, typer.Option("--position", help="Camera position X,Y,Z in the map frame, metres.")],
     lights: Annotated[Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}).')] = None,
-    directions: Annotated[int, typer.Option("--directions", min=1, max=1_000_000, help="Fibonacci directions.")] = 1000,
+    directions: Annotated[int, typer.Option("--directions", min=1, max=200_000, help="Fibonacci directions (1 to 200,000).")] = 1000,
     metric: Annotated[str, typer.Option(help="trace, logdet or min_eig.")] = "trace",
     perturbation: Annotated[str, typer.Option(help="world or camera.")] = "world",
     visibility: Annotated[
         str, typer.Option("--visibility", help="exact, or fast: cull hidden landmarks in bulk first (large open maps).")
     ] = "exact",
+    rolls: Annotated[
+        str | None,
+        typer.Option("--rolls", help="Rolls to try, degrees, comma-separated (default 0 for a square image, else 0,45,90,135)."),
+    ] = None,  # fmt: skip
     store: StoreOption = None,
     as_json: JsonOption = False,
 ) -> None:
     """The best viewing direction from a position, under LIDIA and under FIF."""
+    check_choice(metric, METRIC_CHOICES, "--metric")
+    check_choice(perturbation, PERTURBATION_CHOICES, "--perturbation")
     from lidia_service.handlers import best_view_request
     from lidia_service.schemas import BestViewRequest, parse_model
 
@@ -581,8 +683,14 @@ def best_view_cmd(
     doc = {"position": dict(zip("xyz", xyz)), "lights": read_lights_file(lights) if lights else [],
            "n_directions": directions, "metric": metric, "perturbation": perturbation,
            "visibility": visibility}  # fmt: skip
+    if rolls is not None:
+        try:
+            doc["rolls_deg"] = [float(v) for v in rolls.split(",")]
+        except ValueError:
+            raise InvalidInput("--rolls", f"expected comma-separated degrees, got {rolls!r}") from None
     request = parse_model(BestViewRequest, doc, "best-view")
     response = best_view_request(open_map(name, store), request)
+    warn_response(response)
     if as_json:
         typer.echo(response.model_dump_json(indent=2))
         return
@@ -616,8 +724,8 @@ def serve(
         list[str] | None, typer.Option("--zenoh-connect", help="zenoh endpoint to connect to (repeatable).")
     ] = None,  # fmt: skip
     zenoh_mode: Annotated[str | None, typer.Option("--zenoh-mode", help="peer, client or router.")] = None,
-    no_zenoh: Annotated[bool, typer.Option("--no-zenoh", help="Serve REST only.")] = False,
-    demo_map_: Annotated[bool, typer.Option("--demo", help="Serve the built-in demo map as 'demo'.")] = False,
+    no_zenoh: Annotated[bool, typer.Option("--no-zenoh", metavar="", help="Serve REST only.")] = False,
+    demo_map_: Annotated[bool, typer.Option("--demo", metavar="", help="Serve the built-in demo map as 'demo'.")] = False,
     view: Annotated[str | None, typer.Option("--view", help="Also show this map's 3D view (needs [view]).")] = None,
     view_port: Annotated[int, typer.Option("--view-port", min=0, max=65535, help="Port of the 3D view.")] = 8080,
 ) -> None:
@@ -644,8 +752,23 @@ def serve(
         raise InvalidInput(loc, msg) from None
     if settings.zenoh_config is not None and not settings.zenoh_config.is_file():
         raise InvalidInput(str(settings.zenoh_config), "zenoh config file does not exist")
-    typer.echo(f"lidia: serving on http://{settings.host}:{settings.port} (zenoh {'on' if settings.zenoh else 'off'}, "
-               f"store {settings.store})", err=True)  # fmt: skip
+    from lidia_cli.startup import StartupError, bind_http, http_address, open_zenoh
+
+    sock = session = None
+    try:  # everything that can refuse to start, before any "serving" line
+        sock = bind_http(settings.host, settings.port)
+        session, locators = open_zenoh(settings) if settings.zenoh else (None, [])
+    except StartupError as exc:
+        if sock is not None:
+            sock.close()
+        fail(str(exc), exc.code)
+    address = http_address(sock)
+    typer.echo(f"lidia: REST on {address} (OpenAPI {address}/openapi.json; /docs and /redoc need a network)", err=True)
+    if session is not None:
+        where = ", ".join(locators) if locators else "no endpoint of its own (it connects out)"
+        typer.echo(f"lidia: zenoh {settings.zenoh_mode} session listening on {where}; keys lidia/v1/maps/**", err=True)
+    typer.echo(f"lidia: serving on {address} (zenoh {'on' if settings.zenoh else 'off'}, store {settings.store})",
+               err=True)  # fmt: skip
     engine = None
     if view is not None:  # the read-only 3D view, on its own port, over the service's engine and cache
         from lidia_service.engine import Engine
@@ -654,7 +777,13 @@ def serve(
         engine = Engine(settings)
         url = View(engine, view, host=settings.host, port=view_port).start().url
         typer.echo(f"lidia: 3D view of {view!r} on {url}", err=True)
-    uvicorn.run(create_app(settings, engine), host=settings.host, port=settings.port, log_level="info")
+    server = uvicorn.Server(uvicorn.Config(create_app(settings, engine, zenoh_session=session), log_level="info"))
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+        if session is not None:
+            session.close()
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -701,8 +830,21 @@ def plan_cmd(
         float | None, typer.Option("--quality-floor", help="Box mode: least quality of every pose.")
     ] = None,  # fmt: skip
     model: Annotated[str, typer.Option(help="lidia, fif or graded.")] = "lidia",
-    iterations: Annotated[int, typer.Option(min=1, max=20000)] = 500,
-    seed: Annotated[int, typer.Option()] = 0,
+    orientation: Annotated[
+        str | None, typer.Option(help="Box mode: each pose looks at --target ('target', default) or its best view ('best_view').")
+    ] = None,  # fmt: skip
+    target: Annotated[
+        str | None, typer.Option("--target", help="Box mode: the point X,Y,Z every pose looks at (default: the box's centre).")
+    ] = None,  # fmt: skip
+    step_deg: Annotated[
+        float | None, typer.Option("--step-deg", help="Sphere mode: RRT* step, degrees (default 8.6).")
+    ] = None,  # fmt: skip
+    step_m: Annotated[float | None, typer.Option("--step-m", help="Box mode: RRT* step, m (default 1).")] = None,
+    epsilon: Annotated[
+        float | None, typer.Option("--epsilon", help="ε of the cost, eq. (31): length / (ε + Σ quality) (default 1e-3).")
+    ] = None,  # fmt: skip
+    iterations: Annotated[int, typer.Option(min=1, max=20000, help="RRT* iterations (samples drawn), 1 to 20,000.")] = 500,
+    seed: Annotated[int, typer.Option(help="Seed of the samples (LIDIA and FIF draw the same ones).")] = 0,
     visibility: Annotated[
         str, typer.Option("--visibility", help="exact, or fast: cull hidden landmarks in bulk first (large open maps).")
     ] = "exact",
@@ -713,48 +855,79 @@ def plan_cmd(
             help="Draw the LIDIA and FIF paths under each of the paper's four suns (or the given lights) into this PNG.",
         ),
     ] = None,  # fmt: skip
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Write the path to FILE: .json (nav_msgs/Path-shaped) or .csv (x,y,z,qx,qy,qz,qw,quality)."),
+    ] = None,  # fmt: skip
     store: StoreOption = None,
     as_json: JsonOption = False,
 ) -> None:
     """Plan a path with RRT* that keeps the camera localizable (eq. 31)."""
-    from lidia_service.handlers import plan_request
+    if out is not None and out.suffix.lower() not in (".json", ".csv"):
+        raise InvalidInput("--out", f"unsupported path file type {out.suffix!r} (use .json or .csv)")
+    if out is not None and plot is not None and lights is None:
+        raise InvalidInput("--out", "with --plot and no --lights the plot makes eight paths: give --lights for one")
+    check_choice(mode, ("sphere", "box"), "--mode")
+    check_choice(model, ("lidia", "fif", "graded"), "--model")
+    check_choice(orientation, ("target", "best_view"), "--orientation")
+    from lidia_service.handlers import plan_request, resolve_plan_request
     from lidia_service.schemas import PlanRequest, parse_model
 
     stored = open_map(name, store)
-    lo, hi = stored.landmarks.points.min(axis=0), stored.landmarks.points.max(axis=0)
-    mid = (lo + hi) / 2
-    diag = float(np.linalg.norm(hi - lo))
-    c = _xyz_option(center, "--center") if center else dict(zip("xyz", (mid + [1.5, 0.0, 0.0]).tolist()))
-    r = radius if radius is not None else 0.9 * diag
-    c_arr = np.array([c["x"], c["y"], c["z"]])
-    doc = {
-        "mode": mode, "model": model, "iterations": iterations, "seed": seed, "visibility": visibility,
-        "lights": read_lights_file(lights) if lights else [],
-        "start": _xyz_option(start, "--start") if start else dict(zip("xyz", (c_arr + [0, r, 0]).tolist())),
-        "goal": _xyz_option(goal, "--goal") if goal else dict(zip("xyz", (c_arr - [0, r, 0]).tolist())),
-    }  # fmt: skip
-    if mode == "sphere":
-        doc["sphere"] = {"center": c, "radius": r}
-    else:
-        doc["box"] = {"min": _xyz_option(box_min or ",".join(map(str, lo - 0.5 * diag)), "--box-min"),
-                      "max": _xyz_option(box_max or ",".join(map(str, hi + 0.5 * diag)), "--box-max")}  # fmt: skip
+    # Only what was given: the defaults (sphere, start, goal, box) are the service's (resolve_plan_request).
+    given = {"start": start and _xyz_option(start, "--start"), "goal": goal and _xyz_option(goal, "--goal"),
+             "target": target and _xyz_option(target, "--target"), "step_deg": step_deg, "step_m": step_m,
+             "epsilon": epsilon, "orientation": orientation}  # fmt: skip
+    doc = {"mode": mode, "model": model, "iterations": iterations, "seed": seed, "visibility": visibility,
+           "lights": read_lights_file(lights) if lights else [], **{k: v for k, v in given.items() if v is not None}}  # fmt: skip
+    sphere = {"center": center and _xyz_option(center, "--center"), "radius": radius}
+    if mode == "sphere" and any(v is not None for v in sphere.values()):
+        doc["sphere"] = {k: v for k, v in sphere.items() if v is not None}
+    if mode == "box":
+        if center or radius is not None:  # the sphere still gives the default start and goal
+            doc["sphere"] = {k: v for k, v in sphere.items() if v is not None}
+        box = {"min": box_min and _xyz_option(box_min, "--box-min"), "max": box_max and _xyz_option(box_max, "--box-max")}
+        doc["box"] = {k: v for k, v in box.items() if v}
         doc["robot_radius"] = robot_radius
         if quality_floor is not None:
             doc["quality_floor"] = quality_floor
-    request = parse_model(PlanRequest, doc, "plan")
+    request = resolve_plan_request(stored, parse_model(PlanRequest, doc, "plan"))
     if plot is not None:
         from lidia_core.evaluation import require_extras
 
         require_extras("matplotlib", what="lidia plan --plot")
+    if plot is not None and lights is None:
+        # The figure plans under the paper's four suns: so does the summary (a plan without lights means nothing).
+        plans = _plan_plot(stored, request, plot, False)
+        if as_json:
+            typer.echo(json.dumps([{"lights": title, **r.model_dump(mode="json")} for title, r in plans], indent=2))
+        else:
+            for title, response in plans:
+                typer.echo(f"{title}: {_plan_line(name, response)}")
+        return
     response = plan_request(stored, request)
+    warn_response(response)
     if plot is not None:
-        _plan_plot(stored, request, plot, lights is not None)
+        _plan_plot(stored, request, plot, True)
+    if out is not None and response.found:
+        from lidia_cli.files import write_path
+
+        _write_atomic(out, lambda tmp: write_path(response, tmp, out.suffix.lower()))
+        typer.echo(f"wrote the path's {len(response.nodes)} poses to {out}", err=True)
     if as_json:
         typer.echo(response.model_dump_json(indent=2))
-        return
-    typer.echo(f"{'found' if response.found else 'no'} path on {name!r} under {model.upper()}: {len(response.nodes)} "
-               f"poses, cost {response.cost}, length {response.length_m} m, tree {response.tree_size} nodes, "
-               f"{response.iterations} iterations, {response.seconds:.2f} s")  # fmt: skip
+    elif response.found:
+        typer.echo(_plan_line(name, response))
+    if not response.found:
+        fail(f"no path on {name!r}: {response.reason}", EXIT_NO_PATH)
+
+
+def _plan_line(name: str, response) -> str:
+    if not response.found:
+        return f"no path on {name!r} under {response.model.upper()}: {response.reason}"
+    return (f"path on {name!r} under {response.model.upper()}: {len(response.nodes)} poses, cost {response.cost:.6g}, "
+            f"length {response.length_m:.3f} m, tree {response.tree_size} nodes, {response.iterations} iterations, "
+            f"{response.seconds:.2f} s")  # fmt: skip
 
 
 def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
@@ -765,12 +938,20 @@ def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
 
     cases = {"given lights": request.lights} if given_lights else {
         k: [{"type": "sun", "direction": list(v)}] for k, v in PAPER_SUNS.items()}  # fmt: skip
-    panels = []
+    from lidia_cli.progress import StageLines
+
+    panels, responses = [], []
+    lines = StageLines("plan --plot") if not _stderr_console().is_terminal else None
     for title, specs in cases.items():
         req = request.model_copy(update={"lights": parse_lights(specs)})
         paths = {}
+        if lines is not None:
+            lines(f"plans under {title}", 0, 2)
         for model in ("fif", "lidia"):
             res = plan_request(stored, req.model_copy(update={"model": model}))
+            if lines is not None:
+                lines(f"plans under {title}", len(paths) + 1, 2)
+            responses.append((title, res))
             paths[model.upper()] = np.array([[n.pose["position"][k] for k in "xyz"] for n in res.nodes]).reshape(-1, 3)
         lit = np.zeros(len(stored.landmarks), dtype=bool)
         for light in lights_from_specs(req.lights):
@@ -780,7 +961,10 @@ def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
         c = [center.x, center.y, center.z] if center else stored.landmarks.points.mean(axis=0)
         panels.append({"title": title, "landmarks": stored.landmarks.points, "lit": lit, "paths": paths, "center": c})
     plan_figure(panels, out, f"RRT* paths, {request.iterations} iterations, seed {request.seed}")
+    if lines is not None:
+        lines.finish()
     typer.echo(f"wrote {out}", err=True)
+    return responses
 
 
 def parse_lights(specs: list):
@@ -826,7 +1010,7 @@ def view_cmd(
 def eval_cmd(
     scene: Annotated[str, typer.Option("--scene", help="'demo' or a mesh file (PLY, OBJ, STL, GLB, OFF).")] = "demo",
     scale: Annotated[float, typer.Option("--scale", help="Multiply the mesh by this (model units → metres).")] = 1.0,
-    quick: Annotated[bool, typer.Option("--quick", help="A small run (under two minutes on two cores).")] = False,
+    quick: Annotated[bool, typer.Option("--quick", metavar="", help="A small run (under two minutes on two cores).")] = False,
     out: Annotated[Path, typer.Option("--out", help="Output folder: results.json, table.md, PNGs, the map.")] = Path(
         "eval-out"
     ),
@@ -855,6 +1039,15 @@ def eval_cmd(
         name = re.sub(r"[^a-z0-9_-]", "-", path.stem.lower()) or "scene"
     es = make_scene(name, mesh, demo_camera())
     console = _stderr_console()
+    if not console.is_terminal:  # a log: one line per stage (bars on a terminal only)
+        from lidia_cli.progress import StageLines
+
+        lines = StageLines("eval")
+        results = run(es, EvalConfig.make(quick=quick, seed=seed), out, progress=lines)
+        lines.finish()
+        typer.echo((out / "table.md").read_text())
+        typer.echo(f"wrote {out / 'results.json'}, {out / 'table.md'} and the plots in {results['seconds']} s", err=True)
+        return
     with Progress(console=console, transient=True, disable=not console.is_terminal) as progress:
         tasks: dict[str, int] = {}
 

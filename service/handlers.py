@@ -31,6 +31,14 @@ from lidia_service.schemas import (
 MaskProvider = Callable | None
 
 
+NO_LIGHT = "no light: nothing is lit"
+
+
+def light_warnings(light_specs: list) -> list[str]:
+    """The warnings a response carries about its lights: none at all means every LIDIA and graded value is 0."""
+    return [NO_LIGHT] if not light_specs else []
+
+
 def _finite_or_none(value: float) -> float | None:
     return float(value) if value == value and abs(value) != float("inf") else None
 
@@ -84,7 +92,9 @@ def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskP
     options = request_options(request)
     T_cw = poses_to_T_cw(request.poses, request.camera_frame)
     result = score_arrays(stored, T_cw, request.lights, options, light_masks)
-    return quality_response(stored, result, options, request.camera_frame)
+    response = quality_response(stored, result, options, request.camera_frame)
+    response.warnings.extend(light_warnings(request.lights))
+    return response
 
 
 def best_view_request(
@@ -117,6 +127,7 @@ def best_view_request(
         n_directions=int(view.directions.shape[0]),
         n_orientations=int(view.lidia.size),
         best=best,
+        warnings=light_warnings(request.lights),
     )
 
 
@@ -124,10 +135,41 @@ def _xyz(p) -> list[float]:
     return [p.x, p.y, p.z]
 
 
+def resolve_plan_request(stored: StoredMap, request: PlanRequest) -> PlanRequest:
+    """The request with every default filled from the map: the one place the planner's defaults live.
+
+    With ``lo``, ``hi`` the map's box and ``d`` its diagonal: the sphere's centre is the box centre moved 1.5 m
+    along +x (the paper's Fig. 7), its radius 0.9 d; start and goal are centre ± radius · e_y; the box (box mode)
+    is ``[lo − d/2, hi + d/2]``.
+    """
+    from lidia_service.schemas import BoxSpec, Point, SphereSpec
+
+    lo, hi = stored.landmarks.points.min(axis=0), stored.landmarks.points.max(axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+
+    def point(v) -> Point:
+        return Point.model_validate(dict(zip("xyz", (float(x) for x in v))))
+
+    sphere = request.sphere or SphereSpec()
+    center = _xyz(sphere.center) if sphere.center is not None else ((lo + hi) / 2 + [1.5, 0.0, 0.0]).tolist()
+    radius = sphere.radius if sphere.radius is not None else 0.9 * diag
+    update = {
+        "start": request.start or point(np.add(center, [0.0, radius, 0.0])),
+        "goal": request.goal or point(np.subtract(center, [0.0, radius, 0.0])),
+    }
+    if request.mode == "sphere":
+        update["sphere"] = SphereSpec(center=point(center), radius=radius)
+    else:
+        box = request.box or BoxSpec()
+        update["box"] = BoxSpec(min=box.min or point(lo - 0.5 * diag), max=box.max or point(hi + 0.5 * diag))
+    return request.model_copy(update=update)
+
+
 def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
-    """Plan a path on a map under the request's lights."""
+    """Plan a path on a map under the request's lights (defaults filled by :func:`resolve_plan_request`)."""
     from lidia_core.planning import plan_in_box, plan_on_sphere
 
+    request = resolve_plan_request(stored, request)
     lights = lights_from_specs(request.lights)
     common = {"model": request.model, "metric": request.metric, "iterations": request.iterations,
               "epsilon": request.epsilon, "seed": request.seed,
@@ -148,4 +190,14 @@ def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
         map_id=stored.name, map_checksum=stored.checksum, found=result.found, model=result.model,
         cost=_finite_or_none(result.cost), length_m=_finite_or_none(result.length), tree_size=result.tree_size,
         iterations=result.iterations, seconds=round(result.seconds, 4), nodes=nodes,
+        warnings=light_warnings(request.lights), reason=None if result.found else no_path_reason(request, result),
     )  # fmt: skip
+
+
+def no_path_reason(request: PlanRequest, result) -> str:
+    """Why RRT* returned no path (start and goal in collision are refused before planning, as invalid input)."""
+    if request.mode == "box" and request.quality_floor is not None:
+        return (f"no path within {result.iterations} iterations whose every pose meets the quality floor "
+                f"{request.quality_floor:g} (lower the floor, add light or raise the iterations)")  # fmt: skip
+    return (f"the tree ({result.tree_size} nodes) did not reach the goal within {result.iterations} iterations "
+            "(raise the iterations or the step)")  # fmt: skip

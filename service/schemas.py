@@ -172,6 +172,9 @@ class QualityResponse(BaseModel):
     options: Options
     camera_frame: CameraFrame
     results: list[PoseQuality]
+    warnings: list[str] = Field(
+        default_factory=list, description='what makes the values less than they seem, e.g. "no light: nothing is lit"'
+    )
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -278,13 +281,28 @@ def lights_from_specs(specs: list, field: str = "lights") -> list[Sun | Spotligh
     return [light_from_spec(s, f"{field}[{i}]") for i, s in enumerate(specs)]
 
 
+def field_path(loc) -> str:
+    """A pydantic error location as the one field path every transport prints: ``poses[0].position.z``.
+
+    REST's leading ``"body"`` is dropped; list indices (ints, or digit strings in FastAPI's locations) go in
+    brackets. ``""`` for an empty location.
+    """
+    path = ""
+    parts = list(loc or ())
+    if parts[:1] == ["body"]:
+        parts = parts[1:]
+    for part in parts:
+        if isinstance(part, int) or (isinstance(part, str) and part.isdigit()):
+            path += f"[{part}]"
+        else:
+            path += f".{part}" if path else str(part)
+    return path
+
+
 def validation_message(exc: ValidationError) -> tuple[str, str]:
     """The first error of a pydantic ValidationError as (field path, message), for one-line reports."""
     err = exc.errors()[0]
-    loc = ""
-    for part in err.get("loc", ()):
-        loc += f"[{part}]" if isinstance(part, int) else (f".{part}" if loc else str(part))
-    return loc or "body", err.get("msg", "invalid")
+    return field_path(err.get("loc", ())) or "body", err.get("msg", "invalid")
 
 
 def parse_model(model: type[BaseModel], document, source: str):
@@ -335,6 +353,9 @@ class BestViewResponse(BaseModel):
     n_directions: int
     n_orientations: int
     best: dict[str, ViewChoiceOut]
+    warnings: list[str] = Field(
+        default_factory=list, description='what makes the values less than they seem, e.g. "no light: nothing is lit"'
+    )
 
 
 class MapListEntry(BaseModel):
@@ -361,13 +382,15 @@ class Problem(BaseModel):
 
 
 class SphereSpec(Strict):
-    center: Point
-    radius: Annotated[float, Field(gt=0.0, le=MAX_COORDINATE, allow_inf_nan=False)]
+    center: Point | None = Field(default=None, description="default: the map's box centre moved 1.5 m along +x")
+    radius: Annotated[float, Field(gt=0.0, le=MAX_COORDINATE, allow_inf_nan=False)] | None = Field(
+        default=None, description="default: 0.9 × the diagonal of the map's box"
+    )
 
 
 class BoxSpec(Strict):
-    min: Point
-    max: Point
+    min: Point | None = Field(default=None, description="default: the map's box minus half its diagonal")
+    max: Point | None = Field(default=None, description="default: the map's box plus half its diagonal")
 
 
 class PlanRequest(Strict):
@@ -378,10 +401,10 @@ class PlanRequest(Strict):
     )
     model: Literal["lidia", "fif", "graded"] = "lidia"
     lights: list[LightSpec] = []
-    start: Point
-    goal: Point
-    sphere: SphereSpec | None = None
-    box: BoxSpec | None = None
+    start: Point | None = Field(default=None, description="default: the sphere's centre + radius · e_y")
+    goal: Point | None = Field(default=None, description="default: the sphere's centre − radius · e_y")
+    sphere: SphereSpec | None = Field(default=None, description="the sphere (also gives the default start and goal)")
+    box: BoxSpec | None = Field(default=None, description="box mode: the box")
     orientation: Literal["target", "best_view"] = "target"
     target: Point | None = Field(
         default=None, description="box mode: the point every pose looks at (default: the box's centre)"
@@ -401,10 +424,8 @@ class PlanRequest(Strict):
 
     @model_validator(mode="after")
     def _mode_fields(self) -> PlanRequest:
-        if self.mode == "sphere" and self.sphere is None:
-            raise ValueError("mode 'sphere' needs 'sphere': {center, radius}")
-        if self.mode == "box" and self.box is None:
-            raise ValueError("mode 'box' needs 'box': {min, max}")
+        if self.mode == "sphere" and self.box is not None:
+            raise ValueError("mode 'sphere' takes no 'box'")
         return self
 
 
@@ -427,3 +448,7 @@ class PlanResponse(BaseModel):
     iterations: int
     seconds: float
     nodes: list[PlanNode]
+    warnings: list[str] = Field(
+        default_factory=list, description='what makes the values less than they seem, e.g. "no light: nothing is lit"'
+    )
+    reason: str | None = Field(default=None, description="why no path was found (null when one was)")

@@ -3,6 +3,7 @@
 Key expressions
 ---------------
 - ``lidia/v1/maps``: the map list (JSON);
+- ``lidia/v1/maps/{map_id}``: one map's manifest (JSON), as ``GET /v1/maps/{map_id}``;
 - ``lidia/v1/maps/{map_id}/quality``: the body of ``POST /v1/maps/{map_id}/quality`` as JSON, or a binary
   ``lidia.PoseBatch`` (see :mod:`lidia_service.binary`), answered in the same form;
 - ``lidia/v1/maps/{map_id}/best-view``: the body of ``POST /v1/maps/{map_id}/best-view``;
@@ -83,6 +84,7 @@ class ZenohService:
         s = self.session
         self._declared = [
             s.declare_queryable(f"{PREFIX}/maps", self._dispatch(self._list)),
+            s.declare_queryable(f"{PREFIX}/maps/*", self._dispatch(self._manifest)),
             s.declare_queryable(f"{PREFIX}/maps/*/quality", self._dispatch(self._quality)),
             s.declare_queryable(f"{PREFIX}/maps/*/best-view", self._dispatch(self._best_view)),
             s.declare_queryable(f"{PREFIX}/maps/*/plan", self._dispatch(self._plan)),
@@ -157,6 +159,12 @@ class ZenohService:
     def _list(self, query):
         return json.dumps(self.engine.list_maps()).encode(), JSON
 
+    def _manifest(self, query):
+        from lidia_core.store import check_name
+
+        map_id = check_name(self._map_id(query))
+        return json.dumps(self.engine.manifest(map_id)).encode(), JSON
+
     def _quality(self, query):
         map_id = self._map_id(query)
         encoding = str(query.encoding) if query.encoding is not None else ""
@@ -170,7 +178,7 @@ class ZenohService:
             result = handlers.score_arrays(stored, T_cw, header.lights, options, self.engine.light_masks(stored))
             self.engine.poses.inc(len(result))
             return encode_quality_batch(
-                stored.name, stored.checksum, result, options, header.camera_frame
+                stored.name, stored.checksum, result, options, header.camera_frame, handlers.light_warnings(header.lights)
             ), QUALITY_BATCH_ENCODING
         request = self._json(query, QualityRequest)
         return self.engine.score(map_id, request).model_dump_json().encode(), JSON
