@@ -48,7 +48,8 @@ def test_rest_quality_equals_the_core(http):
     expected = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])], metric="logdet",
                      include_landmark_ids=True)  # fmt: skip
     assert body["map_checksum"] == demo.landmarks.checksum and body["occlusion_modelled"] is True
-    assert body["options"] == {"metric": "logdet", "perturbation": "world", "include_landmark_ids": True}
+    assert body["options"] == {"metric": "logdet", "perturbation": "world", "include_landmark_ids": True,
+                               "visibility": "exact"}
     np.testing.assert_allclose([r["lidia"] for r in body["results"]], expected.lidia, rtol=1e-12)
     np.testing.assert_allclose([r["fif"] for r in body["results"]], expected.fif, rtol=1e-12)
     assert [r["n_lidia"] for r in body["results"]] == expected.n_lidia.tolist()
