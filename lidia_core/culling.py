@@ -4,24 +4,28 @@ Frames and units: world frame, metres; the depth grid's values are z-depths in t
 
 The exact mode casts one ray per landmark in the field of view; on a large open map (a city seen from the street)
 almost all of those are hidden, and the cost grows with the map's area while the camera sees a few hundred
-landmarks. The fast mode casts, per pose, a coarse grid of camera rays first (one every ``DEPTH_TEXEL_PX`` pixels
-of the image, about 1,300 for a 640 × 480 image) and then walks a tree of boxes over the landmarks
-(:class:`LandmarkTree`, built once per map):
+landmarks. The fast mode casts, per pose, a coarse grid of camera rays first (one every ``DEPTH_TEXEL_PX`` pixels,
+1,271 for a 640 × 480 image), and samples again ``FINE_STEPS`` times finer the texels at a corner of which the
+surface seen is not one plane (the inverse depth of a plane is affine in the image, so its second differences
+vanish; at an edge, a gap, a crease or a curved surface they do not). It then walks a tree of boxes over the
+landmarks (:class:`LandmarkTree`, built once per map):
 
 - a box outside the field of view is dropped (exact: the four half-spaces of eq. 20);
 - a box whose nearest depth lies beyond the farthest grid depth over its image footprint is dropped (read from a
-  max pyramid of the grid, so a large box costs as little as a small one);
-- in the leaves, a landmark behind all four grid points around its image point is dropped;
+  max pyramid of the grid at the finer resolution, so a large box costs as little as a small one);
+- in the leaves, a landmark behind the surface of its grid cell (the largest depth at the cell's corners: over a
+  plane, the depth lies between its corners') is dropped, except in cells where the surface bends;
 - every landmark left gets its exact occlusion ray, as in the exact mode, in the same order.
 
-So the fast mode's P_geo is the exact one except for a landmark seen through a gap between grid points (narrower
-than about ``DEPTH_TEXEL_PX`` pixels: no feature detector would find it there either, but the exact mode counts
-it) or on a surface that dents behind its grid points by more than the margin. Where the culling is right the
-results are the exact mode's bit for bit: the same rays, summed in the same order. ``bench/bench_city.py``
-measures how often it is wrong.
+So the fast mode's P_geo is the exact one except for a landmark seen only through a gap between grid points (of
+the finer grid where the surface bends), or a box seen past an edge in its footprint that the grid points miss:
+no feature detector would find a landmark in a gap of a few pixels either, but the exact mode counts it. It never
+adds one. Where the culling is right the results are the exact mode's bit for bit: the same rays, summed in the
+same order. ``bench/bench_city.py`` measures how often it is wrong.
 
-Nothing can be culled where the whole object is in view (a spacecraft): below ``FAST_MIN_LANDMARKS`` landmarks
-the grid costs more rays than it saves, and the fast mode runs the exact one.
+Nothing can be culled where the whole object is in view (a spacecraft). Below ``FAST_MIN_LANDMARKS`` landmarks
+the fast mode runs the exact one; above, :func:`lidia_core.quality.score` scores the first poses of a batch with
+culling and the rest exactly if culling cast more than ``CULLING_PAYS`` of the exact mode's rays there.
 """
 
 from __future__ import annotations
@@ -51,6 +55,11 @@ LEAF_SIZE = 16
 
 #: Maps with fewer landmarks are scored exactly in the fast mode (nothing to gain against the grid's rays).
 FAST_MIN_LANDMARKS = 20_000
+
+#: The poses of a batch scored first to learn whether culling pays …
+PROBE_POSES = 8
+#: … which it does when the rays it casts (depth grids and exact rays) are at most this share of the exact mode's.
+CULLING_PAYS = 0.7
 
 #: A landmark or box counts as behind the grid when its depth exceeds the grid's by this fraction …
 DEPTH_MARGIN_REL = 1e-4

@@ -670,12 +670,6 @@ def _run_poses(job: _Job, T: np.ndarray, chunk_pairs: int, culled: bool) -> list
     return parts
 
 
-#: In the fast mode, the poses scored first to learn whether culling pays …
-PROBE_POSES = 8
-#: … which it does when the rays it casts (depth grids and exact rays) are at most this share of the field of view.
-CULLING_PAYS = 0.7
-
-
 def score(
     landmarks: LandmarkMap,
     scene: Scene | None,
@@ -767,15 +761,15 @@ def score(
         depth_margin=culling.DEPTH_MARGIN_EPSILONS * scene.surface_epsilon if scene is not None else 0.0,
     )
     B = T.shape[0]
-    if culled and scene is not None and B > PROBE_POSES:
+    if culled and scene is not None and B > culling.PROBE_POSES:
         # The first poses tell whether culling pays on this map and view (it does not where the whole object is in
         # view): if it left most of the field of view to rays, the rest are scored exactly.
-        parts = _run_poses(job, T[:PROBE_POSES], chunk_pairs, True)
+        parts = _run_poses(job, T[:culling.PROBE_POSES], chunk_pairs, True)
         rays = sum(part["n_rays"] for _, _, part in parts)
-        pays = rays <= CULLING_PAYS * culling.fov_counts(ordered, T[:PROBE_POSES], camera).sum()
+        pays = rays <= culling.CULLING_PAYS * culling.fov_counts(ordered, T[:culling.PROBE_POSES], camera).sum()
         job.tree = job.tree if pays else None
-        rest = _run_poses(job, T[PROBE_POSES:], chunk_pairs, pays)
-        parts += [(a + PROBE_POSES, b + PROBE_POSES, part) for a, b, part in rest]
+        rest = _run_poses(job, T[culling.PROBE_POSES:], chunk_pairs, pays)
+        parts += [(a + culling.PROBE_POSES, b + culling.PROBE_POSES, part) for a, b, part in rest]
     else:
         parts = _run_poses(job, T, chunk_pairs, culled)
     keys = ("fif", "lidia", "graded", "n_fov", "n_geo", "n_lidia")

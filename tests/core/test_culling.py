@@ -145,9 +145,7 @@ def test_fast_mode_falls_back_where_everything_is_in_view():
 
 
 def culling_probe() -> int:
-    from lidia_core.quality import PROBE_POSES
-
-    return PROBE_POSES
+    return culling.PROBE_POSES
 
 
 def test_best_view_fast_matches_exact_in_the_city(city):
