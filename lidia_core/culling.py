@@ -48,7 +48,7 @@ VISIBILITY_MODES = ("exact", "fast")
 DEPTH_TEXEL_PX = 16
 
 #: Steps of the finer grid over a texel where the surface bends (its spacing is DEPTH_TEXEL_PX / FINE_STEPS).
-FINE_STEPS = 2
+FINE_STEPS = 3
 
 #: Landmarks per leaf of the landmark tree.
 LEAF_SIZE = 16
