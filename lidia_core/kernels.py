@@ -207,7 +207,9 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
     points      : (L, 3) float64; centers : (B, 3) float64; sq_norms : (L,) float64, ‖X‖²
     world_perturbation : the paper's perturbation (lever arm X; trace ``(2 + ‖X‖² + (X·u)²)/d²``), else the
                   camera frame's (lever arm X − C; trace ``2/d² + 2``); inv_sigma2 : σ⁻²
-    lit_world   : (L,) bool, ⋃ P_illum of the world-fixed lights
+    lit_world   : (2L,) bool, ⋃ P_illum of the world-fixed lights per landmark and side (``2l`` as stored,
+                  ``2l + 1`` flipped, as :func:`lidia_core.lights.world_lit_sides`; the side is read only when
+                  ``graded``, else ``2l``). A headlamp reaches the side its camera sees under either rule
     lamp_axes   : (B, H, 3) float64, the axes of H headlamps (spotlights at the optical centre) at each pose;
                   lamp_cos : (H,) cosines of their half-angles; lamp_intensity : (H,)
     graded      : whether to weight by the graded model; then normals : (L, 3) float64 unit;
@@ -240,13 +242,13 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
             info = ((pu * pu / d2 + sq_norms[m] + 2.0) / d2) * inv_sigma2
         else:
             info = (2.0 / d2 + 2.0) * inv_sigma2
-        lit = lit_world[m]
         cos_view = 0.0
         side = 0
         if graded:
             nv = normals[m, 0] * vx + normals[m, 1] * vy + normals[m, 2] * vz  # > 0: seen from behind
             side = 1 if nv > 0.0 else 0
             cos_view = abs(nv) / math.sqrt(d2)
+        lit = lit_world[2 * m + side]  # the world lights that reach the side this camera sees
         energy = irradiance[2 * m + side] if graded and n_lamps else 0.0
         if n_lamps:
             d = math.sqrt(d2)

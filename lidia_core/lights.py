@@ -313,3 +313,64 @@ def lit_by_mounted_light(
     idx = np.flatnonzero(inside)
     inside[idx] = ~scene.occluded_segments(points[idx], positions[idx], threads=threads)
     return inside, int(idx.size)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Which side of a surface a light reaches: the side-aware rule
+# ----------------------------------------------------------------------------------------------------------------
+#: ``"side"`` (default): a landmark is lit for a camera only where the light reaches the side of its surface that
+#: the camera sees. ``"paper"``: the paper's literal eq. (22)–(26), a free segment to the light is enough.
+LIGHTINGS = ("side", "paper")
+
+
+def check_lighting(lighting) -> str:
+    if lighting not in LIGHTINGS:
+        raise InvalidInput("lighting", f"must be 'side' or 'paper', got {lighting!r}")
+    return lighting
+
+
+def reaches_seen_side(facing: np.ndarray) -> np.ndarray:
+    """The side-aware rule, the one place it is decided: a light reaches the side of a landmark's surface that a
+    camera sees when ``facing = n_seen · (towards the light) ≥ 0``, with ``n_seen`` the landmark's normal turned
+    towards the camera (``n`` if ``n·(C − X) ≥ 0``, else ``−n``) and "towards the light" ``p − X`` for a spotlight
+    at p, ``−ℓ_d`` for a sun. That is: the signs of ``n·(C − X)`` and ``n·(p − X)`` (or ``−n·ℓ_d``) agree; no
+    orientation of the mesh is assumed. A light in the surface's plane (facing 0) reaches both sides, as in the
+    paper; a headlamp (a spotlight at the optical centre) always reaches the side its camera sees.
+
+    facing  : (P,) float64
+    returns : (P,) bool
+    """
+    return facing >= 0.0
+
+
+def towards_light(light: Light, points: np.ndarray) -> np.ndarray:
+    """Direction from each point towards a world-fixed light, unnormalised: ``−ℓ_d`` (broadcast) for a sun,
+    ``p − X`` for a spotlight at p. points : (L, 3) float64; returns (L, 3) or (3,) float64."""
+    if isinstance(light, Sun):
+        return -light.direction
+    return light.position - points
+
+
+def world_lit_sides(
+    lights, masks, points: np.ndarray, normals: np.ndarray | None, lighting: str = "side"
+) -> np.ndarray:
+    """⋃ P_illum of world-fixed lights for each side of each landmark's surface.
+
+    lights  : world-fixed Suns and Spotlights; masks : their (L,) bool P_illum masks (free segment, cone)
+    points  : (L, 3) float64; normals : (L, 3) float64 unit, or None (then both sides read the masks: the
+              paper's rule, the only one that can apply)
+    lighting: "side" (:func:`reaches_seen_side`) or "paper"
+    returns : (L, 2) bool: column 0 for a camera that sees the side the stored normal points to
+              (``n·(X − C) ≤ 0``), column 1 for one that sees the other side (the layout of
+              :func:`lidia_core.photometry.world_irradiance_table`)
+    """
+    out = np.zeros((points.shape[0], 2), dtype=bool)
+    for light, mask in zip(lights, masks):
+        if normals is None or lighting == "paper":
+            out |= mask[:, None]
+            continue
+        towards = np.broadcast_to(towards_light(light, points), points.shape)
+        front = np.einsum("ij,ij->i", normals, towards)
+        out[:, 0] |= mask & reaches_seen_side(front)
+        out[:, 1] |= mask & reaches_seen_side(-front)
+    return out

@@ -53,13 +53,16 @@ from lidia_core.lights import (
     Light,
     Spotlight,
     Sun,
+    check_lighting,
     check_lights,
     illumination_mask,
     lit_by_mounted_light,
     mounted_light_in_world,
     normalized_points,
     ordered_illumination_mask,
+    reaches_seen_side,
     shadow_length,
+    world_lit_sides,
 )
 from lidia_core.photometry import (
     GradedParams,
@@ -107,6 +110,9 @@ class ScoreResult:
     lidia_ids             : per pose, the (n_lidia,) int64 landmark ids of P_LIDIA, or None if not requested
     occlusion_modelled    : False when there was no mesh (no occlusion, no cast shadows)
     n_rays                : segment tests cast (occlusion plus camera-mounted lights)
+    lighting              : the lighting rule applied: "side" (the side-aware rule of
+                            :func:`lidia_core.lights.reaches_seen_side`) or "paper"; "paper" where "side" was asked
+                            for but the landmarks have no normals (a map without a mesh): no side is known
     """
 
     lidia: np.ndarray
@@ -120,6 +126,7 @@ class ScoreResult:
     perturbation: str
     occlusion_modelled: bool
     n_rays: int
+    lighting: str = "paper"
 
     def __len__(self) -> int:
         return int(self.lidia.shape[0])
@@ -190,6 +197,8 @@ class _Job:
     scene: Scene | None
     camera: Camera
     points32: np.ndarray | None
+    #: (2L,) bool: ⋃ P_illum of the world lights per landmark and side (``2l`` as stored, ``2l + 1`` flipped;
+    #: both alike under the paper's rule), :func:`lidia_core.lights.world_lit_sides`
     lit_world: np.ndarray
     mounted: tuple[Light, ...]
     shadow_len: float
@@ -218,6 +227,8 @@ class _Job:
     lamps: tuple[Light, ...] = ()
     lamp_cos: np.ndarray = field(default_factory=lambda: np.zeros(0))
     lamp_intensity: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: the lighting rule applied ("side" needs the normals)
+    lighting: str = "paper"
     #: logistic_coefficients of the graded model's two curves
     detect_curve: np.ndarray = field(default_factory=lambda: np.zeros(0))
     view_curve: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -312,14 +323,16 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     X = np.take(job.points, geo_lm, axis=0)
     v = X - np.take(centers, geo_pose, axis=0)  # X − C, pair by pair
     d2 = np.einsum("ij,ij->i", v, v)  # >= MIN_SQ_DISTANCE: _prepare_chunk dropped those at a camera centre
-    lit = np.take(job.lit_world, geo_lm)
     graded_weights = None
+    side = 2 * geo_lm
     if job.graded is not None:
         nv = np.einsum("ij,ij->i", np.take(job.normals, geo_lm, axis=0), v)  # n·(X − C) > 0: seen from behind
         back = nv > 0
         cos_view = np.abs(nv)
         cos_view /= np.sqrt(d2)
-        side = 2 * geo_lm + back
+        side += back
+    lit = np.take(job.lit_world, side)
+    if job.graded is not None:
         if not job.mounted:
             detect = np.take(job.world_detectability, side)
         else:
@@ -349,7 +362,10 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
             # stored normal turned towards the camera).
             sign = np.where(back, -1.0, 1.0)
             normal_facing = sign * facing_light(np.take(job.normals, geo_lm, axis=0), X, directions, positions)
-            pending = np.flatnonzero(~lit | (normal_facing > 0))
+            if job.lighting == "side":  # it lights nothing unless it reaches the side the camera sees
+                pending = np.flatnonzero(reaches_seen_side(normal_facing))
+            else:
+                pending = np.flatnonzero(~lit | (normal_facing > 0))
         if pending.size == 0:
             continue
         got, cast = lit_by_mounted_light(
@@ -524,19 +540,25 @@ def score(
     lights: Sequence[Light] = (),
     *,
     metric: str = "trace",
-    perturbation: str = "world",
+    perturbation: str = "camera",
     include_landmark_ids: bool = False,
     light_masks: MaskProvider | None = None,
     chunk_pairs: int = CHUNK_PAIRS,
     normals: np.ndarray | None = None,
     graded: GradedParams | None = None,
+    lighting: str = "side",
 ) -> ScoreResult:
     """Predict the localization quality of each pose under LIDIA and FIF.
 
     landmarks : the map; scene : its mesh, or None (then nothing occludes and nothing casts shadows)
     camera    : intrinsics; T_cw : (B, 4, 4) or (4, 4) float64 world-to-camera poses
     lights    : Suns and Spotlights, world-fixed or camera-mounted; no light leaves P_LIDIA empty
-    metric    : "trace" (the paper's), "logdet" or "min_eig"; perturbation : "world" (paper) or "camera"
+    metric    : "trace" (the paper's), "logdet" or "min_eig"
+    perturbation : "camera" (default: about the camera centre, independent of where the map's origin is) or
+                "world" (the paper's: the trace then grows with ‖X‖², the ranking depends on the origin)
+    lighting  : "side" (default): a light lights a landmark only on the side of its surface the camera sees
+                (:func:`lidia_core.lights.reaches_seen_side`; needs ``normals``, else the paper's rule applies
+                and ``ScoreResult.lighting`` says "paper"); "paper": eq. (22)–(26) as written
     normals   : (L, 3) float64 unit surface normals of the landmarks (from ingest): adds the graded model
                 (:mod:`lidia_core.photometry`) with ``graded`` parameters (default :class:`GradedParams`)
     chunk_pairs : the most (pose, landmark) pairs a chunk holds, one chunk per core in flight (a memory bound;
@@ -553,6 +575,7 @@ def score(
     lights = check_lights(lights)
     metric = check_metric(metric)
     perturbation = check_perturbation(perturbation)
+    lighting = check_lighting(lighting)
     if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
         raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
     world_lights = tuple(light for light in lights if light.frame == "world")
@@ -566,9 +589,8 @@ def score(
     world_masks = _world_masks(landmarks, scene, world_lights, light_masks, ordered=True)
     if order is not None and normals is not None:
         normals = normals[order]
-    lit_world = np.zeros(len(landmarks), dtype=bool)
-    for mask in world_masks:
-        lit_world |= mask
+    applied = lighting if normals is not None else "paper"
+    lit_world = world_lit_sides(world_lights, world_masks, ordered.points, normals, applied).ravel()
     table = world_irradiance_table(world_lights, world_masks, ordered.points, normals) if normals is not None else None
     points32, shadow_len, frame, eps32 = _scene_constants(ordered, scene)
     job = _Job(
@@ -600,6 +622,7 @@ def score(
         lamp_intensity=np.array([light.intensity for light in lamps], dtype=np.float64) if lamps else _EMPTY,
         detect_curve=detect_coefficients(graded) if normals is not None else _NO_CURVE,
         view_curve=view_coefficients(graded) if normals is not None else _NO_CURVE,
+        lighting=applied,
     )
     B = T.shape[0]
     parts = []  # (pose a, pose b, the chunk's results), in chunk order
@@ -659,6 +682,7 @@ def score(
         perturbation=perturbation,
         occlusion_modelled=scene is not None,
         n_rays=int(n_rays),
+        lighting=applied,
     )
 
 

@@ -22,7 +22,16 @@ from lidia_core.geometry import Camera, as_finite_array, fibonacci_sphere, look_
 from lidia_core.information import check_metric, check_perturbation, fim_metric, pair_fim, pair_trace
 from lidia_core.kernels import MIN_SQ_DISTANCE
 from lidia_core.landmarks import LandmarkMap
-from lidia_core.lights import Light, check_lights, lit_by_mounted_light, mounted_light_in_world, shadow_length
+from lidia_core.lights import (
+    Light,
+    check_lighting,
+    check_lights,
+    lit_by_mounted_light,
+    mounted_light_in_world,
+    reaches_seen_side,
+    shadow_length,
+    world_lit_sides,
+)
 from lidia_core.photometry import (
     GradedParams,
     detectability,
@@ -32,7 +41,7 @@ from lidia_core.photometry import (
     view_weight,
     world_irradiance_table,
 )
-from lidia_core.quality import MaskProvider, _world_masks, fov_mask, fov_mask_relative32, world_light_union
+from lidia_core.quality import MaskProvider, _world_masks, fov_mask_relative32, score
 from lidia_core.raycast import Scene, blas_single_threaded, thread_pool, worker_count
 
 PREDICTORS = ("lidia", "fif")
@@ -58,6 +67,9 @@ class BestViewResult:
     directions : (N, 3) float64 unit; rolls : (R,) float64 radians
     lidia, fif : (N, R) float64 qualities; graded : (N, R) or None without normals
     best       : {"lidia": ViewChoice, "fif": ViewChoice} (and "graded" with normals)
+    n_rays     : the selection's occlusion and light rays (not those of :func:`lidia_core.score` re-scoring the
+                 winners for their reported quality)
+    lighting   : the lighting rule applied ("paper" where "side" was asked for without normals)
     """
 
     position: np.ndarray
@@ -70,6 +82,7 @@ class BestViewResult:
     metric: str
     perturbation: str
     n_rays: int
+    lighting: str = "paper"
 
 
 def _may_see(directions: np.ndarray, offsets32: np.ndarray, camera: Camera) -> np.ndarray:
@@ -146,10 +159,11 @@ def best_view(
     directions=None,
     rolls=None,
     metric: str = "trace",
-    perturbation: str = "world",
+    perturbation: str = "camera",
     light_masks: MaskProvider | None = None,
     normals=None,
     graded: GradedParams | None = None,
+    lighting: str = "side",
 ) -> BestViewResult:
     """Score every lattice direction (× roll) at one position and pick the best under LIDIA and under FIF.
 
@@ -157,6 +171,9 @@ def best_view(
     directions : (N, 3) float64 to use instead of the Fibonacci lattice of ``n_directions``
     rolls      : (R,) float64 radians, default :func:`default_rolls`
     normals    : (L, 3) float64 landmark normals: adds the graded model as a third predictor
+    perturbation, lighting : as :func:`lidia_core.score` (defaults "camera" and "side")
+    Each best view's ``quality`` is :func:`lidia_core.score` of its pose, computed by it (the same rays, the
+    same sums): re-scoring the returned pose gives the same number, bit for bit.
     Ties (within a relative 1e-9 of the best) go to the orientation whose optical axis is nearest the mean
     bearing of the landmarks it counts (it centres them in the image), then to the first in lattice order
     (direction-major, then roll).
@@ -169,6 +186,7 @@ def best_view(
     lights = check_lights(lights)
     metric = check_metric(metric)
     perturbation = check_perturbation(perturbation)
+    lighting = check_lighting(lighting)
     if directions is None:
         dirs = fibonacci_sphere(n_directions)
     else:
@@ -181,6 +199,7 @@ def best_view(
     if roll_list.shape[0] == 0:
         raise InvalidInput("rolls", "need at least one roll")
     normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
+    applied = lighting if normals is not None else "paper"
 
     points = landmarks.points
     v = points - C
@@ -192,7 +211,14 @@ def best_view(
         n_rays += int(idx.size)
     g = np.flatnonzero(candidate)
     Xg = points[g]
-    lit_g = world_light_union(landmarks, scene, lights, light_masks)[g]
+    world = [li for li in lights if li.frame == "world"]
+    masks_g = [mask[g] for mask in _world_masks(landmarks, scene, world, light_masks)]
+    # At one position each landmark shows the camera one side of its surface: the lights that reach that side.
+    lit_sides = world_lit_sides(world, masks_g, Xg, None if normals is None else normals[g], applied)
+    seen_back = np.zeros(g.size, dtype=np.intp)
+    if normals is not None:
+        seen_back = (np.einsum("ij,ij->i", normals[g], Xg - C) > 0).astype(np.intp)
+    lit_g = lit_sides[np.arange(g.size), seen_back]
     mounted = tuple(light for light in lights if light.frame == "camera")
     if metric == "trace":
         info = pair_trace(Xg, C, landmarks.sigma, perturbation)[:, None]
@@ -210,8 +236,6 @@ def best_view(
         back = nv > 0
         view_g = view_weight(np.abs(nv) / np.linalg.norm(offsets, axis=1), graded)
         n_face = np.where(back[:, None], -n_g, n_g)  # normals turned towards the camera
-        world = [li for li in lights if li.frame == "world"]
-        masks_g = [mask[g] for mask in _world_masks(landmarks, scene, world, light_masks)]
         table = world_irradiance_table(world, masks_g, Xg, n_g)
         e_world = table[np.arange(g.size), back.astype(np.intp)]
 
@@ -225,11 +249,14 @@ def best_view(
         for light in mounted:
             directions, positions = mounted_light_in_world(light, T)
             o_idx, l_idx = np.nonzero(mask if want_graded else mask & ~lit)
-            if want_graded:
+            if want_graded or (use_graded and applied == "side"):
                 normal_facing = facing_light(
                     n_face[l_idx], Xg[l_idx], directions[o_idx], None if positions is None else positions[o_idx]
                 )
-                keep = np.flatnonzero(~lit[o_idx, l_idx] | (normal_facing > 0))
+                if applied == "side":  # it lights nothing unless it reaches the side the camera sees
+                    keep = np.flatnonzero(reaches_seen_side(normal_facing))
+                else:
+                    keep = np.flatnonzero(~lit[o_idx, l_idx] | (normal_facing > 0))
                 o_idx, l_idx, normal_facing = o_idx[keep], l_idx[keep], normal_facing[keep]
             if o_idx.size == 0:
                 continue
@@ -302,20 +329,19 @@ def best_view(
         "graded": lambda T, mask: (in_view(T, mask, True)[1] > 0, 0),
     }
     best = {}
+    rescored: dict[int, object] = {}
     for name, q in (("lidia", lidia_q), ("fif", fif_q), ("graded", graded_q)):
         if q is None:
             continue
         k = _tie_break(q, T_all, offsets32, camera, counted[name])
-        # Report the winner's quality from the exact float64 field-of-view test, as score() would.
-        T = T_all[k : k + 1]
-        mask = fov_mask(Xg, T, camera)
-        if name == "lidia":
-            mask = in_view(T, mask, False)[0]
-        if name == "graded":
-            exact = in_view(T, mask, True)[1] @ info
-        else:
-            exact = mask.astype(np.float64) @ info
-        quality = float(exact[0, 0]) if metric == "trace" else float(to_metric(exact)[0])
+        # Report the winner's quality as score() gives it for that pose alone: one implementation of the rays and
+        # the sums, so a user who re-scores the returned pose reads the same number.
+        if k not in rescored:
+            rescored[k] = score(
+                landmarks, scene, camera, T_all[k : k + 1], lights, metric=metric, perturbation=perturbation,
+                light_masks=light_masks, normals=normals, graded=graded, lighting=lighting,
+            )  # fmt: skip
+        quality = float(getattr(rescored[k], name)[0])
         best[name] = ViewChoice(
             T_cw=T_all[k],
             direction=dirs[k // roll_list.shape[0]],
@@ -335,4 +361,5 @@ def best_view(
         metric=metric,
         perturbation=perturbation,
         n_rays=n_rays,
+        lighting=applied,
     )

@@ -30,7 +30,8 @@ def camera_at(beta: float, distance: float = 5.0):
 def graded_of(floor, square_camera, lights, beta, points=((0.0, 0.0, 0.0),), params=PARAMS):
     landmarks = lm(points)
     normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
-    return score(landmarks, floor, square_camera, camera_at(beta), lights, normals=normals, graded=params)
+    return score(landmarks, floor, square_camera, camera_at(beta), lights, normals=normals, graded=params,
+                 perturbation="world")
 
 
 @pytest.mark.parametrize(("alpha", "beta"), [(0.0, 0.0), (0.5, 0.3), (1.0, 0.9), (1.3, 0.2), (0.2, 1.35)])

@@ -41,7 +41,8 @@ def brute_force(landmarks: LandmarkMap, scene, camera: Camera, T_cw, lit_world: 
 def test_score_wall_hides_what_is_behind_it(wall_scene, square_camera):
     points = np.array([[-1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.0, 0.5, 0.5]])
     T = look_at_T_cw([[-5.0, 0.0, 0.0]], [1.0, 0.0, 0.0])
-    result = score(lm(points), wall_scene, square_camera, T, [Sun((1.0, 0.0, 0.0))], include_landmark_ids=True)
+    result = score(lm(points), wall_scene, square_camera, T, [Sun((1.0, 0.0, 0.0))], include_landmark_ids=True,
+                   perturbation="world")
     assert (result.n_fov[0], result.n_geo[0]) == (3, 1)
     assert result.lidia_ids[0].tolist() == [0]
     expected = pair_trace(points[:1], camera_centers(T)[0], 1.0).sum()
@@ -116,7 +117,7 @@ def test_score_matches_per_landmark_brute_force(box_world):
 
     lit = illumination_mask(landmarks, scene, sun)
     assert 0 < lit.sum() < len(landmarks)
-    result = score(landmarks, scene, camera, T, [sun], include_landmark_ids=True)
+    result = score(landmarks, scene, camera, T, [sun], include_landmark_ids=True, perturbation="world")
     for b, (n_fov, n_geo, n_lidia, fif, lidia, lit_set) in enumerate(brute_force(landmarks, scene, camera, T, lit)):
         assert (result.n_fov[b], result.n_geo[b], result.n_lidia[b]) == (n_fov, n_geo, n_lidia)
         assert result.fif[b] == pytest.approx(fif, rel=1e-10)
@@ -299,7 +300,8 @@ def test_bad_map_raises_invalid_input_naming_the_field(make, field):
 def test_score_landmark_at_the_optical_centre_is_dropped_with_a_mesh(wall_scene, square_camera):
     T = look_at_T_cw([[-5.0, 0.0, 0.0]], [1.0, 0.0, 0.0])
     points = np.array([[-5.0, 0.0, 0.0], [-1.0, 0.2, 0.0], [-1.0, -0.2, 0.1]])
-    result = score(lm(points), wall_scene, square_camera, T, [Sun((1.0, 0.0, 0.0))], include_landmark_ids=True)
+    result = score(lm(points), wall_scene, square_camera, T, [Sun((1.0, 0.0, 0.0))], include_landmark_ids=True,
+                   perturbation="world")
     assert (result.n_fov[0], result.n_geo[0], result.n_lidia[0]) == (2, 2, 2)
     assert result.lidia_ids[0].tolist() == [1, 2]
     assert np.isfinite(result.fif[0])
