@@ -32,7 +32,8 @@ import numpy as np
 from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, as_finite_array, look_at_T_cw
 from lidia_core.landmarks import LandmarkMap
-from lidia_core.lights import Light, check_lights, illumination_cache_key, illumination_mask
+from lidia_core.information import check_perturbation
+from lidia_core.lights import Light, check_lighting, check_lights, illumination_cache_key, illumination_mask
 from lidia_core.quality import score
 from lidia_core.raycast import Scene
 
@@ -86,14 +87,18 @@ def _check_iterations(iterations) -> int:
 class _Quality:
     """Quality of poses under one model, with the world-fixed lights' masks computed once."""
 
-    def __init__(self, landmarks, scene, camera, lights, model, metric, normals=None):
+    def __init__(self, landmarks, scene, camera, lights, model, metric, normals=None, perturbation="camera",
+                 lighting="side"):  # fmt: skip
         self.args = (landmarks, scene, camera)
         self.lights = check_lights(lights)
         self.model = _check_model(model)
         self.metric = metric
+        self.perturbation = check_perturbation(perturbation)
+        self.lighting = check_lighting(lighting)
         if self.model == "graded" and normals is None:
             raise InvalidInput("model", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
-        self.normals = normals if self.model == "graded" else None
+        # The side-aware rule needs the normals whatever the model; the graded model needs them to exist.
+        self.normals = normals if (self.model == "graded" or self.lighting == "side") and scene is not None else None
         masks = {illumination_cache_key(landmarks, scene, li): illumination_mask(landmarks, scene, li)
                  for li in self.lights if li.frame == "world"}  # fmt: skip
         self.masks = lambda light: masks[illumination_cache_key(landmarks, scene, light)]
@@ -101,7 +106,8 @@ class _Quality:
 
     def __call__(self, T_cw: np.ndarray) -> np.ndarray:
         self.calls += 1
-        r = score(*self.args, T_cw, self.lights, metric=self.metric, light_masks=self.masks, normals=self.normals)
+        r = score(*self.args, T_cw, self.lights, metric=self.metric, light_masks=self.masks, normals=self.normals,
+                  perturbation=self.perturbation, lighting=self.lighting)  # fmt: skip
         q = {"lidia": r.lidia, "fif": r.fif, "graded": r.graded}[self.model]
         return np.where(np.isfinite(q), q, 0.0)
 
@@ -247,12 +253,15 @@ def _slerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
 def plan_on_sphere(
     landmarks: LandmarkMap, scene: Scene | None, camera: Camera, lights: list[Light], center, radius: float,
     start, goal, *, model: str = "lidia", metric: str = "trace", iterations: int = 500, step: float = 0.15,
-    epsilon: float = 1e-3, seed: int = 0, normals=None,
+    epsilon: float = 1e-3, seed: int = 0, normals=None, perturbation: str = "camera", lighting: str = "side",
 ) -> PlanResult:  # fmt: skip
     """RRT* over camera positions on the sphere (``center (3,)``, ``radius`` m), each pose looking at the centre.
 
     start, goal : (3,) positions (projected onto the sphere) or directions from the centre
     step        : largest geodesic step, radians; goal reached within one step
+    normals     : (L, 3) float64 landmark normals: needed by ``model="graded"`` and by the side-aware lighting
+    perturbation, lighting : as :func:`lidia_core.score` (defaults "camera" and "side"; without normals the
+                  paper's lighting rule applies)
     """
     t0 = time.perf_counter()
     center = as_finite_array(center, "center", (3,))
@@ -263,7 +272,7 @@ def plan_on_sphere(
         raise InvalidInput("step", f"must lie in (0, π] radians, got {step!r}")
     s = _on_sphere(start, center, "start")
     g = _on_sphere(goal, center, "goal")
-    q = _Quality(landmarks, scene, camera, lights, model, metric, normals)
+    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, perturbation, lighting)
     rng = np.random.default_rng(seed)
 
     def poses(states):
@@ -314,6 +323,7 @@ def plan_in_box(
     *, model: str = "lidia", metric: str = "trace", orientation: str = "target", target=None, n_directions: int = 200,
     robot_radius: float = 0.0, quality_floor: float | None = None, floor_spacing: float | None = None,
     iterations: int = 500, step: float = 1.0, epsilon: float = 1e-3, seed: int = 0, normals=None,
+    perturbation: str = "camera", lighting: str = "side",
 ) -> PlanResult:  # fmt: skip
     """RRT* over positions in the box ``[box_min, box_max]`` avoiding the mesh.
 
@@ -343,7 +353,7 @@ def plan_in_box(
     iterations = _check_iterations(iterations)
     if not (isinstance(step, (int, float)) and np.isfinite(step) and step > 0):
         raise InvalidInput("step", f"must be a positive number of metres, got {step!r}")
-    q = _Quality(landmarks, scene, camera, lights, model, metric, normals)
+    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, perturbation, lighting)
     rng = np.random.default_rng(seed)
     spacing = floor_spacing or step / 4.0
     views: dict[bytes, np.ndarray] = {}
@@ -354,7 +364,8 @@ def plan_in_box(
         key = p.tobytes()
         if key not in views:
             v = best_view(landmarks, scene, camera, p, q.lights, n_directions=n_directions, metric=metric,
-                          light_masks=q.masks, normals=q.normals)  # fmt: skip
+                          light_masks=q.masks, normals=q.normals, perturbation=q.perturbation,
+                          lighting=q.lighting)  # fmt: skip
             views[key] = v.best[model].T_cw
         return views[key]
 
