@@ -44,7 +44,7 @@ def correlations(results: dict, stored, params: GradedParams) -> dict[str, float
         rows = [f for f in results["fidelity"] if f["range"] == range_name]
         predicted = [
             score(stored.landmarks, stored.scene, stored.camera, np.array(f["T_cw"])[None], [Sun(DEFAULT_SUNS[f["sun"]])],
-                  normals=stored.normals, graded=params).graded[0]
+                  normals=stored.normals, graded=params, perturbation="world").graded[0]
             for f in rows
         ]  # fmt: skip
         out[range_name] = float(spearmanr(predicted, [f["q_inlier"] for f in rows]).statistic)

@@ -96,6 +96,12 @@ StoreOption = Annotated[
     Path | None, typer.Option("--store", help="Map store root (default $LIDIA_STORE or the user data dir).")
 ]
 JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON document on stdout.")]
+PerturbationOption = Annotated[
+    str, typer.Option(help="camera (default: independent of the map's origin) or world (the paper's).")
+]
+LightingOption = Annotated[
+    str, typer.Option(help="side (default: a light reaches one side of a surface) or paper (eq. 22-26 as written).")
+]
 
 
 def read_lights_file(path: Path) -> list:
@@ -164,21 +170,23 @@ def demo(
         int, typer.Option(min=1, max=200000, help="Fibonacci directions for the best view.")
     ] = 1000,
     metric: Annotated[str, typer.Option(help="trace (the paper's), logdet or min_eig.")] = "trace",
+    perturbation: PerturbationOption = "camera",
+    lighting: LightingOption = "side",
 ) -> None:
     """Score a ring of poses around the built-in spacecraft under several suns; pick the best view at one spot."""
     from lidia_core import best_view, score
-    from lidia_core.demo import demo_ring, demo_scene, demo_suns
+    from lidia_core.demo import demo_map, demo_ring, demo_suns
     from lidia_core.geometry import camera_centers
 
-    scene = demo_scene()
+    scene = demo_map()  # with the landmarks' normals: the side-aware rule applies
     T_cw = demo_ring(n_poses)
     position = camera_centers(T_cw[:1])[0]
+    options = {"metric": metric, "perturbation": perturbation, "lighting": lighting, "normals": scene.normals}
     rows = []
     for name, sun in demo_suns().items():
-        result = score(scene.landmarks, scene.scene, scene.camera, T_cw, [sun], metric=metric)
-        view = best_view(
-            scene.landmarks, scene.scene, scene.camera, position, [sun], n_directions=n_directions, metric=metric
-        )
+        result = score(scene.landmarks, scene.scene, scene.camera, T_cw, [sun], **options)
+        view = best_view(scene.landmarks, scene.scene, scene.camera, position, [sun], n_directions=n_directions,
+                         **options)  # fmt: skip
         rows.append(
             {
                 "sun": name,
@@ -209,6 +217,8 @@ def demo(
         "n_faces": scene.scene.n_faces,
         "camera": scene.camera.to_dict(),
         "metric": metric,
+        "perturbation": perturbation,
+        "lighting": lighting,
         "n_poses": n_poses,
         "best_view_position": position.tolist(),
         "n_directions": n_directions,
@@ -227,7 +237,8 @@ def _print_demo(doc: dict) -> None:
     console = Console()
     console.print(
         f"Demo spacecraft: {doc['n_landmarks']} landmarks, {doc['n_faces']} faces; "
-        f"{doc['n_poses']} poses on a ring looking at its centre; metric {doc['metric']}."
+        f"{doc['n_poses']} poses on a ring looking at its centre; metric {doc['metric']}, perturbation "
+        f"{doc['perturbation']}, lighting {doc['lighting']}."
     )
     ring = Table(title="Ring of poses: mean over poses, per sun")
     for col in ("sun", "LIDIA", "FIF", "LIDIA/FIF", "|P_FoV|", "|P_geo|", "|P_LIDIA|"):
@@ -472,7 +483,12 @@ def score_cmd(
         Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}); default: the poses file\'s.')
     ] = None,  # fmt: skip
     metric: Annotated[str | None, typer.Option(help="trace, logdet or min_eig.")] = None,
-    perturbation: Annotated[str | None, typer.Option(help="world (the paper's) or camera.")] = None,
+    perturbation: Annotated[
+        str | None, typer.Option(help="camera (default: independent of the map's origin) or world (the paper's).")
+    ] = None,
+    lighting: Annotated[
+        str | None, typer.Option(help="side (default: lights reach one side of a surface) or paper.")
+    ] = None,
     camera_frame: Annotated[
         str | None, typer.Option("--camera-frame", help="optical or body (CSV / NPZ poses).")
     ] = None,
@@ -489,7 +505,7 @@ def score_cmd(
     request_doc = read_poses_file(poses, camera_frame)
     if lights is not None:
         request_doc["lights"] = read_lights_file(lights)
-    for key, value in (("metric", metric), ("perturbation", perturbation)):
+    for key, value in (("metric", metric), ("perturbation", perturbation), ("lighting", lighting)):
         if value is not None:
             request_doc[key] = value
     if include_landmark_ids:
@@ -554,7 +570,8 @@ def best_view_cmd(
     lights: Annotated[Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}).')] = None,
     directions: Annotated[int, typer.Option("--directions", min=1, max=1_000_000, help="Fibonacci directions.")] = 1000,
     metric: Annotated[str, typer.Option(help="trace, logdet or min_eig.")] = "trace",
-    perturbation: Annotated[str, typer.Option(help="world or camera.")] = "world",
+    perturbation: PerturbationOption = "camera",
+    lighting: LightingOption = "side",
     store: StoreOption = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -569,7 +586,8 @@ def best_view_cmd(
     if len(xyz) != 3:
         raise InvalidInput("--position", f"expected three numbers X,Y,Z, got {len(xyz)}")
     doc = {"position": dict(zip("xyz", xyz)), "lights": read_lights_file(lights) if lights else [],
-           "n_directions": directions, "metric": metric, "perturbation": perturbation}  # fmt: skip
+           "n_directions": directions, "metric": metric, "perturbation": perturbation,
+           "lighting": lighting}  # fmt: skip
     request = parse_model(BestViewRequest, doc, "best-view")
     response = best_view_request(open_map(name, store), request)
     if as_json:
@@ -680,6 +698,8 @@ def plan_cmd(
         float | None, typer.Option("--quality-floor", help="Box mode: least quality of every pose.")
     ] = None,  # fmt: skip
     model: Annotated[str, typer.Option(help="lidia, fif or graded.")] = "lidia",
+    perturbation: PerturbationOption = "camera",
+    lighting: LightingOption = "side",
     iterations: Annotated[int, typer.Option(min=1, max=20000)] = 500,
     seed: Annotated[int, typer.Option()] = 0,
     plot: Annotated[
@@ -704,7 +724,8 @@ def plan_cmd(
     r = radius if radius is not None else 0.9 * diag
     c_arr = np.array([c["x"], c["y"], c["z"]])
     doc = {
-        "mode": mode, "model": model, "iterations": iterations, "seed": seed,
+        "mode": mode, "model": model, "iterations": iterations, "seed": seed, "perturbation": perturbation,
+        "lighting": lighting,
         "lights": read_lights_file(lights) if lights else [],
         "start": _xyz_option(start, "--start") if start else dict(zip("xyz", (c_arr + [0, r, 0]).tolist())),
         "goal": _xyz_option(goal, "--goal") if goal else dict(zip("xyz", (c_arr - [0, r, 0]).tolist())),

@@ -329,18 +329,24 @@ def check_lighting(lighting) -> str:
     return lighting
 
 
-def reaches_seen_side(facing: np.ndarray) -> np.ndarray:
+#: A light within this cosine of a surface's plane counts as in the plane (it grazes, and reaches both sides):
+#: normals and directions carry rounding, and a sun parallel to a face gives ``n·ℓ`` of ±1e-17.
+GRAZING_COS = 1e-12
+
+
+def reaches_seen_side(facing: np.ndarray, reach=1.0) -> np.ndarray:
     """The side-aware rule, the one place it is decided: a light reaches the side of a landmark's surface that a
     camera sees when ``facing = n_seen · (towards the light) ≥ 0``, with ``n_seen`` the landmark's normal turned
     towards the camera (``n`` if ``n·(C − X) ≥ 0``, else ``−n``) and "towards the light" ``p − X`` for a spotlight
     at p, ``−ℓ_d`` for a sun. That is: the signs of ``n·(C − X)`` and ``n·(p − X)`` (or ``−n·ℓ_d``) agree; no
-    orientation of the mesh is assumed. A light in the surface's plane (facing 0) reaches both sides, as in the
-    paper; a headlamp (a spotlight at the optical centre) always reaches the side its camera sees.
+    orientation of the mesh is assumed. A light in the surface's plane (within :data:`GRAZING_COS`) reaches both
+    sides, as in the paper; a headlamp (a spotlight at the optical centre) always reaches the side its camera sees.
 
     facing  : (P,) float64
+    reach   : (P,) float64 or a number, the length of "towards the light" (1 for a sun's unit direction)
     returns : (P,) bool
     """
-    return facing >= 0.0
+    return facing >= -GRAZING_COS * reach
 
 
 def towards_light(light: Light, points: np.ndarray) -> np.ndarray:
@@ -371,6 +377,7 @@ def world_lit_sides(
             continue
         towards = np.broadcast_to(towards_light(light, points), points.shape)
         front = np.einsum("ij,ij->i", normals, towards)
-        out[:, 0] |= mask & reaches_seen_side(front)
-        out[:, 1] |= mask & reaches_seen_side(-front)
+        reach = 1.0 if isinstance(light, Sun) else np.sqrt(np.einsum("ij,ij->i", towards, towards))
+        out[:, 0] |= mask & reaches_seen_side(front, reach)
+        out[:, 1] |= mask & reaches_seen_side(-front, reach)
     return out

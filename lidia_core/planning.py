@@ -31,8 +31,8 @@ import numpy as np
 
 from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, as_finite_array, look_at_T_cw
-from lidia_core.landmarks import LandmarkMap
 from lidia_core.information import check_perturbation
+from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import Light, check_lighting, check_lights, illumination_cache_key, illumination_mask
 from lidia_core.quality import score
 from lidia_core.raycast import Scene

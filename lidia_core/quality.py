@@ -363,7 +363,8 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
             sign = np.where(back, -1.0, 1.0)
             normal_facing = sign * facing_light(np.take(job.normals, geo_lm, axis=0), X, directions, positions)
             if job.lighting == "side":  # it lights nothing unless it reaches the side the camera sees
-                pending = np.flatnonzero(reaches_seen_side(normal_facing))
+                reach = 1.0 if positions is None else np.linalg.norm(positions - X, axis=1)
+                pending = np.flatnonzero(reaches_seen_side(normal_facing, reach))
             else:
                 pending = np.flatnonzero(~lit | (normal_facing > 0))
         if pending.size == 0:

@@ -254,7 +254,8 @@ def best_view(
                     n_face[l_idx], Xg[l_idx], directions[o_idx], None if positions is None else positions[o_idx]
                 )
                 if applied == "side":  # it lights nothing unless it reaches the side the camera sees
-                    keep = np.flatnonzero(reaches_seen_side(normal_facing))
+                    reach = 1.0 if positions is None else np.linalg.norm(positions[o_idx] - Xg[l_idx], axis=1)
+                    keep = np.flatnonzero(reaches_seen_side(normal_facing, reach))
                 else:
                     keep = np.flatnonzero(~lit[o_idx, l_idx] | (normal_facing > 0))
                 o_idx, l_idx, normal_facing = o_idx[keep], l_idx[keep], normal_facing[keep]

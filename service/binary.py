@@ -7,7 +7,8 @@ Request, encoding ``application/octet-stream;lidia.PoseBatch.f64le.v1``::
 
 The header holds ``layout`` (``"T_cw"``: 16 numbers row-major; ``"q_cw_t_cw"``: qw qx qy qz tx ty tz;
 ``"ros"``: x y z qx qy qz qw, the camera's pose in the map), ``n`` (B), and the request's other fields:
-``lights``, ``camera_frame``, ``metric``, ``perturbation``. Landmark ids are not available in this form.
+``lights``, ``camera_frame``, ``metric``, ``perturbation`` (default ``"camera"``), ``lighting`` (default
+``"side"``). Landmark ids are not available in this form.
 
 Response, encoding ``application/octet-stream;lidia.QualityBatch.f64le.v1``: the same framing with magic
 ``b"LQB1"``, a header with ``map_id``, ``map_checksum``, ``occlusion_modelled``, ``options``, ``camera_frame``,
@@ -25,7 +26,16 @@ from pydantic import Field
 
 from lidia_core import InvalidInput, ScoreResult
 from lidia_core.errors import TooLarge
-from lidia_service.schemas import POSE_LAYOUTS, CameraFrame, LightSpec, Metric, Options, Perturbation, Strict
+from lidia_service.schemas import (
+    POSE_LAYOUTS,
+    CameraFrame,
+    Lighting,
+    LightSpec,
+    Metric,
+    Options,
+    Perturbation,
+    Strict,
+)
 
 POSE_BATCH_ENCODING = "application/octet-stream;lidia.PoseBatch.f64le.v1"
 QUALITY_BATCH_ENCODING = "application/octet-stream;lidia.QualityBatch.f64le.v1"
@@ -39,7 +49,8 @@ class PoseBatchHeader(Strict):
     lights: list[LightSpec] = []
     camera_frame: CameraFrame = "optical"
     metric: Metric = "trace"
-    perturbation: Perturbation = "world"
+    perturbation: Perturbation = "camera"
+    lighting: Lighting = "side"
 
 
 def _frame(magic: bytes, header: dict, values: np.ndarray) -> bytes:
@@ -93,7 +104,8 @@ def encode_quality_batch(map_id: str, checksum: str, result: ScoreResult, option
         names.append("graded")
     table = np.stack(columns, axis=1).astype(np.float64)
     header = {"map_id": map_id, "map_checksum": checksum, "occlusion_modelled": result.occlusion_modelled,
-              "options": options.model_dump(), "camera_frame": camera_frame, "n": len(result), "columns": names}  # fmt: skip
+              "options": options.model_dump(), "camera_frame": camera_frame, "n": len(result), "columns": names,
+              "lighting_applied": result.lighting}  # fmt: skip
     return _frame(b"LQB1", header, table)
 
 

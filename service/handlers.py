@@ -43,7 +43,7 @@ def score_arrays(
         stored.landmarks, stored.scene, stored.camera, T_cw, lights_from_specs(light_specs),
         metric=options.metric, perturbation=options.perturbation,
         include_landmark_ids=options.include_landmark_ids, light_masks=light_masks,
-        normals=stored.normals if stored.scene is not None else None,
+        normals=stored.normals if stored.scene is not None else None, lighting=options.lighting,
     )  # fmt: skip
 
 
@@ -70,13 +70,14 @@ def quality_response(stored: StoredMap, result: ScoreResult, options: Options, c
         occlusion_modelled=result.occlusion_modelled,
         options=options,
         camera_frame=camera_frame,
+        lighting_applied=result.lighting,
         results=results,
     )
 
 
 def request_options(request) -> Options:
     return Options(metric=request.metric, perturbation=request.perturbation,
-                   include_landmark_ids=request.include_landmark_ids)  # fmt: skip
+                   include_landmark_ids=request.include_landmark_ids, lighting=request.lighting)  # fmt: skip
 
 
 def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskProvider = None) -> QualityResponse:
@@ -97,7 +98,7 @@ def best_view_request(
         stored.landmarks, stored.scene, stored.camera, [p.x, p.y, p.z], lights_from_specs(request.lights),
         n_directions=request.n_directions, rolls=rolls, metric=request.metric,
         perturbation=request.perturbation, light_masks=light_masks,
-        normals=stored.normals if stored.scene is not None else None,
+        normals=stored.normals if stored.scene is not None else None, lighting=request.lighting,
     )  # fmt: skip
     best = {
         name: ViewChoiceOut(
@@ -114,6 +115,7 @@ def best_view_request(
         occlusion_modelled=stored.scene is not None,
         metric=request.metric,
         perturbation=request.perturbation,
+        lighting_applied=view.lighting,
         n_directions=int(view.directions.shape[0]),
         n_orientations=int(view.lidia.size),
         best=best,
@@ -131,7 +133,8 @@ def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
     lights = lights_from_specs(request.lights)
     common = {"model": request.model, "metric": request.metric, "iterations": request.iterations,
               "epsilon": request.epsilon, "seed": request.seed,
-              "normals": stored.normals if request.model == "graded" else None}  # fmt: skip
+              "normals": stored.normals if stored.scene is not None else None,
+              "perturbation": request.perturbation, "lighting": request.lighting}  # fmt: skip
     args = (stored.landmarks, stored.scene, stored.camera, lights)
     if request.mode == "sphere":
         result = plan_on_sphere(*args, _xyz(request.sphere.center), request.sphere.radius, _xyz(request.start),

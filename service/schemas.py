@@ -116,13 +116,24 @@ class SpotLight(Strict):
 LightSpec = Annotated[SunLight | SpotLight, Field(discriminator="type")]
 Metric = Literal["trace", "logdet", "min_eig"]
 Perturbation = Literal["world", "camera"]
+Lighting = Literal["side", "paper"]
+PERTURBATION_HELP = (
+    "camera (default): the FIM about the camera centre, independent of where the map's origin is; "
+    "world: the paper's, whose trace grows with |X|^2"
+)
+LIGHTING_HELP = (
+    "side (default): a light lights a landmark only where it reaches the side of its surface the camera sees; "
+    "paper: the paper's eq. (22)-(26), a free segment to the light is enough. Maps without normals (no mesh) "
+    "can only apply the paper's rule"
+)
 CameraFrame = Literal["optical", "body"]
 
 
 class Options(Strict):
     metric: Metric = "trace"
-    perturbation: Perturbation = "world"
+    perturbation: Perturbation = Field(default="camera", description=PERTURBATION_HELP)
     include_landmark_ids: bool = False
+    lighting: Lighting = Field(default="side", description=LIGHTING_HELP)
 
 
 class PosesFile(Strict):
@@ -143,8 +154,9 @@ class QualityRequest(Strict):
     lights: list[LightSpec] = []
     camera_frame: CameraFrame = "optical"
     metric: Metric = "trace"
-    perturbation: Perturbation = "world"
+    perturbation: Perturbation = Field(default="camera", description=PERTURBATION_HELP)
     include_landmark_ids: bool = False
+    lighting: Lighting = Field(default="side", description=LIGHTING_HELP)
 
 
 class PoseQuality(BaseModel):
@@ -165,6 +177,9 @@ class QualityResponse(BaseModel):
     occlusion_modelled: bool = Field(description="False for a map without a mesh: no occlusion, no cast shadows")
     options: Options
     camera_frame: CameraFrame
+    lighting_applied: Lighting = Field(
+        default="side", description="the lighting rule used: 'paper' where 'side' was asked for on a map without normals"
+    )
     results: list[PoseQuality]
 
 
@@ -303,7 +318,8 @@ class BestViewRequest(Strict):
         | None
     ) = Field(default=None, description="rolls tried per direction; default 0 (square image) or 0, 45, 90, 135")
     metric: Metric = "trace"
-    perturbation: Perturbation = "world"
+    perturbation: Perturbation = Field(default="camera", description=PERTURBATION_HELP)
+    lighting: Lighting = Field(default="side", description=LIGHTING_HELP)
 
 
 class ViewChoiceOut(BaseModel):
@@ -322,6 +338,9 @@ class BestViewResponse(BaseModel):
     occlusion_modelled: bool
     metric: Metric
     perturbation: Perturbation
+    lighting_applied: Lighting = Field(
+        default="side", description="the lighting rule used: 'paper' where 'side' was asked for on a map without normals"
+    )
     n_directions: int
     n_orientations: int
     best: dict[str, ViewChoiceOut]
@@ -383,6 +402,8 @@ class PlanRequest(Strict):
     step_m: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1.0
     epsilon: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1e-3
     metric: Metric = "trace"
+    perturbation: Perturbation = Field(default="camera", description=PERTURBATION_HELP)
+    lighting: Lighting = Field(default="side", description=LIGHTING_HELP)
     seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
 
     @model_validator(mode="after")

@@ -165,7 +165,7 @@ class ZenohService:
                 raise InvalidInput("encoding", f"unsupported binary format {encoding!r}; use {POSE_BATCH_ENCODING!r}")
             header, values = decode_pose_batch(query.payload.to_bytes(), self.engine.settings.max_poses)
             stored = self.engine.get_map(map_id)
-            options = Options(metric=header.metric, perturbation=header.perturbation)
+            options = Options(metric=header.metric, perturbation=header.perturbation, lighting=header.lighting)
             T_cw = T_cw_from_layout(header.layout, values, header.camera_frame)
             result = handlers.score_arrays(stored, T_cw, header.lights, options, self.engine.light_masks(stored))
             self.engine.poses.inc(len(result))

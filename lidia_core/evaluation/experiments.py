@@ -67,6 +67,12 @@ class EvalConfig:
     n_fidelity: int = 10
     n_view_positions: int = 8
     n_directions: int = 300
+    #: The paper's world-frame perturbation (eq. 14 as written), which the product's default ("camera") replaces;
+    #: the actual qualities (eq. 15) are computed with it as well, so predictions and outcomes share one measure.
+    perturbation: str = "world"
+    #: The lighting rule of the predictions: the side-aware default (the demo's bodies are closed: it changes only
+    #: landmarks the sun grazes)
+    lighting: str = "side"
 
     @classmethod
     def make(cls, quick: bool = False, seed: int = 0) -> EvalConfig:
@@ -127,8 +133,9 @@ def sample_pose(
     return T
 
 
-def _predictions(stored, T: np.ndarray, lights) -> dict:
-    r = score(stored.landmarks, stored.scene, stored.camera, T[None], lights, normals=stored.normals)
+def _predictions(stored, T: np.ndarray, lights, cfg: EvalConfig) -> dict:
+    r = score(stored.landmarks, stored.scene, stored.camera, T[None], lights, normals=stored.normals,
+              perturbation=cfg.perturbation, lighting=cfg.lighting)  # fmt: skip
     return {"lidia": float(r.lidia[0]), "fif": float(r.fif[0]), "graded": float(r.graded[0]),
             "n_geo": int(r.n_geo[0]), "n_lidia": int(r.n_lidia[0])}  # fmt: skip
 
@@ -181,7 +188,7 @@ def run(
                 loc = _localize_at(
                     es, fmap, stored, T, [sun], r_name, seed, params if r_name == "database" else close_params
                 )
-                pred = _predictions(stored, T, [sun])
+                pred = _predictions(stored, T, [sun], cfg)
                 fidelity.append({
                     "range": r_name, "sun": s_name, "T_cw": T.tolist(), **pred,
                     "q_det": quality_of(fmap.points, loc.det_idx, T), "q_match": quality_of(fmap.points, loc.match_idx, T),
@@ -206,6 +213,8 @@ def run(
                     [sun],
                     n_directions=cfg.n_directions,
                     normals=stored.normals,
+                    perturbation=cfg.perturbation,
+                    lighting=cfg.lighting,
                 )
                 row = {"range": r_name, "sun": s_name, "position": position.tolist()}
                 for k, predictor in enumerate(VIEW_PREDICTORS):

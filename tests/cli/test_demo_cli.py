@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from lidia_cli.main import EXIT_INVALID_INPUT, app
 from lidia_core import score
-from lidia_core.demo import demo_ring, demo_scene, demo_suns
+from lidia_core.demo import demo_map, demo_ring, demo_suns
 
 runner = CliRunner()
 
@@ -18,11 +18,11 @@ def test_demo_json_matches_the_core():
     result = runner.invoke(app, ["demo", "--json", "--n-poses", "6", "--n-directions", "50"])
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
-    demo = demo_scene()
+    demo = demo_map()  # the demo scores with the landmarks' normals (the side-aware lighting rule)
     suns = demo_suns()
     assert [row["sun"] for row in doc["suns"]] == list(suns)
     for row in doc["suns"]:
-        expected = score(demo.landmarks, demo.scene, demo.camera, demo_ring(6), [suns[row["sun"]]])
+        expected = score(demo.landmarks, demo.scene, demo.camera, demo_ring(6), [suns[row["sun"]]], normals=demo.normals)
         np.testing.assert_allclose(row["ring"]["lidia"], expected.lidia, rtol=1e-12)
         np.testing.assert_allclose(row["ring"]["fif"], expected.fif, rtol=1e-12)
         assert row["ring"]["n_lidia_mean"] == expected.n_lidia.mean()

@@ -40,7 +40,7 @@ def test_the_three_pose_forms_score_identically(demo):
     T = look_at_T_cw([[13.0, 3.0, 4.0], [-6.0, 11.0, -2.0]], [0.3, 0.0, 0.2])
     lights = [{"type": "sun", "direction": [-1.0, 0.2, -0.3]}]
     reference = score(demo.landmarks, demo.scene, demo.camera, T, lights_from_specs(
-        parse_model(QualityRequest, {"poses": [], "lights": lights}, "t").lights))  # fmt: skip
+        parse_model(QualityRequest, {"poses": [], "lights": lights}, "t").lights), normals=demo.normals)  # fmt: skip
     for form in range(3):
         request = parse_model(QualityRequest, {"poses": [three_forms(t)[form] for t in T], "lights": lights}, "t")
         np.testing.assert_allclose(poses_to_T_cw(request.poses), T, atol=1e-12)
