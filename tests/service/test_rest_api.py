@@ -44,11 +44,13 @@ def test_rest_health_ready_and_list(http):
 def test_rest_quality_equals_the_core(http):
     request, T = ring_request(include_landmark_ids=True, metric="logdet")
     body = http.post("/v1/maps/demo/quality", json=request).json()
-    demo = demo_scene()
+    demo = demo_map()  # the service scores with the map's normals: the side-aware lighting rule
     expected = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])], metric="logdet",
-                     include_landmark_ids=True)  # fmt: skip
+                     include_landmark_ids=True, normals=demo.normals)  # fmt: skip
     assert body["map_checksum"] == demo.landmarks.checksum and body["occlusion_modelled"] is True
-    assert body["options"] == {"metric": "logdet", "perturbation": "world", "include_landmark_ids": True}
+    assert body["options"] == {"metric": "logdet", "perturbation": "camera", "include_landmark_ids": True,
+                               "lighting": "side"}  # fmt: skip
+    assert body["lighting_applied"] == "side"
     np.testing.assert_allclose([r["lidia"] for r in body["results"]], expected.lidia, rtol=1e-12)
     np.testing.assert_allclose([r["fif"] for r in body["results"]], expected.fif, rtol=1e-12)
     assert [r["n_lidia"] for r in body["results"]] == expected.n_lidia.tolist()
@@ -246,9 +248,10 @@ def test_rest_plan_equals_the_core_and_zenoh_agrees(http, zsession):
             "goal": {"x": 1.5, "y": -14.0, "z": 0.5}, "sphere": {"center": {"x": 1.5, "y": 0.0, "z": 0.5}, "radius": 14.0},
             "iterations": 400, "seed": 2}  # fmt: skip
     rest = http.post("/v1/maps/demo/plan", json=body).json()
-    demo = demo_scene()
+    demo = demo_map()
     core = plan_on_sphere(demo.landmarks, demo.scene, demo.camera, [Sun(SUN["direction"])], [1.5, 0, 0.5], 14.0,
-                          [1.5, 14.0, 0.5], [1.5, -14.0, 0.5], iterations=400, step=np.deg2rad(8.6), seed=2)  # fmt: skip
+                          [1.5, 14.0, 0.5], [1.5, -14.0, 0.5], iterations=400, step=np.deg2rad(8.6), seed=2,
+                          normals=demo.normals)  # fmt: skip
     assert rest["found"] and core.found and rest["cost"] == pytest.approx(core.cost, rel=1e-12)
     np.testing.assert_allclose([n["T_cw"] for n in rest["nodes"]], core.T_cw, atol=1e-12)
     assert rest["tree_size"] == core.tree_size and rest["iterations"] == 400

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lidia_core import Sun, score
-from lidia_core.demo import demo_scene
+from lidia_core.demo import demo_map
 from lidia_service.binary import (
     POSE_BATCH_ENCODING,
     QUALITY_BATCH_ENCODING,
@@ -38,8 +38,8 @@ def test_zenoh_quality_json_binary_rest_and_core_agree(http, zsession):
             [[*w["pose"]["position"].values(), *(w["pose"]["orientation"][k] for k in "xyzw")] for w in wires]
         ),
     }
-    demo = demo_scene()
-    core = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])])
+    demo = demo_map()  # the service scores with the map's normals: the side-aware lighting rule
+    core = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])], normals=demo.normals)
     for layout, values in layouts.items():
         ok, payload, encoding, _ = zget(
             zsession, KEY, encode_pose_batch(layout, values, lights=[SUN]), POSE_BATCH_ENCODING
