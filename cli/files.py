@@ -131,10 +131,17 @@ def read_lights_file(path: Path) -> list:
     """The ``lights`` list of a lights file (a JSON object with ``lights``, or a bare list)."""
     doc = _json(Path(path))
     if isinstance(doc, dict) and "lights" in doc:
-        return doc["lights"]
-    if isinstance(doc, list):
-        return doc
-    raise InvalidInput(str(path), 'a lights file is a JSON object with "lights"')
+        lights = doc["lights"]
+    elif isinstance(doc, list):
+        lights = doc
+    else:
+        raise InvalidInput(str(path), 'a lights file is a JSON object with "lights"')
+    # Checked here, against the wire format and the core's lights, so that an error names this file.
+    from lidia_service.schemas import LightsFile, lights_from_specs, parse_model
+
+    specs = parse_model(LightsFile, {"lights": lights}, str(path)).lights
+    lights_from_specs(specs, f"{path}: lights")
+    return lights
 
 
 def write_results(response, path: Path, suffix: str) -> None:
@@ -148,17 +155,18 @@ def write_results(response, path: Path, suffix: str) -> None:
             ids = response.options.include_landmark_ids
             graded = any(r.graded is not None for r in results)
             writer.writerow(["index", "lidia", "fif", "n_fov", "n_geo", "n_lidia"] + (["graded"] if graded else [])
-                            + (["landmark_ids"] if ids else []))  # fmt: skip
+                            + (["landmark_ids"] if ids else []) + ["inside_mesh"])  # fmt: skip
             for i, r in enumerate(results):
                 row = [i, _num(r.lidia), _num(r.fif), r.n_fov, r.n_geo, r.n_lidia] + (
                     [_num(r.graded)] if graded else []
                 )
-                writer.writerow(row + ([" ".join(map(str, r.landmark_ids or []))] if ids else []))
+                writer.writerow(row + ([" ".join(map(str, r.landmark_ids or []))] if ids else []) + [int(r.inside_mesh)])
     elif suffix == ".npz":
         arrays = {
             "lidia": np.array([_num(r.lidia) for r in results], float),
             "fif": np.array([_num(r.fif) for r in results], float),
             **{k: np.array([getattr(r, k) for r in results], np.int64) for k in ("n_fov", "n_geo", "n_lidia")},
+            "inside_mesh": np.array([r.inside_mesh for r in results], bool),
         }
         if any(r.graded is not None for r in results):
             arrays["graded"] = np.array([_num(r.graded) for r in results], float)

@@ -560,6 +560,13 @@ def _summary(response) -> None:
     console.print(table)
     if not response.occlusion_modelled:
         console.print("note: this map has no mesh: occlusion and cast shadows are not modelled")
+    if response.lighting_applied != response.options.lighting:
+        console.print("note: this map has no normals: the paper's lighting rule applies (a light behind an open "
+                      "surface lights it)")  # fmt: skip
+    inside = [i for i, r in enumerate(response.results) if r.inside_mesh]
+    if inside:
+        console.print(f"warning: {len(inside)} poses have their camera inside a closed part of the mesh (the first "
+                      f"is pose {inside[0]}): they see only the inside of a body")  # fmt: skip
 
 
 @app.command("best-view")
@@ -748,6 +755,8 @@ def plan_cmd(
     typer.echo(f"{'found' if response.found else 'no'} path on {name!r} under {model.upper()}: {len(response.nodes)} "
                f"poses, cost {response.cost}, length {response.length_m} m, tree {response.tree_size} nodes, "
                f"{response.iterations} iterations, {response.seconds:.2f} s")  # fmt: skip
+    if response.reason:
+        typer.echo(f"why: {response.reason}", err=True)
 
 
 def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:

@@ -47,7 +47,7 @@ GOAL_BIAS = 0.05
 class PlanResult:
     """The planned path: ``T_cw (K+1, 4, 4)``, ``positions (K+1, 3)``, ``qualities (K+1,)``; its cost (eq. 31),
     length; the tree's size, the iterations run and the seconds taken. ``found`` is False when no path reached
-    the goal (then the arrays are empty and the cost is inf)."""
+    the goal (then the arrays are empty, the cost is inf and ``reason`` says why)."""
 
     found: bool
     T_cw: np.ndarray
@@ -61,6 +61,7 @@ class PlanResult:
     model: str
     epsilon: float
     history: list[tuple[int, float]] = field(default_factory=list)
+    reason: str | None = None
 
 
 def path_cost(lengths: np.ndarray, qualities: np.ndarray, epsilon: float) -> float:
@@ -272,6 +273,7 @@ def plan_on_sphere(
         raise InvalidInput("step", f"must lie in (0, π] radians, got {step!r}")
     s = _on_sphere(start, center, "start")
     g = _on_sphere(goal, center, "goal")
+    _refuse_inside(scene, {"start": center + radius * s, "goal": center + radius * g})
     q = _Quality(landmarks, scene, camera, lights, model, metric, normals, perturbation, lighting)
     rng = np.random.default_rng(seed)
 
@@ -296,6 +298,16 @@ def plan_on_sphere(
     return _result(tree, best, history, poses, lambda states: center + radius * states, iterations, t0, model, epsilon)
 
 
+def _refuse_inside(scene: Scene | None, points: dict) -> None:
+    """InvalidInput naming the first of ``points`` (name → (3,) position) inside a closed part of the mesh."""
+    if scene is None:
+        return
+    inside = scene.inside_closed(np.array(list(points.values())))
+    for name, flag in zip(points, inside):
+        if flag:
+            raise InvalidInput(name, "lies inside a closed part of the mesh: no path can leave it")
+
+
 def _on_sphere(value, center, field_name) -> np.ndarray:
     v = as_finite_array(value, field_name, (3,)) - center
     n = np.linalg.norm(v)
@@ -304,12 +316,17 @@ def _on_sphere(value, center, field_name) -> np.ndarray:
     return v / n
 
 
-def _result(tree, best, history, poses_of, positions_of, iterations, t0, model, epsilon) -> PlanResult:
-    """The recorded best path: ``best`` = (states, qualities, edge lengths) or None."""
+def _result(tree, best, history, poses_of, positions_of, iterations, t0, model, epsilon, blocked=None) -> PlanResult:
+    """The recorded best path: ``best`` = (states, qualities, edge lengths) or None; ``blocked`` counts the steps
+    refused, by cause (for the reason given when no path was found)."""
     if best is None:
         empty = np.zeros((0,))
+        refused = ", ".join(f"{n} steps refused by {cause}" for cause, n in (blocked or {}).items() if n)
+        reason = (f"no branch of the tree came within one step of the goal in {iterations} iterations "
+                  f"({tree.n} nodes{'; ' + refused if refused else ''}); more iterations, a larger step or a "
+                  f"lower quality floor may find one")  # fmt: skip
         return PlanResult(False, np.zeros((0, 4, 4)), np.zeros((0, 3)), empty, float("inf"), float("inf"), tree.n,
-                          iterations, time.perf_counter() - t0, model, epsilon, history)  # fmt: skip
+                          iterations, time.perf_counter() - t0, model, epsilon, history, reason)  # fmt: skip
     states, qualities, lengths = best
     return PlanResult(True, poses_of(states), positions_of(states), qualities, path_cost(lengths, qualities, epsilon),
                       float(lengths.sum()), tree.n, iterations, time.perf_counter() - t0, model, epsilon, history)  # fmt: skip
@@ -375,6 +392,8 @@ def plan_in_box(
         dirs = np.vstack([np.eye(3), -np.eye(3)])
         return not scene.occluded_segments(np.broadcast_to(p, (6, 3)), p + robot_radius * dirs).any()
 
+    blocked = {"the mesh": 0, "the quality floor": 0}
+
     def edge_ok(a: np.ndarray, b: np.ndarray) -> bool:
         if scene is not None:
             d = b - a
@@ -388,6 +407,7 @@ def plan_in_box(
                 offsets += [robot_radius * e1, -robot_radius * e1, robot_radius * e2, -robot_radius * e2]
             starts = np.array([a + o for o in offsets])
             if scene.occluded_segments(starts, starts + d).any() or not free_point(b):
+                blocked["the mesh"] += 1
                 return False
         if quality_floor is not None:
             n_samples = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
@@ -400,6 +420,7 @@ def plan_in_box(
                 T = np.array([Tb if t > 0.5 else Ta for t in ts])
                 T[:, :3, 3] = -np.einsum("bij,bj->bi", T[:, :3, :3], pts)
             if np.any(q(T) < quality_floor):  # the edge's poses, in one batch
+                blocked["the quality floor"] += 1
                 return False
         return True
 
@@ -414,6 +435,7 @@ def plan_in_box(
         n = np.linalg.norm(d)
         return b if n <= step else a + d * (step / n)
 
+    _refuse_inside(scene, {"start": s, "goal": g})
     if not free_point(s) or not free_point(g):
         raise InvalidInput("start" if not free_point(s) else "goal", "is within the robot's radius of the mesh")
     if quality_floor is not None:
@@ -426,4 +448,4 @@ def plan_in_box(
         epsilon, 3, step, seed + 1,
     )  # fmt: skip
     return _result(tree, best, history, lambda states: np.array([pose_at(p) for p in states]), lambda states: states.copy(),
-                   iterations, t0, model, epsilon)  # fmt: skip
+                   iterations, t0, model, epsilon, blocked)  # fmt: skip

@@ -113,6 +113,10 @@ class ScoreResult:
     lighting              : the lighting rule applied: "side" (the side-aware rule of
                             :func:`lidia_core.lights.reaches_seen_side`) or "paper"; "paper" where "side" was asked
                             for but the landmarks have no normals (a map without a mesh): no side is known
+    inside_mesh           : (B,) bool, whether each camera centre lies inside a closed part of the mesh
+                            (:meth:`lidia_core.raycast.Scene.inside_closed`): such a pose sees the inside of a
+                            body and its numbers mean nothing; all False without a mesh (None only when built
+                            by hand)
     """
 
     lidia: np.ndarray
@@ -127,6 +131,7 @@ class ScoreResult:
     occlusion_modelled: bool
     n_rays: int
     lighting: str = "paper"
+    inside_mesh: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.lidia.shape[0])
@@ -684,6 +689,7 @@ def score(
         occlusion_modelled=scene is not None,
         n_rays=int(n_rays),
         lighting=applied,
+        inside_mesh=scene.inside_closed(camera_centers(T)) if scene is not None else np.zeros(B, dtype=bool),
     )
 
 

@@ -296,6 +296,33 @@ class Scene:
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
+    @cached_property
+    def closed_parts(self) -> tuple:
+        """The closed (watertight) connected parts of the mesh, vertices merged, as ``trimesh.Trimesh``; open
+        surfaces (a ground plane, terrain, a panel without thickness) enclose nothing and are left out."""
+        import trimesh
+
+        merged = trimesh.Trimesh(self.vertices, self.faces, process=True)
+        return tuple(merged.split(only_watertight=True))
+
+    def inside_closed(self, points) -> np.ndarray:
+        """Whether each point lies inside a closed part of the mesh (:attr:`closed_parts`), by ray parity (no
+        orientation of the faces is assumed).
+
+        points  : (P, 3) float64, world
+        returns : (P,) bool
+        """
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        inside = np.zeros(points.shape[0], dtype=bool)
+        if points.shape[0] == 0:
+            return inside
+        for part in self.closed_parts:
+            lo, hi = part.bounds
+            candidate = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1) & ~inside)
+            if candidate.size:
+                inside[candidate] = part.contains(points[candidate])
+        return inside
+
     def first_hits(self, origins, directions, threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The first surface each ray hits.
 

@@ -167,7 +167,7 @@ def best_view(
 ) -> BestViewResult:
     """Score every lattice direction (× roll) at one position and pick the best under LIDIA and under FIF.
 
-    position   : (3,) float64, world
+    position   : (3,) float64, world; refused (InvalidInput) inside a closed part of the mesh
     directions : (N, 3) float64 to use instead of the Fibonacci lattice of ``n_directions``
     rolls      : (R,) float64 radians, default :func:`default_rolls`
     normals    : (L, 3) float64 landmark normals: adds the graded model as a third predictor
@@ -183,6 +183,8 @@ def best_view(
     if not isinstance(camera, Camera):
         raise InvalidInput("camera", "expected a Camera")
     C = as_finite_array(position, "position", (3,))
+    if scene is not None and scene.inside_closed(C[None])[0]:
+        raise InvalidInput("position", "lies inside a closed part of the mesh: a camera there sees only its inside")
     lights = check_lights(lights)
     metric = check_metric(metric)
     perturbation = check_perturbation(perturbation)

@@ -12,8 +12,9 @@ The header holds ``layout`` (``"T_cw"``: 16 numbers row-major; ``"q_cw_t_cw"``: 
 
 Response, encoding ``application/octet-stream;lidia.QualityBatch.f64le.v1``: the same framing with magic
 ``b"LQB1"``, a header with ``map_id``, ``map_checksum``, ``occlusion_modelled``, ``options``, ``camera_frame``,
-``n`` and ``columns`` = [lidia, fif, n_fov, n_geo, n_lidia] (and ``graded`` when the map has normals), then
-B × len(columns) float64 (−inf for a rank-deficient log-det).
+``n``, ``lighting_applied`` and ``columns`` = [lidia, fif, n_fov, n_geo, n_lidia] (and ``graded`` when the map
+has normals), then ``inside_mesh`` (1.0 where the camera centre is inside a closed part of the mesh, else 0.0),
+then B × len(columns) float64 (−inf for a rank-deficient log-det).
 """
 
 from __future__ import annotations
@@ -102,6 +103,9 @@ def encode_quality_batch(map_id: str, checksum: str, result: ScoreResult, option
     if result.graded is not None:
         columns.append(result.graded)
         names.append("graded")
+    inside = result.inside_mesh if result.inside_mesh is not None else np.zeros(len(result), dtype=bool)
+    columns.append(inside.astype(np.float64))
+    names.append("inside_mesh")
     table = np.stack(columns, axis=1).astype(np.float64)
     header = {"map_id": map_id, "map_checksum": checksum, "occlusion_modelled": result.occlusion_modelled,
               "options": options.model_dump(), "camera_frame": camera_frame, "n": len(result), "columns": names,

@@ -52,6 +52,7 @@ def quality_response(stored: StoredMap, result: ScoreResult, options: Options, c
     lidia, fif = result.lidia.tolist(), result.fif.tolist()
     graded = result.graded.tolist() if result.graded is not None else [None] * len(result)
     n_fov, n_geo, n_lidia = result.n_fov.tolist(), result.n_geo.tolist(), result.n_lidia.tolist()
+    inside = result.inside_mesh.tolist() if result.inside_mesh is not None else [False] * len(result)
     results = [
         PoseQuality(
             lidia=_finite_or_none(lidia[i]),
@@ -61,6 +62,7 @@ def quality_response(stored: StoredMap, result: ScoreResult, options: Options, c
             n_geo=n_geo[i],
             n_lidia=n_lidia[i],
             landmark_ids=ids[i].tolist() if ids[i] is not None else None,
+            inside_mesh=inside[i],
         )
         for i in range(len(result))
     ]
@@ -71,6 +73,7 @@ def quality_response(stored: StoredMap, result: ScoreResult, options: Options, c
         options=options,
         camera_frame=camera_frame,
         lighting_applied=result.lighting,
+        n_inside_mesh=int(sum(inside)),
         results=results,
     )
 
@@ -149,5 +152,5 @@ def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
     return PlanResponse(
         map_id=stored.name, map_checksum=stored.checksum, found=result.found, model=result.model,
         cost=_finite_or_none(result.cost), length_m=_finite_or_none(result.length), tree_size=result.tree_size,
-        iterations=result.iterations, seconds=round(result.seconds, 4), nodes=nodes,
+        iterations=result.iterations, seconds=round(result.seconds, 4), nodes=nodes, reason=result.reason,
     )  # fmt: skip

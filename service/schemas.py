@@ -169,6 +169,11 @@ class PoseQuality(BaseModel):
     n_geo: int
     n_lidia: int
     landmark_ids: list[int] | None = None
+    inside_mesh: bool = Field(
+        default=False,
+        description="the camera centre lies inside a closed part of the mesh: it sees only the inside of a body, "
+        "and its numbers mean nothing",
+    )
 
 
 class QualityResponse(BaseModel):
@@ -180,6 +185,7 @@ class QualityResponse(BaseModel):
     lighting_applied: Lighting = Field(
         default="side", description="the lighting rule used: 'paper' where 'side' was asked for on a map without normals"
     )
+    n_inside_mesh: int = Field(default=0, description="how many poses have their camera inside a closed part of the mesh")
     results: list[PoseQuality]
 
 
@@ -434,3 +440,4 @@ class PlanResponse(BaseModel):
     iterations: int
     seconds: float
     nodes: list[PlanNode]
+    reason: str | None = Field(default=None, description="why no path was found (null when one was)")

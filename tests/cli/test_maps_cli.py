@@ -76,7 +76,7 @@ def test_ingest_then_score_matches_the_core_on_the_same_arrays(files):
         assert lidia("score", "craft", "--poses", d / "poses.json", "--lights", d / "lights.json", "--out", out,
                      "--store", store).exit_code == 0  # fmt: skip
     csv_rows = (d / "result.csv").read_text().splitlines()
-    assert csv_rows[0] == "index,lidia,fif,n_fov,n_geo,n_lidia,graded" and len(csv_rows) == 4  # the map has normals
+    assert csv_rows[0] == "index,lidia,fif,n_fov,n_geo,n_lidia,graded,inside_mesh" and len(csv_rows) == 4  # with normals
     np.testing.assert_allclose([float(row.split(",")[1]) for row in csv_rows[1:]], expected.lidia, rtol=1e-12)
     with np.load(d / "result.npz") as z:
         np.testing.assert_allclose(z["fif"], expected.fif, rtol=1e-12)

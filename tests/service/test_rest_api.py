@@ -260,3 +260,18 @@ def test_rest_plan_equals_the_core_and_zenoh_agrees(http, zsession):
     assert ok and zen["cost"] == rest["cost"] and zen["nodes"] == rest["nodes"]
     bad = dict(body, mode="box")
     assert_problem(http.post("/v1/maps/demo/plan", json=bad), 422, "invalid-input")
+
+
+def test_rest_flags_a_camera_inside_the_mesh_and_refuses_positions_inside_it(http):
+    T = look_at_T_cw([[0.2, 0.1, 0.3], [13.0, 0.0, 3.0]], [0.0, 0.0, 0.0])  # the first inside the bus
+    body = http.post("/v1/maps/demo/quality", json={"poses": [{"T_cw": t.tolist()} for t in T]}).json()
+    assert [r["inside_mesh"] for r in body["results"]] == [True, False] and body["n_inside_mesh"] == 1
+    problem = assert_problem(
+        http.post("/v1/maps/demo/best-view", json={"position": {"x": 0.1, "y": 0.2, "z": 0.3}, "n_directions": 10}),
+        422, "invalid-input",
+    )  # fmt: skip
+    assert problem["field"] == "position"
+    plan = {"mode": "box", "start": {"x": 0.0, "y": 0.0, "z": 0.0}, "goal": {"x": 9.0, "y": 0.0, "z": 0.0},
+            "box": {"min": {"x": -10.0, "y": -10.0, "z": -10.0}, "max": {"x": 10.0, "y": 10.0, "z": 10.0}},
+            "iterations": 5}  # fmt: skip
+    assert assert_problem(http.post("/v1/maps/demo/plan", json=plan), 422, "invalid-input")["field"] == "start"

@@ -50,7 +50,9 @@ def test_zenoh_quality_json_binary_rest_and_core_agree(http, zsession):
         np.testing.assert_allclose(table[:, 0], core.lidia, rtol=1e-9)
         np.testing.assert_allclose(table[:, 1], core.fif, rtol=1e-9)
         np.testing.assert_array_equal(table[:, 2:5].astype(int), np.stack([core.n_fov, core.n_geo, core.n_lidia], 1))
-        assert header["columns"] == ["lidia", "fif", "n_fov", "n_geo", "n_lidia", "graded"]  # the demo has normals
+        # the demo has normals; the last column flags cameras inside a closed part of the mesh
+        assert header["columns"] == ["lidia", "fif", "n_fov", "n_geo", "n_lidia", "graded", "inside_mesh"]
+        assert header["lighting_applied"] == "side" and not table[:, 6].any()
         np.testing.assert_allclose(table[:, 5], [r["graded"] for r in rest["results"]], rtol=1e-9)
     np.testing.assert_allclose([r["lidia"] for r in rest["results"]], core.lidia, rtol=1e-12)
 
