@@ -332,8 +332,69 @@ def _load_trimesh(path: Path, what: str):
     return loaded
 
 
+#: Share of a float32 mesh's faces whose loss to rounding is only warned about; above it ingest refuses.
+MAX_PRECISION_LOSS = 0.5
+
+
+def _gltf_extensions(path: Path) -> set[str]:
+    """The extensions a glTF file (``.gltf`` JSON or ``.glb`` binary) declares it uses; empty when unreadable."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(20)
+            if head[:4] == b"glTF" and len(head) == 20:
+                length, kind = struct.unpack("<II", head[12:20])
+                if kind != 0x4E4F534A:  # "JSON"
+                    return set()
+                doc = json.loads(fh.read(length).decode("utf-8"))
+            else:
+                doc = json.loads((head + fh.read()).decode("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, struct.error):
+        return set()
+    if not isinstance(doc, dict):
+        return set()
+    names = [*doc.get("extensionsUsed", []), *doc.get("extensionsRequired", [])]
+    return {name for name in names if isinstance(name, str)}
+
+
+def precision_note(path: Path, vertices: np.ndarray, faces: np.ndarray) -> str | None:
+    """A note when a mesh stored in float32 loses faces to its precision (they round to slivers far from the
+    origin); InvalidInput when it loses most of them. None when the file holds float64 values or loses nothing.
+
+    vertices : (V, 3) float64 as read; faces : (F, 3) int
+    """
+    used = np.unique(np.asarray(faces).ravel())
+    v = vertices[used]
+    if v.size == 0 or not np.all(np.isfinite(v)) or not np.array_equal(v.astype(np.float32).astype(np.float64), v):
+        return None  # not float32 values (or not checkable here: clean_mesh reports it)
+    try:
+        kept = Scene(vertices, faces).n_faces
+    except InvalidInput:
+        kept = 0
+    lost = int(len(faces)) - kept
+    if lost == 0:
+        return None
+    magnitude = float(np.abs(v).max())
+    spacing = float(np.spacing(np.float32(magnitude)))
+    share = lost / max(1, len(faces))
+    # Only a loss that float32's spacing at this distance from the origin explains is blamed on precision.
+    edges = np.linalg.norm(vertices[faces[:, 1]] - vertices[faces[:, 0]], axis=1)
+    if spacing < 1e-3 * float(np.median(edges[edges > 0])) if np.any(edges > 0) else True:
+        return None
+    message = (f"the file stores float32 coordinates up to {magnitude:.3g} from its origin (a spacing of "
+               f"{spacing:.2g}): {lost} of {len(faces)} faces ({100 * share:.1f}%) round to slivers and are lost; "
+               "store it in float64 or nearer its origin")  # fmt: skip
+    if share > MAX_PRECISION_LOSS:
+        raise InvalidInput(str(path), message)
+    return f"{path}: {message}"
+
+
 def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES):
     """A triangle mesh from any format trimesh reads; multi-part scenes are flattened with their transforms.
+
+    Refused (InvalidInput naming the file): a Draco-compressed glTF (trimesh cannot decode it), non-finite
+    coordinates of vertices a face uses, and a float32 file whose precision loses most of the faces
+    (:func:`precision_note`; a smaller loss is a note in ``mesh.metadata["lidia_notes"]``, which ingest reports).
+    Vertices no face uses are left for :class:`Scene` to drop, whatever their values.
 
     returns : ``trimesh.Trimesh`` (not yet cleaned of degenerate faces: :class:`Scene` does that)
     """
@@ -342,14 +403,24 @@ def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES):
     path = check_file(path, max_file_bytes, "mesh")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise InvalidInput(str(path), f"unsupported mesh type {path.suffix!r} (use {', '.join(MESH_SUFFIXES)})")
+    if path.suffix.lower() in (".glb", ".gltf") and "KHR_draco_mesh_compression" in _gltf_extensions(path):
+        raise InvalidInput(
+            str(path),
+            "its geometry is Draco-compressed (KHR_draco_mesh_compression), which trimesh cannot decode: "
+            "decode it first (the DracoPy package reads Draco; or export the glTF again without compression)",
+        )
     loaded = _load_trimesh(path, "mesh")
     if isinstance(loaded, trimesh.Scene):
         meshes = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
         loaded = trimesh.util.concatenate(meshes) if meshes else None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise InvalidInput(str(path), "contains no triangles")
-    if not np.all(np.isfinite(loaded.vertices)):
-        raise InvalidInput(str(path), "has non-finite vertex coordinates")
+    used = np.unique(np.asarray(loaded.faces).ravel())
+    if used.size and (used.max() >= len(loaded.vertices) or not np.all(np.isfinite(loaded.vertices[used]))):
+        raise InvalidInput(str(path), "has non-finite coordinates in vertices its faces use")
+    note = precision_note(path, np.asarray(loaded.vertices, dtype=np.float64), np.asarray(loaded.faces))
+    if note is not None:
+        loaded.metadata.setdefault("lidia_notes", []).append(note)
     return loaded
 
 
@@ -397,6 +468,8 @@ def build_bundle(
     import trimesh
 
     notes = list(notes or [])
+    if mesh is not None:
+        notes += list(getattr(mesh, "metadata", {}).get("lidia_notes", []))
     points = np.asarray(points, dtype=np.float64) * options.scale
     landmarks = LandmarkMap(points, ids, options.sigma)
     scene = normals = None

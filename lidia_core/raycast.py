@@ -24,7 +24,7 @@ from functools import cached_property
 import numpy as np
 
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import as_finite_array, frozen
+from lidia_core.geometry import frozen
 
 #: Default self-occlusion tolerance, relative to the scene's bounding-box diagonal.
 SURFACE_EPSILON_REL = 1e-4
@@ -106,11 +106,17 @@ def clean_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     vertex: it blocks nothing. Vertices are kept only where a remaining face uses them, so that a stray vertex
     (unreferenced, or only on a dropped face) sets neither the scene's size nor its surface epsilon.
 
-    vertices : (V, 3) float64, finite
+    vertices : (V, 3) float64, finite where a face uses them (vertices no face uses are dropped whatever their
+               values, NaN included)
     faces    : (F, 3) int, indices into vertices
     returns  : vertices (V', 3) float64 (those used, in their order), faces (F', 3) int64 into them, F' >= 1
     """
-    vertices = as_finite_array(vertices, "mesh.vertices", (None, 3))
+    try:
+        vertices = np.asarray(vertices, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput("mesh.vertices", f"not a numeric array ({exc})") from None
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise InvalidInput("mesh.vertices", f"expected shape (N, 3), got {vertices.shape}")
     faces_raw = np.asarray(faces)
     if faces_raw.ndim != 2 or faces_raw.shape[1] != 3:
         raise InvalidInput("mesh.faces", f"expected shape (F, 3), got {faces_raw.shape}")
@@ -121,6 +127,9 @@ def clean_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
         raise InvalidInput("mesh", "the mesh is empty")
     if faces.min() < 0 or faces.max() >= vertices.shape[0]:
         raise InvalidInput("mesh.faces", "face index out of range")
+    referenced = _used_vertices(vertices.shape[0], faces, np.ones(faces.shape[0], dtype=bool))
+    if not np.all(np.isfinite(vertices[referenced])):
+        raise InvalidInput("mesh.vertices", "non-finite coordinates in vertices a face uses")
     doubled_area = _doubled_areas(vertices, faces)
     used = _used_vertices(vertices.shape[0], faces, doubled_area > 0)
     if not used.any():
