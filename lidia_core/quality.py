@@ -695,10 +695,12 @@ def score(
 
 def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
     """Compute now what :func:`score` derives from a map and its mesh on first use (the map's spatial order and
-    ordered copy, its points in the mesh's float32 frame, the shadow length), and build the mesh's Embree scene:
+    ordered copy, its points in the mesh's float32 frame, the shadow length), and build the mesh's Embree scene
+    and its closed parts' ray tests (:meth:`Scene.inside_closed`):
     a server calls this when it loads a map, so no request pays for it."""
     if scene is not None:
         scene.warm()
+        scene.inside_closed(scene.center[None])  # the closed parts and their ray tests, for ScoreResult.inside_mesh
     ordered = landmarks.spatially_ordered
     _scene_constants(ordered, scene)
     _ = ordered.sq_norms, landmarks.points_checksum  # the trace's ‖X‖²; the masks' cache key

@@ -305,6 +305,9 @@ def markdown_table(results: dict) -> str:
     lines += [f"Map: {results['map']['n_landmarks']} landmarks from {results['map']['n_images']} database images; "
               f"{'quick' if results['config']['quick'] else 'full'} run, seed {results['config']['seed']}, "
               f"{results['seconds']} s.", ""]  # fmt: skip
+    config = results["config"]
+    lines += [f"Predictions under the paper's `{config.get('perturbation', 'world')}` perturbation (the product's "
+              f"default is `camera`) and the `{config.get('lighting', 'paper')}` lighting rule.", ""]  # fmt: skip
     for r in RANGES:
         s = results["summary"][r]
         paper = PAPER_TABLE_I[r]
