@@ -307,16 +307,42 @@ class Scene:
 
     @cached_property
     def closed_parts(self) -> tuple:
-        """The closed (watertight) connected parts of the mesh, vertices merged, as ``trimesh.Trimesh``; open
-        surfaces (a ground plane, terrain, a panel without thickness) enclose nothing and are left out."""
+        """The closed (watertight: each edge shared by exactly two of its faces) connected parts of the mesh, after
+        merging duplicate vertices: ``(merged trimesh.Trimesh, [(F_k,) int64 face indices], (K, 2, 3) bounds)``.
+        Open surfaces (a ground plane, terrain, a panel without thickness) enclose nothing and are left out."""
         import trimesh
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
 
         merged = trimesh.Trimesh(self.vertices, self.faces, process=True)
-        return tuple(merged.split(only_watertight=True))
+        faces = np.asarray(merged.faces)
+        n_faces = faces.shape[0]
+        edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        _, edge_idx, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+        edge_idx = edge_idx.ravel()
+        # Faces and edges as one graph (a face joined to its three edges): its components are the mesh's parts.
+        face_of = np.repeat(np.arange(n_faces), 3)
+        graph = coo_matrix((np.ones(face_of.size), (face_of, n_faces + edge_idx)),
+                           shape=(n_faces + counts.size,) * 2)  # fmt: skip
+        _, labels = connected_components(graph, directed=False)
+        face_label = labels[:n_faces]
+        open_part = np.zeros(labels.max() + 1, dtype=bool)
+        open_part[face_label[face_of[counts[edge_idx] != 2]]] = True
+        order = np.argsort(face_label, kind="stable")
+        groups = np.split(order, np.flatnonzero(np.diff(face_label[order])) + 1)
+        closed = [g for g in groups if not open_part[face_label[g[0]]]]
+        corners = np.asarray(merged.vertices)
+        bounds = np.array([[corners[faces[g]].reshape(-1, 3).min(0), corners[faces[g]].reshape(-1, 3).max(0)]
+                           for g in closed]).reshape(-1, 2, 3)  # fmt: skip
+        return merged, closed, bounds
+
+    @cached_property
+    def _part_meshes(self) -> dict:
+        return {}
 
     def inside_closed(self, points) -> np.ndarray:
-        """Whether each point lies inside a closed part of the mesh (:attr:`closed_parts`), by ray parity (no
-        orientation of the faces is assumed).
+        """Whether each point lies inside a closed part of the mesh (:attr:`closed_parts`), by ray parity on that
+        part alone (no orientation of the faces is assumed).
 
         points  : (P, 3) float64, world
         returns : (P,) bool
@@ -325,10 +351,13 @@ class Scene:
         inside = np.zeros(points.shape[0], dtype=bool)
         if points.shape[0] == 0:
             return inside
-        for part in self.closed_parts:
-            lo, hi = part.bounds
-            candidate = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1) & ~inside)
+        merged, closed, bounds = self.closed_parts
+        for k in range(len(closed)):
+            candidate = np.flatnonzero(np.all((points >= bounds[k, 0]) & (points <= bounds[k, 1]), axis=1) & ~inside)
             if candidate.size:
+                part = self._part_meshes.get(k)
+                if part is None:  # built on first need (a benign race between threads builds it twice)
+                    part = self._part_meshes[k] = merged.submesh([closed[k]], append=True)
                 inside[candidate] = part.contains(points[candidate])
         return inside
 

@@ -70,3 +70,11 @@ def test_plan_that_finds_nothing_says_why():
     found = plan_in_box(landmarks, scene, CAMERA, [], [-8.0] * 3, [8.0] * 3, [-6.0, 0.0, 4.0], [-6.0, 0.5, 4.0],
                         iterations=3)  # fmt: skip
     assert found.found and found.reason is None
+
+
+def test_a_box_missing_a_face_encloses_nothing():
+    box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    top = np.flatnonzero(box.face_normals[:, 2] > 0.5)
+    opened = Scene(box.vertices, np.delete(box.faces, top, axis=0))  # ten faces, open at the top
+    assert opened.inside_closed([[0.0, 0.0, 0.0]]).tolist() == [False]
+    assert Scene(box.vertices, box.faces).inside_closed([[0.0, 0.0, 0.0]]).tolist() == [True]
