@@ -145,3 +145,19 @@ def test_concurrent_queries_get_serial_answers_while_an_upload_runs(http, zsessi
         assert body == serial[j]
     assert [m["name"] for m in http.get("/v1/maps").json()] == ["demo", "craft"]
     assert http.post("/v1/maps/craft/quality", json=requests[0]).status_code == 200
+
+
+def test_zenoh_binary_header_carries_lighting_and_perturbation(zsession):
+    _, T = ring_request(3)
+    demo = demo_map()
+    for options in ({"lighting": "paper", "perturbation": "world"}, {}):
+        payload = encode_pose_batch("T_cw", T.reshape(len(T), 16), lights=[SUN], **options)
+        ok, reply, _, _ = zget(zsession, KEY, payload, POSE_BATCH_ENCODING)
+        assert ok, reply
+        header, table = decode_quality_batch(reply)
+        core = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])], normals=demo.normals,
+                     **options)  # fmt: skip
+        assert header["options"]["lighting"] == options.get("lighting", "side") == header["lighting_applied"]
+        assert header["options"]["perturbation"] == options.get("perturbation", "camera")
+        np.testing.assert_allclose(table[:, 0], core.lidia, rtol=1e-9)
+        np.testing.assert_allclose(table[:, 1], core.fif, rtol=1e-9)
