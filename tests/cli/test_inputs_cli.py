@@ -38,3 +38,18 @@ def test_score_warns_about_a_camera_inside_the_mesh(tmp_path):
     assert r.exit_code == 0, r.output
     assert "1 poses have their camera inside a closed part of the mesh" in " ".join(r.stderr.split())
     assert [p["inside_mesh"] for p in json.loads(r.stdout)["results"]] == [True, False]
+
+
+def test_score_and_best_view_take_lighting_and_perturbation(tmp_path):
+    poses = _poses(tmp_path, [[13.0, 0.0, 3.0]])
+    r = runner.invoke(app, ["score", "demo", "--poses", poses, "--lighting", "paper", "--perturbation", "world",
+                            "--json"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["options"]["lighting"] == doc["lighting_applied"] == "paper"
+    assert doc["options"]["perturbation"] == "world"
+    r = runner.invoke(app, ["best-view", "demo", "--position", "13,0,3", "--directions", "20", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["perturbation"] == "camera" and json.loads(r.stdout)["lighting_applied"] == "side"
+    r = runner.invoke(app, ["score", "demo", "--poses", poses, "--lighting", "both"])
+    assert r.exit_code == EXIT_INVALID_INPUT and "lighting" in r.stderr
