@@ -352,13 +352,20 @@ class Scene:
         if points.shape[0] == 0:
             return inside
         merged, closed, bounds = self.closed_parts
-        for k in range(len(closed)):
-            candidate = np.flatnonzero(np.all((points >= bounds[k, 0]) & (points <= bounds[k, 1]), axis=1) & ~inside)
-            if candidate.size:
+        if not closed:
+            return inside
+        step = max(1, (1 << 22) // len(closed))  # the (parts, points) box tests in blocks of about 4 M
+        for a in range(0, points.shape[0], step):
+            block = points[a : a + step]
+            in_box = np.all((block[None] >= bounds[:, None, 0]) & (block[None] <= bounds[:, None, 1]), axis=2)
+            for k in np.flatnonzero(in_box.any(axis=1)):
+                candidate = np.flatnonzero(in_box[k] & ~inside[a : a + step])
+                if candidate.size == 0:
+                    continue
                 part = self._part_meshes.get(k)
                 if part is None:  # built on first need (a benign race between threads builds it twice)
                     part = self._part_meshes[k] = merged.submesh([closed[k]], append=True)
-                inside[candidate] = part.contains(points[candidate])
+                inside[a + candidate] = part.contains(block[candidate])
         return inside
 
     def first_hits(self, origins, directions, threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
