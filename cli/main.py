@@ -133,6 +133,12 @@ StoreOption = Annotated[
     Path | None, typer.Option("--store", help="Map store root (default $LIDIA_STORE or the user data dir).")
 ]
 JsonOption = Annotated[bool, typer.Option("--json", metavar="", help="Print one JSON document on stdout.")]
+PerturbationOption = Annotated[
+    str, typer.Option(help="camera (default: independent of the map's origin) or world (the paper's).")
+]
+LightingOption = Annotated[
+    str, typer.Option(help="side (default: a light reaches one side of a surface) or paper (eq. 22-26 as written).")
+]
 
 
 def read_lights_file(path: Path) -> list:
@@ -204,22 +210,24 @@ def demo(
         int, typer.Option(min=1, max=200000, help="Fibonacci directions for the best view.")
     ] = 1000,
     metric: Annotated[str, typer.Option(help="trace (the paper's), logdet or min_eig.")] = "trace",
+    perturbation: PerturbationOption = "camera",
+    lighting: LightingOption = "side",
 ) -> None:
     """Score a ring of poses around the built-in spacecraft under several suns; pick the best view at one spot."""
     check_choice(metric, METRIC_CHOICES, "--metric")
     from lidia_core import best_view, score
-    from lidia_core.demo import demo_ring, demo_scene, demo_suns
+    from lidia_core.demo import demo_map, demo_ring, demo_suns
     from lidia_core.geometry import camera_centers
 
-    scene = demo_scene()
+    scene = demo_map()  # with the landmarks' normals: the side-aware rule applies
     T_cw = demo_ring(n_poses)
     position = camera_centers(T_cw[:1])[0]
+    options = {"metric": metric, "perturbation": perturbation, "lighting": lighting, "normals": scene.normals}
     rows = []
     for name, sun in demo_suns().items():
-        result = score(scene.landmarks, scene.scene, scene.camera, T_cw, [sun], metric=metric)
-        view = best_view(
-            scene.landmarks, scene.scene, scene.camera, position, [sun], n_directions=n_directions, metric=metric
-        )
+        result = score(scene.landmarks, scene.scene, scene.camera, T_cw, [sun], **options)
+        view = best_view(scene.landmarks, scene.scene, scene.camera, position, [sun], n_directions=n_directions,
+                         **options)  # fmt: skip
         rows.append(
             {
                 "sun": name,
@@ -250,6 +258,8 @@ def demo(
         "n_faces": scene.scene.n_faces,
         "camera": scene.camera.to_dict(),
         "metric": metric,
+        "perturbation": perturbation,
+        "lighting": lighting,
         "n_poses": n_poses,
         "best_view_position": position.tolist(),
         "n_directions": n_directions,
@@ -268,7 +278,8 @@ def _print_demo(doc: dict) -> None:
     console = Console()
     console.print(
         f"Demo spacecraft: {doc['n_landmarks']} landmarks, {doc['n_faces']} faces; "
-        f"{doc['n_poses']} poses on a ring looking at its centre; metric {doc['metric']}."
+        f"{doc['n_poses']} poses on a ring looking at its centre; metric {doc['metric']}, perturbation "
+        f"{doc['perturbation']}, lighting {doc['lighting']}."
     )
     ring = Table(title="Ring of poses: mean over poses, per sun")
     for col in ("sun", "LIDIA", "FIF", "LIDIA/FIF", "|P_FoV|", "|P_geo|", "|P_LIDIA|"):
@@ -542,7 +553,12 @@ def score_cmd(
         Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}); default: the poses file\'s.')
     ] = None,  # fmt: skip
     metric: Annotated[str | None, typer.Option(help="trace, logdet or min_eig.")] = None,
-    perturbation: Annotated[str | None, typer.Option(help="world (the paper's) or camera.")] = None,
+    perturbation: Annotated[
+        str | None, typer.Option(help="camera (default: independent of the map's origin) or world (the paper's).")
+    ] = None,
+    lighting: Annotated[
+        str | None, typer.Option(help="side (default: lights reach one side of a surface) or paper.")
+    ] = None,
     camera_frame: Annotated[
         str | None, typer.Option("--camera-frame", help="optical or body (CSV / NPZ poses).")
     ] = None,
@@ -581,7 +597,7 @@ def score_cmd(
         request_doc = read_poses_file(poses, camera_frame)
     if lights is not None:
         request_doc["lights"] = read_lights_file(lights)
-    for key, value in (("metric", metric), ("perturbation", perturbation)):
+    for key, value in (("metric", metric), ("perturbation", perturbation), ("lighting", lighting)):
         if value is not None:
             request_doc[key] = value
     request_doc["visibility"] = visibility
@@ -647,6 +663,13 @@ def _summary(response) -> None:
     console.print(table)
     if not response.occlusion_modelled:
         console.print("note: this map has no mesh: occlusion and cast shadows are not modelled")
+    if response.lighting_applied != response.options.lighting:
+        console.print("note: this map has no normals: the paper's lighting rule applies (a light behind an open "
+                      "surface lights it)")  # fmt: skip
+    inside = [i for i, r in enumerate(response.results) if r.inside_mesh]
+    if inside:
+        console.print(f"warning: {len(inside)} poses have their camera inside a closed part of the mesh (the first "
+                      f"is pose {inside[0]}): they see only the inside of a body")  # fmt: skip
 
 
 @app.command("best-view")
@@ -657,7 +680,8 @@ def best_view_cmd(
     lights: Annotated[Path | None, typer.Option("--lights", help='Lights JSON ({"lights": [...]}).')] = None,
     directions: Annotated[int, typer.Option("--directions", min=1, max=200_000, help="Fibonacci directions (1 to 200,000).")] = 1000,
     metric: Annotated[str, typer.Option(help="trace, logdet or min_eig.")] = "trace",
-    perturbation: Annotated[str, typer.Option(help="world or camera.")] = "world",
+    perturbation: PerturbationOption = "camera",
+    lighting: LightingOption = "side",
     visibility: Annotated[
         str, typer.Option("--visibility", help="exact, or fast: cull hidden landmarks in bulk first (large open maps).")
     ] = "exact",
@@ -682,7 +706,7 @@ def best_view_cmd(
         raise InvalidInput("--position", f"expected three numbers X,Y,Z, got {len(xyz)}")
     doc = {"position": dict(zip("xyz", xyz)), "lights": read_lights_file(lights) if lights else [],
            "n_directions": directions, "metric": metric, "perturbation": perturbation,
-           "visibility": visibility}  # fmt: skip
+           "lighting": lighting, "visibility": visibility}  # fmt: skip
     if rolls is not None:
         try:
             doc["rolls_deg"] = [float(v) for v in rolls.split(",")]
@@ -848,6 +872,8 @@ def plan_cmd(
     visibility: Annotated[
         str, typer.Option("--visibility", help="exact, or fast: cull hidden landmarks in bulk first (large open maps).")
     ] = "exact",
+    perturbation: PerturbationOption = "camera",
+    lighting: LightingOption = "side",
     plot: Annotated[
         Path | None,
         typer.Option(
@@ -879,6 +905,7 @@ def plan_cmd(
              "target": target and _xyz_option(target, "--target"), "step_deg": step_deg, "step_m": step_m,
              "epsilon": epsilon, "orientation": orientation}  # fmt: skip
     doc = {"mode": mode, "model": model, "iterations": iterations, "seed": seed, "visibility": visibility,
+           "perturbation": perturbation, "lighting": lighting,
            "lights": read_lights_file(lights) if lights else [], **{k: v for k, v in given.items() if v is not None}}  # fmt: skip
     sphere = {"center": center and _xyz_option(center, "--center"), "radius": radius}
     if mode == "sphere" and any(v is not None for v in sphere.values()):

@@ -32,8 +32,9 @@ import numpy as np
 from lidia_core.culling import check_visibility
 from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, as_finite_array, look_at_T_cw
+from lidia_core.information import check_perturbation
 from lidia_core.landmarks import LandmarkMap
-from lidia_core.lights import Light, check_lights, illumination_cache_key, illumination_mask
+from lidia_core.lights import Light, check_lighting, check_lights, illumination_cache_key, illumination_mask
 from lidia_core.quality import score
 from lidia_core.raycast import Scene
 
@@ -47,7 +48,7 @@ GOAL_BIAS = 0.05
 class PlanResult:
     """The planned path: ``T_cw (K+1, 4, 4)``, ``positions (K+1, 3)``, ``qualities (K+1,)``; its cost (eq. 31),
     length; the tree's size, the iterations run and the seconds taken. ``found`` is False when no path reached
-    the goal (then the arrays are empty and the cost is inf)."""
+    the goal (then the arrays are empty, the cost is inf and ``reason`` says why)."""
 
     found: bool
     T_cw: np.ndarray
@@ -61,6 +62,7 @@ class PlanResult:
     model: str
     epsilon: float
     history: list[tuple[int, float]] = field(default_factory=list)
+    reason: str | None = None
 
 
 def path_cost(lengths: np.ndarray, qualities: np.ndarray, epsilon: float) -> float:
@@ -87,15 +89,19 @@ def _check_iterations(iterations) -> int:
 class _Quality:
     """Quality of poses under one model, with the world-fixed lights' masks computed once."""
 
-    def __init__(self, landmarks, scene, camera, lights, model, metric, normals=None, visibility="exact"):
+    def __init__(self, landmarks, scene, camera, lights, model, metric, normals=None, perturbation="camera",
+                 lighting="side", visibility="exact"):  # fmt: skip
         self.args = (landmarks, scene, camera)
         self.visibility = check_visibility(visibility)
         self.lights = check_lights(lights)
         self.model = _check_model(model)
         self.metric = metric
+        self.perturbation = check_perturbation(perturbation)
+        self.lighting = check_lighting(lighting)
         if self.model == "graded" and normals is None:
             raise InvalidInput("model", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
-        self.normals = normals if self.model == "graded" else None
+        # The side-aware rule needs the normals whatever the model; the graded model needs them to exist.
+        self.normals = normals if (self.model == "graded" or self.lighting == "side") and scene is not None else None
         masks = {illumination_cache_key(landmarks, scene, li): illumination_mask(landmarks, scene, li)
                  for li in self.lights if li.frame == "world"}  # fmt: skip
         self.masks = lambda light: masks[illumination_cache_key(landmarks, scene, light)]
@@ -104,7 +110,7 @@ class _Quality:
     def __call__(self, T_cw: np.ndarray) -> np.ndarray:
         self.calls += 1
         r = score(*self.args, T_cw, self.lights, metric=self.metric, light_masks=self.masks, normals=self.normals,
-                  visibility=self.visibility)  # fmt: skip
+                  perturbation=self.perturbation, lighting=self.lighting, visibility=self.visibility)  # fmt: skip
         q = {"lidia": r.lidia, "fif": r.fif, "graded": r.graded}[self.model]
         return np.where(np.isfinite(q), q, 0.0)
 
@@ -250,12 +256,16 @@ def _slerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
 def plan_on_sphere(
     landmarks: LandmarkMap, scene: Scene | None, camera: Camera, lights: list[Light], center, radius: float,
     start, goal, *, model: str = "lidia", metric: str = "trace", iterations: int = 500, step: float = 0.15,
-    epsilon: float = 1e-3, seed: int = 0, normals=None, visibility: str = "exact",
+    epsilon: float = 1e-3, seed: int = 0, normals=None, perturbation: str = "camera", lighting: str = "side",
+    visibility: str = "exact",
 ) -> PlanResult:  # fmt: skip
     """RRT* over camera positions on the sphere (``center (3,)``, ``radius`` m), each pose looking at the centre.
 
     start, goal : (3,) positions (projected onto the sphere) or directions from the centre
     step        : largest geodesic step, radians; goal reached within one step
+    normals     : (L, 3) float64 landmark normals: needed by ``model="graded"`` and by the side-aware lighting
+    perturbation, lighting : as :func:`lidia_core.score` (defaults "camera" and "side"; without normals the
+                  paper's lighting rule applies)
     """
     t0 = time.perf_counter()
     center = as_finite_array(center, "center", (3,))
@@ -266,7 +276,8 @@ def plan_on_sphere(
         raise InvalidInput("step", f"must lie in (0, π] radians, got {step!r}")
     s = _on_sphere(start, center, "start")
     g = _on_sphere(goal, center, "goal")
-    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, visibility)
+    _refuse_inside(scene, {"start": center + radius * s, "goal": center + radius * g})
+    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, perturbation, lighting, visibility)
     rng = np.random.default_rng(seed)
 
     def poses(states):
@@ -290,6 +301,16 @@ def plan_on_sphere(
     return _result(tree, best, history, poses, lambda states: center + radius * states, iterations, t0, model, epsilon)
 
 
+def _refuse_inside(scene: Scene | None, points: dict) -> None:
+    """InvalidInput naming the first of ``points`` (name → (3,) position) inside a closed part of the mesh."""
+    if scene is None:
+        return
+    inside = scene.inside_closed(np.array(list(points.values())))
+    for name, flag in zip(points, inside):
+        if flag:
+            raise InvalidInput(name, "lies inside a closed part of the mesh: no path can leave it")
+
+
 def _on_sphere(value, center, field_name) -> np.ndarray:
     v = as_finite_array(value, field_name, (3,)) - center
     n = np.linalg.norm(v)
@@ -298,12 +319,17 @@ def _on_sphere(value, center, field_name) -> np.ndarray:
     return v / n
 
 
-def _result(tree, best, history, poses_of, positions_of, iterations, t0, model, epsilon) -> PlanResult:
-    """The recorded best path: ``best`` = (states, qualities, edge lengths) or None."""
+def _result(tree, best, history, poses_of, positions_of, iterations, t0, model, epsilon, blocked=None) -> PlanResult:
+    """The recorded best path: ``best`` = (states, qualities, edge lengths) or None; ``blocked`` counts the steps
+    refused, by cause (for the reason given when no path was found)."""
     if best is None:
         empty = np.zeros((0,))
+        refused = ", ".join(f"{n} steps refused by {cause}" for cause, n in (blocked or {}).items() if n)
+        reason = (f"no branch of the tree came within one step of the goal in {iterations} iterations "
+                  f"({tree.n} nodes{'; ' + refused if refused else ''}); more iterations, a larger step or a "
+                  f"lower quality floor may find one")  # fmt: skip
         return PlanResult(False, np.zeros((0, 4, 4)), np.zeros((0, 3)), empty, float("inf"), float("inf"), tree.n,
-                          iterations, time.perf_counter() - t0, model, epsilon, history)  # fmt: skip
+                          iterations, time.perf_counter() - t0, model, epsilon, history, reason)  # fmt: skip
     states, qualities, lengths = best
     return PlanResult(True, poses_of(states), positions_of(states), qualities, path_cost(lengths, qualities, epsilon),
                       float(lengths.sum()), tree.n, iterations, time.perf_counter() - t0, model, epsilon, history)  # fmt: skip
@@ -317,7 +343,7 @@ def plan_in_box(
     *, model: str = "lidia", metric: str = "trace", orientation: str = "target", target=None, n_directions: int = 200,
     robot_radius: float = 0.0, quality_floor: float | None = None, floor_spacing: float | None = None,
     iterations: int = 500, step: float = 1.0, epsilon: float = 1e-3, seed: int = 0, normals=None,
-    visibility: str = "exact",
+    perturbation: str = "camera", lighting: str = "side", visibility: str = "exact",
 ) -> PlanResult:  # fmt: skip
     """RRT* over positions in the box ``[box_min, box_max]`` avoiding the mesh.
 
@@ -347,7 +373,7 @@ def plan_in_box(
     iterations = _check_iterations(iterations)
     if not (isinstance(step, (int, float)) and np.isfinite(step) and step > 0):
         raise InvalidInput("step", f"must be a positive number of metres, got {step!r}")
-    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, visibility)
+    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, perturbation, lighting, visibility)
     rng = np.random.default_rng(seed)
     spacing = floor_spacing or step / 4.0
     views: dict[bytes, np.ndarray] = {}
@@ -358,7 +384,8 @@ def plan_in_box(
         key = p.tobytes()
         if key not in views:
             v = best_view(landmarks, scene, camera, p, q.lights, n_directions=n_directions, metric=metric,
-                          light_masks=q.masks, normals=q.normals, visibility=q.visibility)  # fmt: skip
+                          light_masks=q.masks, normals=q.normals, perturbation=q.perturbation,
+                          lighting=q.lighting, visibility=q.visibility)  # fmt: skip
             views[key] = v.best[model].T_cw
         return views[key]
 
@@ -367,6 +394,8 @@ def plan_in_box(
             return True
         dirs = np.vstack([np.eye(3), -np.eye(3)])
         return not scene.occluded_segments(np.broadcast_to(p, (6, 3)), p + robot_radius * dirs).any()
+
+    blocked = {"the mesh": 0, "the quality floor": 0}
 
     def edge_ok(a: np.ndarray, b: np.ndarray) -> bool:
         if scene is not None:
@@ -381,6 +410,7 @@ def plan_in_box(
                 offsets += [robot_radius * e1, -robot_radius * e1, robot_radius * e2, -robot_radius * e2]
             starts = np.array([a + o for o in offsets])
             if scene.occluded_segments(starts, starts + d).any() or not free_point(b):
+                blocked["the mesh"] += 1
                 return False
         if quality_floor is not None:
             n_samples = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
@@ -393,6 +423,7 @@ def plan_in_box(
                 T = np.array([Tb if t > 0.5 else Ta for t in ts])
                 T[:, :3, 3] = -np.einsum("bij,bj->bi", T[:, :3, :3], pts)
             if np.any(q(T) < quality_floor):  # the edge's poses, in one batch
+                blocked["the quality floor"] += 1
                 return False
         return True
 
@@ -407,6 +438,7 @@ def plan_in_box(
         n = np.linalg.norm(d)
         return b if n <= step else a + d * (step / n)
 
+    _refuse_inside(scene, {"start": s, "goal": g})
     if not free_point(s) or not free_point(g):
         raise InvalidInput("start" if not free_point(s) else "goal", "is within the robot's radius of the mesh")
     if quality_floor is not None:
@@ -419,4 +451,4 @@ def plan_in_box(
         epsilon, 3, step, seed + 1,
     )  # fmt: skip
     return _result(tree, best, history, lambda states: np.array([pose_at(p) for p in states]), lambda states: states.copy(),
-                   iterations, t0, model, epsilon)  # fmt: skip
+                   iterations, t0, model, epsilon, blocked)  # fmt: skip

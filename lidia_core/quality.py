@@ -54,13 +54,16 @@ from lidia_core.lights import (
     Light,
     Spotlight,
     Sun,
+    check_lighting,
     check_lights,
     illumination_mask,
     lit_by_mounted_light,
     mounted_light_in_world,
     normalized_points,
     ordered_illumination_mask,
+    reaches_seen_side,
     shadow_length,
+    world_lit_sides,
 )
 from lidia_core.photometry import (
     GradedParams,
@@ -108,6 +111,13 @@ class ScoreResult:
     lidia_ids             : per pose, the (n_lidia,) int64 landmark ids of P_LIDIA, or None if not requested
     occlusion_modelled    : False when there was no mesh (no occlusion, no cast shadows)
     n_rays                : segment tests cast (occlusion plus camera-mounted lights)
+    lighting              : the lighting rule applied: "side" (the side-aware rule of
+                            :func:`lidia_core.lights.reaches_seen_side`) or "paper"; "paper" where "side" was asked
+                            for but the landmarks have no normals (a map without a mesh): no side is known
+    inside_mesh           : (B,) bool, whether each camera centre lies inside a closed part of the mesh
+                            (:meth:`lidia_core.raycast.Scene.inside_closed`): such a pose sees the inside of a
+                            body and its numbers mean nothing; all False without a mesh (None only when built
+                            by hand)
     """
 
     lidia: np.ndarray
@@ -121,6 +131,8 @@ class ScoreResult:
     perturbation: str
     occlusion_modelled: bool
     n_rays: int
+    lighting: str = "paper"
+    inside_mesh: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.lidia.shape[0])
@@ -191,6 +203,8 @@ class _Job:
     scene: Scene | None
     camera: Camera
     points32: np.ndarray | None
+    #: (2L,) bool: ⋃ P_illum of the world lights per landmark and side (``2l`` as stored, ``2l + 1`` flipped;
+    #: both alike under the paper's rule), :func:`lidia_core.lights.world_lit_sides`
     lit_world: np.ndarray
     mounted: tuple[Light, ...]
     shadow_len: float
@@ -219,6 +233,8 @@ class _Job:
     lamps: tuple[Light, ...] = ()
     lamp_cos: np.ndarray = field(default_factory=lambda: np.zeros(0))
     lamp_intensity: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: the lighting rule applied ("side" needs the normals)
+    lighting: str = "paper"
     #: logistic_coefficients of the graded model's two curves
     detect_curve: np.ndarray = field(default_factory=lambda: np.zeros(0))
     view_curve: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -385,14 +401,16 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     X = np.take(job.points, geo_lm, axis=0)
     v = X - np.take(centers, geo_pose, axis=0)  # X − C, pair by pair
     d2 = np.einsum("ij,ij->i", v, v)  # >= MIN_SQ_DISTANCE: _prepare_chunk dropped those at a camera centre
-    lit = np.take(job.lit_world, geo_lm)
     graded_weights = None
+    side = 2 * geo_lm
     if job.graded is not None:
         nv = np.einsum("ij,ij->i", np.take(job.normals, geo_lm, axis=0), v)  # n·(X − C) > 0: seen from behind
         back = nv > 0
         cos_view = np.abs(nv)
         cos_view /= np.sqrt(d2)
-        side = 2 * geo_lm + back
+        side += back
+    lit = np.take(job.lit_world, side)
+    if job.graded is not None:
         if not job.mounted:
             detect = np.take(job.world_detectability, side)
         else:
@@ -422,7 +440,11 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
             # stored normal turned towards the camera).
             sign = np.where(back, -1.0, 1.0)
             normal_facing = sign * facing_light(np.take(job.normals, geo_lm, axis=0), X, directions, positions)
-            pending = np.flatnonzero(~lit | (normal_facing > 0))
+            if job.lighting == "side":  # it lights nothing unless it reaches the side the camera sees
+                reach = 1.0 if positions is None else np.linalg.norm(positions - X, axis=1)
+                pending = np.flatnonzero(reaches_seen_side(normal_facing, reach))
+            else:
+                pending = np.flatnonzero(~lit | (normal_facing > 0))
         if pending.size == 0:
             continue
         got, cast = lit_by_mounted_light(
@@ -585,7 +607,8 @@ _LIGHT_SETS_LOCK = threading.Lock()
 
 
 def _ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None):
-    """The world lights' masks over ``landmarks.spatially_ordered`` and their union, ``(L,) bool`` each.
+    """The world lights' masks over ``landmarks.spatially_ordered``, ``(L,) bool`` each, and their union for both
+    sides of each surface, ``(2L,) bool`` (:func:`_union`).
 
     Masks from a provider come in map order and are permuted: O(L) work that a caller scoring one pose at a time
     (a planner) would pay on every call. The result is kept with the map for the last few light sets, keyed by
@@ -614,17 +637,20 @@ def _ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, ma
 def kept_nbytes(landmarks: LandmarkMap) -> int:
     """Memory that scoring may keep with a map beyond :attr:`LandmarkMap.nbytes`: the fast visibility mode's
     landmark tree (up to 12 bytes a landmark, on maps it applies to) and the ordered masks and union of the last
-    ``_LIGHT_SETS_KEPT`` light sets (2 bytes a landmark each, for sets of one light)."""
+    ``_LIGHT_SETS_KEPT`` light sets (3 bytes a landmark each, for sets of one light)."""
     tree = 12 * len(landmarks) if len(landmarks) >= culling.FAST_MIN_LANDMARKS else 0
-    return tree + 2 * _LIGHT_SETS_KEPT * len(landmarks)
+    return tree + 3 * _LIGHT_SETS_KEPT * len(landmarks)
 
 
 def _union(masks, n: int) -> np.ndarray:
+    """⋃ of the masks for both sides of each landmark's surface (the paper's rule): ``(2L,) bool``, entry ``2l``
+    and ``2l + 1`` for landmark l, the layout of :func:`lidia_core.lights.world_lit_sides`."""
     union = np.zeros(n, dtype=bool)
     for mask in masks:
         union |= mask
-    union.setflags(write=False)
-    return union
+    both = np.repeat(union, 2)
+    both.setflags(write=False)
+    return both
 
 
 def world_light_union(
@@ -678,12 +704,13 @@ def score(
     lights: Sequence[Light] = (),
     *,
     metric: str = "trace",
-    perturbation: str = "world",
+    perturbation: str = "camera",
     include_landmark_ids: bool = False,
     light_masks: MaskProvider | None = None,
     chunk_pairs: int = CHUNK_PAIRS,
     normals: np.ndarray | None = None,
     graded: GradedParams | None = None,
+    lighting: str = "side",
     visibility: str = "exact",
 ) -> ScoreResult:
     """Predict the localization quality of each pose under LIDIA and FIF.
@@ -691,7 +718,12 @@ def score(
     landmarks : the map; scene : its mesh, or None (then nothing occludes and nothing casts shadows)
     camera    : intrinsics; T_cw : (B, 4, 4) or (4, 4) float64 world-to-camera poses
     lights    : Suns and Spotlights, world-fixed or camera-mounted; no light leaves P_LIDIA empty
-    metric    : "trace" (the paper's), "logdet" or "min_eig"; perturbation : "world" (paper) or "camera"
+    metric    : "trace" (the paper's), "logdet" or "min_eig"
+    perturbation : "camera" (default: about the camera centre, independent of where the map's origin is) or
+                "world" (the paper's: the trace then grows with ‖X‖², the ranking depends on the origin)
+    lighting  : "side" (default): a light lights a landmark only on the side of its surface the camera sees
+                (:func:`lidia_core.lights.reaches_seen_side`; needs ``normals``, else the paper's rule applies
+                and ``ScoreResult.lighting`` says "paper"); "paper": eq. (22)–(26) as written
     normals   : (L, 3) float64 unit surface normals of the landmarks (from ingest): adds the graded model
                 (:mod:`lidia_core.photometry`) with ``graded`` parameters (default :class:`GradedParams`)
     chunk_pairs : the most (pose, landmark) pairs a chunk holds, one chunk per core in flight (a memory bound;
@@ -712,6 +744,7 @@ def score(
     lights = check_lights(lights)
     metric = check_metric(metric)
     perturbation = check_perturbation(perturbation)
+    lighting = check_lighting(lighting)
     if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
         raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
     culled = culling.applies(culling.check_visibility(visibility), landmarks)
@@ -723,9 +756,14 @@ def score(
     # from a cache and the normals are in map order, and are permuted alike.
     ordered = landmarks.spatially_ordered
     order = None if ordered is landmarks else landmarks.spatial_order
-    world_masks, lit_world = _ordered_world_masks(landmarks, scene, world_lights, light_masks)
+    world_masks, lit_both_sides = _ordered_world_masks(landmarks, scene, world_lights, light_masks)
     if order is not None and normals is not None:
         normals = normals[order]
+    applied = lighting if normals is not None else "paper"
+    if applied == "paper":  # both sides read the union (kept with the map for the last light sets)
+        lit_world = lit_both_sides
+    else:
+        lit_world = world_lit_sides(world_lights, world_masks, ordered.points, normals, applied).ravel()
     table = world_irradiance_table(world_lights, world_masks, ordered.points, normals) if normals is not None else None
     points32, shadow_len, frame, eps32 = _scene_constants(ordered, scene)
     job = _Job(
@@ -757,6 +795,7 @@ def score(
         lamp_intensity=np.array([light.intensity for light in lamps], dtype=np.float64) if lamps else _EMPTY,
         detect_curve=detect_coefficients(graded) if normals is not None else _NO_CURVE,
         view_curve=view_coefficients(graded) if normals is not None else _NO_CURVE,
+        lighting=applied,
         tree=culling.landmark_tree(ordered) if culled else None,
         depth_margin=culling.DEPTH_MARGIN_EPSILONS * scene.surface_epsilon if scene is not None else 0.0,
     )
@@ -803,15 +842,19 @@ def score(
         perturbation=perturbation,
         occlusion_modelled=scene is not None,
         n_rays=int(n_rays),
+        lighting=applied,
+        inside_mesh=scene.inside_closed(camera_centers(T)) if scene is not None else np.zeros(B, dtype=bool),
     )
 
 
 def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
     """Compute now what :func:`score` derives from a map and its mesh on first use (the map's spatial order and
-    ordered copy, its points in the mesh's float32 frame, the shadow length), and build the mesh's Embree scene:
+    ordered copy, its points in the mesh's float32 frame, the shadow length), and build the mesh's Embree scene
+    and its closed parts' ray tests (:meth:`Scene.inside_closed`):
     a server calls this when it loads a map, so no request pays for it."""
     if scene is not None:
         scene.warm()
+        scene.inside_closed(scene.center[None])  # the closed parts and their ray tests, for ScoreResult.inside_mesh
     ordered = landmarks.spatially_ordered
     _scene_constants(ordered, scene)
     _ = ordered.sq_norms, landmarks.points_checksum  # the trace's ‖X‖²; the masks' cache key

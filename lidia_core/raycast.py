@@ -24,7 +24,7 @@ from functools import cached_property
 import numpy as np
 
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import as_finite_array, frozen
+from lidia_core.geometry import frozen
 
 #: Default self-occlusion tolerance, relative to the scene's bounding-box diagonal.
 SURFACE_EPSILON_REL = 1e-4
@@ -106,11 +106,17 @@ def clean_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     vertex: it blocks nothing. Vertices are kept only where a remaining face uses them, so that a stray vertex
     (unreferenced, or only on a dropped face) sets neither the scene's size nor its surface epsilon.
 
-    vertices : (V, 3) float64, finite
+    vertices : (V, 3) float64, finite where a face uses them (vertices no face uses are dropped whatever their
+               values, NaN included)
     faces    : (F, 3) int, indices into vertices
     returns  : vertices (V', 3) float64 (those used, in their order), faces (F', 3) int64 into them, F' >= 1
     """
-    vertices = as_finite_array(vertices, "mesh.vertices", (None, 3))
+    try:
+        vertices = np.asarray(vertices, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput("mesh.vertices", f"not a numeric array ({exc})") from None
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise InvalidInput("mesh.vertices", f"expected shape (N, 3), got {vertices.shape}")
     faces_raw = np.asarray(faces)
     if faces_raw.ndim != 2 or faces_raw.shape[1] != 3:
         raise InvalidInput("mesh.faces", f"expected shape (F, 3), got {faces_raw.shape}")
@@ -121,6 +127,9 @@ def clean_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
         raise InvalidInput("mesh", "the mesh is empty")
     if faces.min() < 0 or faces.max() >= vertices.shape[0]:
         raise InvalidInput("mesh.faces", "face index out of range")
+    referenced = _used_vertices(vertices.shape[0], faces, np.ones(faces.shape[0], dtype=bool))
+    if not np.all(np.isfinite(vertices[referenced])):
+        raise InvalidInput("mesh.vertices", "non-finite coordinates in vertices a face uses")
     doubled_area = _doubled_areas(vertices, faces)
     used = _used_vertices(vertices.shape[0], faces, doubled_area > 0)
     if not used.any():
@@ -313,6 +322,69 @@ class Scene:
         tri = self.vertices[self.faces]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    @cached_property
+    def closed_parts(self) -> tuple:
+        """The closed (watertight: each edge shared by exactly two of its faces) connected parts of the mesh, after
+        merging duplicate vertices: ``(merged trimesh.Trimesh, [(F_k,) int64 face indices], (K, 2, 3) bounds)``.
+        Open surfaces (a ground plane, terrain, a panel without thickness) enclose nothing and are left out."""
+        import trimesh
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        merged = trimesh.Trimesh(self.vertices, self.faces, process=True)
+        faces = np.asarray(merged.faces)
+        n_faces = faces.shape[0]
+        edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        _, edge_idx, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+        edge_idx = edge_idx.ravel()
+        # Faces and edges as one graph (a face joined to its three edges): its components are the mesh's parts.
+        face_of = np.repeat(np.arange(n_faces), 3)
+        graph = coo_matrix((np.ones(face_of.size), (face_of, n_faces + edge_idx)),
+                           shape=(n_faces + counts.size,) * 2)  # fmt: skip
+        _, labels = connected_components(graph, directed=False)
+        face_label = labels[:n_faces]
+        open_part = np.zeros(labels.max() + 1, dtype=bool)
+        open_part[face_label[face_of[counts[edge_idx] != 2]]] = True
+        order = np.argsort(face_label, kind="stable")
+        groups = np.split(order, np.flatnonzero(np.diff(face_label[order])) + 1)
+        closed = [g for g in groups if not open_part[face_label[g[0]]]]
+        corners = np.asarray(merged.vertices)
+        bounds = np.array([[corners[faces[g]].reshape(-1, 3).min(0), corners[faces[g]].reshape(-1, 3).max(0)]
+                           for g in closed]).reshape(-1, 2, 3)  # fmt: skip
+        return merged, closed, bounds
+
+    @cached_property
+    def _part_meshes(self) -> dict:
+        return {}
+
+    def inside_closed(self, points) -> np.ndarray:
+        """Whether each point lies inside a closed part of the mesh (:attr:`closed_parts`), by ray parity on that
+        part alone (no orientation of the faces is assumed).
+
+        points  : (P, 3) float64, world
+        returns : (P,) bool
+        """
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        inside = np.zeros(points.shape[0], dtype=bool)
+        if points.shape[0] == 0:
+            return inside
+        merged, closed, bounds = self.closed_parts
+        if not closed:
+            return inside
+        step = max(1, (1 << 22) // len(closed))  # the (parts, points) box tests in blocks of about 4 M
+        for a in range(0, points.shape[0], step):
+            block = points[a : a + step]
+            in_box = np.all((block[None] >= bounds[:, None, 0]) & (block[None] <= bounds[:, None, 1]), axis=2)
+            for k in np.flatnonzero(in_box.any(axis=1)):
+                candidate = np.flatnonzero(in_box[k] & ~inside[a : a + step])
+                if candidate.size == 0:
+                    continue
+                part = self._part_meshes.get(k)
+                if part is None:  # built on first need (a benign race between threads builds it twice)
+                    part = self._part_meshes[k] = merged.submesh([closed[k]], append=True)
+                inside[a + candidate] = part.contains(block[candidate])
+        return inside
 
     def first_hits(self, origins, directions, threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The first surface each ray hits.

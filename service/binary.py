@@ -7,12 +7,14 @@ Request, encoding ``application/octet-stream;lidia.PoseBatch.f64le.v1``::
 
 The header holds ``layout`` (``"T_cw"``: 16 numbers row-major; ``"q_cw_t_cw"``: qw qx qy qz tx ty tz;
 ``"ros"``: x y z qx qy qz qw, the camera's pose in the map), ``n`` (B), and the request's other fields:
-``lights``, ``camera_frame``, ``metric``, ``perturbation``, ``visibility``. Landmark ids are not available in this form.
+``lights``, ``camera_frame``, ``metric``, ``perturbation`` (default ``"camera"``), ``lighting`` (default
+``"side"``), ``visibility`` (default ``"exact"``). Landmark ids are not available in this form.
 
 Response, encoding ``application/octet-stream;lidia.QualityBatch.f64le.v1``: the same framing with magic
 ``b"LQB1"``, a header with ``map_id``, ``map_checksum``, ``occlusion_modelled``, ``options``, ``camera_frame``,
-``n`` and ``columns`` = [lidia, fif, n_fov, n_geo, n_lidia] (and ``graded`` when the map has normals), then
-B × len(columns) float64 (−inf for a rank-deficient log-det).
+``n``, ``lighting_applied`` and ``columns`` = [lidia, fif, n_fov, n_geo, n_lidia] (and ``graded`` when the map
+has normals), then ``inside_mesh`` (1.0 where the camera centre is inside a closed part of the mesh, else 0.0),
+then B × len(columns) float64 (−inf for a rank-deficient log-det).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from lidia_core.errors import TooLarge
 from lidia_service.schemas import (
     POSE_LAYOUTS,
     CameraFrame,
+    Lighting,
     LightSpec,
     Metric,
     Options,
@@ -48,7 +51,8 @@ class PoseBatchHeader(Strict):
     lights: list[LightSpec] = []
     camera_frame: CameraFrame = "optical"
     metric: Metric = "trace"
-    perturbation: Perturbation = "world"
+    perturbation: Perturbation = "camera"
+    lighting: Lighting = "side"
     visibility: Visibility = "exact"
 
 
@@ -103,10 +107,13 @@ def encode_quality_batch(
     if result.graded is not None:
         columns.append(result.graded)
         names.append("graded")
+    inside = result.inside_mesh if result.inside_mesh is not None else np.zeros(len(result), dtype=bool)
+    columns.append(inside.astype(np.float64))
+    names.append("inside_mesh")
     table = np.stack(columns, axis=1).astype(np.float64)
     header = {"map_id": map_id, "map_checksum": checksum, "occlusion_modelled": result.occlusion_modelled,
               "options": options.model_dump(), "camera_frame": camera_frame, "n": len(result), "columns": names,
-              "warnings": list(warnings or [])}  # fmt: skip
+              "warnings": list(warnings or []), "lighting_applied": result.lighting}  # fmt: skip
     return _frame(b"LQB1", header, table)
 
 

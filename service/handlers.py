@@ -51,7 +51,8 @@ def score_arrays(
         stored.landmarks, stored.scene, stored.camera, T_cw, lights_from_specs(light_specs),
         metric=options.metric, perturbation=options.perturbation,
         include_landmark_ids=options.include_landmark_ids, light_masks=light_masks,
-        normals=stored.normals if stored.scene is not None else None, visibility=options.visibility,
+        normals=stored.normals if stored.scene is not None else None, lighting=options.lighting,
+        visibility=options.visibility,
     )  # fmt: skip
 
 
@@ -60,6 +61,7 @@ def quality_response(stored: StoredMap, result: ScoreResult, options: Options, c
     lidia, fif = result.lidia.tolist(), result.fif.tolist()
     graded = result.graded.tolist() if result.graded is not None else [None] * len(result)
     n_fov, n_geo, n_lidia = result.n_fov.tolist(), result.n_geo.tolist(), result.n_lidia.tolist()
+    inside = result.inside_mesh.tolist() if result.inside_mesh is not None else [False] * len(result)
     results = [
         PoseQuality(
             lidia=_finite_or_none(lidia[i]),
@@ -69,6 +71,7 @@ def quality_response(stored: StoredMap, result: ScoreResult, options: Options, c
             n_geo=n_geo[i],
             n_lidia=n_lidia[i],
             landmark_ids=ids[i].tolist() if ids[i] is not None else None,
+            inside_mesh=inside[i],
         )
         for i in range(len(result))
     ]
@@ -78,13 +81,16 @@ def quality_response(stored: StoredMap, result: ScoreResult, options: Options, c
         occlusion_modelled=result.occlusion_modelled,
         options=options,
         camera_frame=camera_frame,
+        lighting_applied=result.lighting,
+        n_inside_mesh=int(sum(inside)),
         results=results,
     )
 
 
 def request_options(request) -> Options:
     return Options(metric=request.metric, perturbation=request.perturbation,
-                   include_landmark_ids=request.include_landmark_ids, visibility=request.visibility)  # fmt: skip
+                   include_landmark_ids=request.include_landmark_ids, lighting=request.lighting,
+                   visibility=request.visibility)  # fmt: skip
 
 
 def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskProvider = None) -> QualityResponse:
@@ -107,7 +113,8 @@ def best_view_request(
         stored.landmarks, stored.scene, stored.camera, [p.x, p.y, p.z], lights_from_specs(request.lights),
         n_directions=request.n_directions, rolls=rolls, metric=request.metric,
         perturbation=request.perturbation, light_masks=light_masks,
-        normals=stored.normals if stored.scene is not None else None, visibility=request.visibility,
+        normals=stored.normals if stored.scene is not None else None, lighting=request.lighting,
+        visibility=request.visibility,
     )  # fmt: skip
     best = {
         name: ViewChoiceOut(
@@ -124,6 +131,7 @@ def best_view_request(
         occlusion_modelled=stored.scene is not None,
         metric=request.metric,
         perturbation=request.perturbation,
+        lighting_applied=view.lighting,
         n_directions=int(view.directions.shape[0]),
         n_orientations=int(view.lidia.size),
         best=best,
@@ -173,7 +181,8 @@ def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
     lights = lights_from_specs(request.lights)
     common = {"model": request.model, "metric": request.metric, "iterations": request.iterations,
               "epsilon": request.epsilon, "seed": request.seed,
-              "normals": stored.normals if request.model == "graded" else None,
+              "normals": stored.normals if stored.scene is not None else None,
+              "perturbation": request.perturbation, "lighting": request.lighting,
               "visibility": request.visibility}  # fmt: skip
     args = (stored.landmarks, stored.scene, stored.camera, lights)
     if request.mode == "sphere":
@@ -190,7 +199,8 @@ def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
         map_id=stored.name, map_checksum=stored.checksum, found=result.found, model=result.model,
         cost=_finite_or_none(result.cost), length_m=_finite_or_none(result.length), tree_size=result.tree_size,
         iterations=result.iterations, seconds=round(result.seconds, 4), nodes=nodes,
-        warnings=light_warnings(request.lights), reason=None if result.found else no_path_reason(request, result),
+        warnings=light_warnings(request.lights),
+        reason=None if result.found else (result.reason or no_path_reason(request, result)),
     )  # fmt: skip
 
 

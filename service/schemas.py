@@ -117,13 +117,24 @@ LightSpec = Annotated[SunLight | SpotLight, Field(discriminator="type")]
 Metric = Literal["trace", "logdet", "min_eig"]
 Perturbation = Literal["world", "camera"]
 Visibility = Literal["exact", "fast"]
+Lighting = Literal["side", "paper"]
+PERTURBATION_HELP = (
+    "camera (default): the FIM about the camera centre, independent of where the map's origin is; "
+    "world: the paper's, whose trace grows with |X|^2"
+)
+LIGHTING_HELP = (
+    "side (default): a light lights a landmark only where it reaches the side of its surface the camera sees; "
+    "paper: the paper's eq. (22)-(26), a free segment to the light is enough. Maps without normals (no mesh) "
+    "can only apply the paper's rule"
+)
 CameraFrame = Literal["optical", "body"]
 
 
 class Options(Strict):
     metric: Metric = "trace"
-    perturbation: Perturbation = "world"
+    perturbation: Perturbation = Field(default="camera", description=PERTURBATION_HELP)
     include_landmark_ids: bool = False
+    lighting: Lighting = Field(default="side", description=LIGHTING_HELP)
     visibility: Visibility = "exact"
 
 
@@ -145,8 +156,9 @@ class QualityRequest(Strict):
     lights: list[LightSpec] = []
     camera_frame: CameraFrame = "optical"
     metric: Metric = "trace"
-    perturbation: Perturbation = "world"
+    perturbation: Perturbation = Field(default="camera", description=PERTURBATION_HELP)
     include_landmark_ids: bool = False
+    lighting: Lighting = Field(default="side", description=LIGHTING_HELP)
     visibility: Visibility = Field(
         default="exact",
         description="exact: one occlusion ray per landmark in view; fast: landmarks culled in bulk first (see README)",
@@ -163,6 +175,11 @@ class PoseQuality(BaseModel):
     n_geo: int
     n_lidia: int
     landmark_ids: list[int] | None = None
+    inside_mesh: bool = Field(
+        default=False,
+        description="the camera centre lies inside a closed part of the mesh: it sees only the inside of a body, "
+        "and its numbers mean nothing",
+    )
 
 
 class QualityResponse(BaseModel):
@@ -171,6 +188,10 @@ class QualityResponse(BaseModel):
     occlusion_modelled: bool = Field(description="False for a map without a mesh: no occlusion, no cast shadows")
     options: Options
     camera_frame: CameraFrame
+    lighting_applied: Lighting = Field(
+        default="side", description="the lighting rule used: 'paper' where 'side' was asked for on a map without normals"
+    )
+    n_inside_mesh: int = Field(default=0, description="how many poses have their camera inside a closed part of the mesh")
     results: list[PoseQuality]
     warnings: list[str] = Field(
         default_factory=list, description='what makes the values less than they seem, e.g. "no light: nothing is lit"'
@@ -327,7 +348,8 @@ class BestViewRequest(Strict):
         | None
     ) = Field(default=None, description="rolls tried per direction; default 0 (square image) or 0, 45, 90, 135")
     metric: Metric = "trace"
-    perturbation: Perturbation = "world"
+    perturbation: Perturbation = Field(default="camera", description=PERTURBATION_HELP)
+    lighting: Lighting = Field(default="side", description=LIGHTING_HELP)
     visibility: Visibility = Field(
         default="exact",
         description="exact: one occlusion ray per landmark in view; fast: landmarks culled in bulk first (see README)",
@@ -350,6 +372,9 @@ class BestViewResponse(BaseModel):
     occlusion_modelled: bool
     metric: Metric
     perturbation: Perturbation
+    lighting_applied: Lighting = Field(
+        default="side", description="the lighting rule used: 'paper' where 'side' was asked for on a map without normals"
+    )
     n_directions: int
     n_orientations: int
     best: dict[str, ViewChoiceOut]
@@ -416,6 +441,8 @@ class PlanRequest(Strict):
     step_m: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1.0
     epsilon: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1e-3
     metric: Metric = "trace"
+    perturbation: Perturbation = Field(default="camera", description=PERTURBATION_HELP)
+    lighting: Lighting = Field(default="side", description=LIGHTING_HELP)
     seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
     visibility: Visibility = Field(
         default="exact",

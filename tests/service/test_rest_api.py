@@ -44,12 +44,13 @@ def test_rest_health_ready_and_list(http):
 def test_rest_quality_equals_the_core(http):
     request, T = ring_request(include_landmark_ids=True, metric="logdet")
     body = http.post("/v1/maps/demo/quality", json=request).json()
-    demo = demo_scene()
+    demo = demo_map()  # the service scores with the map's normals: the side-aware lighting rule
     expected = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])], metric="logdet",
-                     include_landmark_ids=True)  # fmt: skip
+                     include_landmark_ids=True, normals=demo.normals)  # fmt: skip
     assert body["map_checksum"] == demo.landmarks.checksum and body["occlusion_modelled"] is True
-    assert body["options"] == {"metric": "logdet", "perturbation": "world", "include_landmark_ids": True,
-                               "visibility": "exact"}
+    assert body["options"] == {"metric": "logdet", "perturbation": "camera", "include_landmark_ids": True,
+                               "lighting": "side", "visibility": "exact"}  # fmt: skip
+    assert body["lighting_applied"] == "side"
     np.testing.assert_allclose([r["lidia"] for r in body["results"]], expected.lidia, rtol=1e-12)
     np.testing.assert_allclose([r["fif"] for r in body["results"]], expected.fif, rtol=1e-12)
     assert [r["n_lidia"] for r in body["results"]] == expected.n_lidia.tolist()
@@ -254,9 +255,10 @@ def test_rest_plan_equals_the_core_and_zenoh_agrees(http, zsession):
             "goal": {"x": 1.5, "y": -14.0, "z": 0.5}, "sphere": {"center": {"x": 1.5, "y": 0.0, "z": 0.5}, "radius": 14.0},
             "iterations": 400, "seed": 2}  # fmt: skip
     rest = http.post("/v1/maps/demo/plan", json=body).json()
-    demo = demo_scene()
+    demo = demo_map()
     core = plan_on_sphere(demo.landmarks, demo.scene, demo.camera, [Sun(SUN["direction"])], [1.5, 0, 0.5], 14.0,
-                          [1.5, 14.0, 0.5], [1.5, -14.0, 0.5], iterations=400, step=np.deg2rad(8.6), seed=2)  # fmt: skip
+                          [1.5, 14.0, 0.5], [1.5, -14.0, 0.5], iterations=400, step=np.deg2rad(8.6), seed=2,
+                          normals=demo.normals)  # fmt: skip
     assert rest["found"] and core.found and rest["cost"] == pytest.approx(core.cost, rel=1e-12)
     np.testing.assert_allclose([n["T_cw"] for n in rest["nodes"]], core.T_cw, atol=1e-12)
     assert rest["tree_size"] == core.tree_size and rest["iterations"] == 400
@@ -265,3 +267,18 @@ def test_rest_plan_equals_the_core_and_zenoh_agrees(http, zsession):
     assert ok and zen["cost"] == rest["cost"] and zen["nodes"] == rest["nodes"]
     bad = dict(body, box={"min": {"x": -1, "y": -1, "z": -1}})  # a box in sphere mode
     assert_problem(http.post("/v1/maps/demo/plan", json=bad), 422, "invalid-input")
+
+
+def test_rest_flags_a_camera_inside_the_mesh_and_refuses_positions_inside_it(http):
+    T = look_at_T_cw([[0.2, 0.1, 0.3], [13.0, 0.0, 3.0]], [0.0, 0.0, 0.0])  # the first inside the bus
+    body = http.post("/v1/maps/demo/quality", json={"poses": [{"T_cw": t.tolist()} for t in T]}).json()
+    assert [r["inside_mesh"] for r in body["results"]] == [True, False] and body["n_inside_mesh"] == 1
+    problem = assert_problem(
+        http.post("/v1/maps/demo/best-view", json={"position": {"x": 0.1, "y": 0.2, "z": 0.3}, "n_directions": 10}),
+        422, "invalid-input",
+    )  # fmt: skip
+    assert problem["field"] == "position"
+    plan = {"mode": "box", "start": {"x": 0.0, "y": 0.0, "z": 0.0}, "goal": {"x": 9.0, "y": 0.0, "z": 0.0},
+            "box": {"min": {"x": -10.0, "y": -10.0, "z": -10.0}, "max": {"x": 10.0, "y": 10.0, "z": 10.0}},
+            "iterations": 5}  # fmt: skip
+    assert assert_problem(http.post("/v1/maps/demo/plan", json=plan), 422, "invalid-input")["field"] == "start"

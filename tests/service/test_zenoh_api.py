@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lidia_core import Sun, score
-from lidia_core.demo import demo_scene
+from lidia_core.demo import demo_map
 from lidia_service.binary import (
     POSE_BATCH_ENCODING,
     QUALITY_BATCH_ENCODING,
@@ -38,8 +38,8 @@ def test_zenoh_quality_json_binary_rest_and_core_agree(http, zsession):
             [[*w["pose"]["position"].values(), *(w["pose"]["orientation"][k] for k in "xyzw")] for w in wires]
         ),
     }
-    demo = demo_scene()
-    core = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])])
+    demo = demo_map()  # the service scores with the map's normals: the side-aware lighting rule
+    core = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])], normals=demo.normals)
     for layout, values in layouts.items():
         ok, payload, encoding, _ = zget(
             zsession, KEY, encode_pose_batch(layout, values, lights=[SUN]), POSE_BATCH_ENCODING
@@ -50,7 +50,9 @@ def test_zenoh_quality_json_binary_rest_and_core_agree(http, zsession):
         np.testing.assert_allclose(table[:, 0], core.lidia, rtol=1e-9)
         np.testing.assert_allclose(table[:, 1], core.fif, rtol=1e-9)
         np.testing.assert_array_equal(table[:, 2:5].astype(int), np.stack([core.n_fov, core.n_geo, core.n_lidia], 1))
-        assert header["columns"] == ["lidia", "fif", "n_fov", "n_geo", "n_lidia", "graded"]  # the demo has normals
+        # the demo has normals; the last column flags cameras inside a closed part of the mesh
+        assert header["columns"] == ["lidia", "fif", "n_fov", "n_geo", "n_lidia", "graded", "inside_mesh"]
+        assert header["lighting_applied"] == "side" and not table[:, 6].any()
         np.testing.assert_allclose(table[:, 5], [r["graded"] for r in rest["results"]], rtol=1e-9)
     np.testing.assert_allclose([r["lidia"] for r in rest["results"]], core.lidia, rtol=1e-12)
 
@@ -143,3 +145,19 @@ def test_concurrent_queries_get_serial_answers_while_an_upload_runs(http, zsessi
         assert body == serial[j]
     assert [m["name"] for m in http.get("/v1/maps").json()] == ["demo", "craft"]
     assert http.post("/v1/maps/craft/quality", json=requests[0]).status_code == 200
+
+
+def test_zenoh_binary_header_carries_lighting_and_perturbation(zsession):
+    _, T = ring_request(3)
+    demo = demo_map()
+    for options in ({"lighting": "paper", "perturbation": "world"}, {}):
+        payload = encode_pose_batch("T_cw", T.reshape(len(T), 16), lights=[SUN], **options)
+        ok, reply, _, _ = zget(zsession, KEY, payload, POSE_BATCH_ENCODING)
+        assert ok, reply
+        header, table = decode_quality_batch(reply)
+        core = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(SUN["direction"])], normals=demo.normals,
+                     **options)  # fmt: skip
+        assert header["options"]["lighting"] == options.get("lighting", "side") == header["lighting_applied"]
+        assert header["options"]["perturbation"] == options.get("perturbation", "camera")
+        np.testing.assert_allclose(table[:, 0], core.lidia, rtol=1e-9)
+        np.testing.assert_allclose(table[:, 1], core.fif, rtol=1e-9)
