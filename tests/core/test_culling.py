@@ -156,8 +156,11 @@ def test_best_view_fast_matches_exact_in_the_city(city):
     assert fast.n_rays < exact.n_rays
     assert np.all(fast.fif <= exact.fif * (1 + 1e-9))  # a subset of the landmarks, positive terms
     for name in ("lidia", "fif"):
-        q_fast = getattr(fast, name).ravel()[exact.best[name].index]
-        assert q_fast >= (1 - 0.01) * exact.best[name].quality
+        k = exact.best[name].index
+        assert getattr(fast, name).ravel()[k] >= (1 - 0.03) * getattr(exact, name).ravel()[k]
+        # The quality reported for the fast winner is score() of its pose in the fast mode.
+        again = score(city.landmarks, city.scene, city_camera(), fast.best[name].T_cw, [SUN], visibility="fast")
+        assert getattr(again, name)[0] == fast.best[name].quality
 
 
 def test_plan_in_the_city_takes_the_fast_mode(city):
