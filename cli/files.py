@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from pathlib import Path
 
 import numpy as np
@@ -33,10 +32,9 @@ def _check(path: Path) -> Path:
 
 
 def _json(path: Path):
-    try:
-        return json.loads(_check(path).read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InvalidInput(str(path), f"not valid JSON ({exc})") from None
+    from lidia_core.jsonio import loads
+
+    return loads(_check(path).read_bytes(), str(path))
 
 
 def read_poses_file(path: Path, camera_frame: str | None = None) -> dict:

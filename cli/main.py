@@ -270,10 +270,9 @@ def _parse_transform(value: str | None):
         return None
     path = Path(value)
     if path.is_file():
-        try:
-            matrix = json.loads(path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, ValueError) as exc:
-            raise InvalidInput(str(path), f"transform file is not JSON ({exc})") from None
+        from lidia_core.jsonio import loads
+
+        matrix = loads(path.read_bytes(), str(path))
     else:
         try:
             numbers = [float(x) for x in value.split(",")]
@@ -457,10 +456,9 @@ def _read_json_file(path: Path):
     from lidia_service.settings import Settings
 
     path = check_file(path, Settings().max_upload_bytes, "JSON")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InvalidInput(str(path), f"not valid JSON ({exc})") from None
+    from lidia_core.jsonio import loads
+
+    return loads(path.read_bytes(), str(path))
 
 
 @app.command("score")

@@ -48,3 +48,15 @@ class TooLarge(LidiaError, ValueError):
     """An input is over its size limit (bytes of a file, poses in a batch)."""
 
     code = "too_large"
+
+
+class Cancelled(LidiaError):
+    """An operation was stopped before its end because its caller asked for it (a client that went away)."""
+
+    code = "cancelled"
+
+
+class DeadlineExceeded(Cancelled):
+    """An operation ran past its deadline and was stopped between two chunks of its work."""
+
+    code = "deadline_exceeded"

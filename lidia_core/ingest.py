@@ -10,7 +10,6 @@ field names the file, and where it can, the field or line inside it.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import struct
@@ -22,12 +21,17 @@ import numpy as np
 
 from lidia_core.errors import InvalidInput, TooLarge
 from lidia_core.geometry import Camera, as_finite_array
+from lidia_core.headers import check_count, count_lines, mesh_face_bound, npy_header, ply_counts
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.raycast import Scene
 from lidia_core.store import MapBundle
 
 #: Default limit on the size of one input file.
 MAX_FILE_BYTES = 2 << 30
+
+#: Landmark and mesh coordinates (after scale) beyond ±this many metres are refused: far below where squares
+#: overflow float64 (1.3e154), so distances, information and their sums stay finite.
+MAX_MAP_COORDINATE = 1e9
 
 #: Below this share of landmarks within δ of the mesh, ingest warns that map and mesh look misaligned.
 LOW_CONSISTENCY_SHARE = 0.5
@@ -58,6 +62,9 @@ class IngestOptions:
                              at most δ (landmarks from SfM lie off the surface by their noise, and one below its
                              own face must not count as hidden by it)
     max_file_bytes         : refuse larger input files
+    max_landmarks          : refuse maps with more landmarks (read from the file's header where it has one,
+                             before loading); None: no limit
+    max_faces              : refuse meshes with more faces (likewise); None: no limit
     """
 
     scale: float = 1.0
@@ -68,6 +75,8 @@ class IngestOptions:
     consistency_delta: float | None = None
     surface_epsilon: float | None = None
     max_file_bytes: int = MAX_FILE_BYTES
+    max_landmarks: int | None = None
+    max_faces: int | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.scale, (int, float)) and math.isfinite(self.scale) and self.scale > 0):
@@ -142,10 +151,9 @@ def camera_from_dict(spec: dict, source: str = "camera") -> Camera:
 def read_camera_json(path: str | os.PathLike, max_bytes: int = 1 << 20) -> Camera:
     """A Camera from a JSON file (see :func:`camera_from_dict`)."""
     path = check_file(path, max_bytes, "camera")
-    try:
-        spec = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InvalidInput(str(path), f"not valid JSON ({exc})") from None
+    from lidia_core.jsonio import loads
+
+    spec = loads(path.read_bytes(), str(path))
     try:
         return camera_from_dict(spec)
     except InvalidInput as exc:
@@ -174,7 +182,7 @@ def camera_from_colmap(cam) -> tuple[Camera, list[str]]:
 _BINARY_MIN_RECORD = {"cameras.bin": 24, "images.bin": 64, "points3D.bin": 51}
 
 
-def _check_binary_headers(model_dir: Path) -> None:
+def _check_binary_headers(model_dir: Path, max_landmarks: int | None = None) -> None:
     """Refuse binary files whose record count cannot fit in the file (truncated or garbage), before pycolmap
     would try to allocate for it."""
     for name, record in _BINARY_MIN_RECORD.items():
@@ -186,6 +194,8 @@ def _check_binary_headers(model_dir: Path) -> None:
             (count,) = struct.unpack("<Q", fh.read(8))
         if count * record > size - 8:
             raise InvalidInput(str(path), f"truncated or not a COLMAP file: header says {count} records")
+        if name == "points3D.bin":
+            check_count(count, max_landmarks, "landmarks", str(path))
 
 
 @dataclass(frozen=True, eq=False)
@@ -206,8 +216,11 @@ class ColmapModel:
     notes: list[str] = field(default_factory=list)
 
 
-def read_colmap(model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -> ColmapModel:
-    """Read a COLMAP sparse model folder, text or binary, with pycolmap."""
+def read_colmap(
+    model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES, max_landmarks: int | None = None
+) -> ColmapModel:
+    """Read a COLMAP sparse model folder, text or binary, with pycolmap; ``max_landmarks`` is checked from
+    points3D's header (binary) or line count (text) before pycolmap reads it."""
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
         raise InvalidInput(str(model_dir), "COLMAP model folder does not exist")
@@ -228,7 +241,10 @@ def read_colmap(model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYT
     for f in ("cameras", "images", "points3D"):
         check_file(model_dir / f"{f}.{kind}", max_file_bytes, "COLMAP")
     if kind == "bin":
-        _check_binary_headers(model_dir)
+        _check_binary_headers(model_dir, max_landmarks)
+    else:
+        check_count(count_lines(model_dir / "points3D.txt") - 3, max_landmarks, "landmarks (lines)",
+                    str(model_dir / "points3D.txt"))  # fmt: skip
     try:
         import pycolmap
     except ImportError as exc:  # pragma: no cover - a declared dependency
@@ -253,8 +269,11 @@ def read_colmap(model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYT
 # ----------------------------------------------------------------------------------------------------------------
 # Point files and meshes
 # ----------------------------------------------------------------------------------------------------------------
-def read_points(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -> tuple[np.ndarray, np.ndarray | None]:
-    """Landmarks from a PLY point cloud, a ``.npy`` (L, 3) array or a CSV ``x,y,z[,id]`` (optional header).
+def read_points(
+    path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES, max_landmarks: int | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Landmarks from a PLY point cloud, a ``.npy`` (L, 3) array of real numbers or a CSV ``x,y,z[,id]``
+    (optional header). ``max_landmarks`` is checked from the header (PLY, NPY) or the line count (CSV) first.
 
     returns : points (L, 3) float64, ids (L,) int64 or None
     """
@@ -262,6 +281,9 @@ def read_points(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -
     suffix = path.suffix.lower()
     ids = None
     if suffix == ".npy":
+        shape, _ = npy_header(path)  # refuses lying shapes and complex or non-numeric dtypes before loading
+        if len(shape) == 2 and shape[1] == 3:
+            check_count(shape[0], max_landmarks, "landmarks", str(path))
         try:
             arr = np.load(path, allow_pickle=False)
         except (ValueError, OSError, EOFError) as exc:
@@ -272,14 +294,17 @@ def read_points(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -
             raise InvalidInput(str(path), f"expected numbers, got dtype {arr.dtype}")
         points = arr.astype(np.float64)
     elif suffix == ".csv":
+        check_count(count_lines(path) - 1, max_landmarks, "landmarks (lines)", str(path))
         points, ids = _read_csv(path)
     elif suffix == ".ply":
+        check_count(ply_counts(path).get("vertex", 0), max_landmarks, "landmarks", str(path))
         points = _load_trimesh(path, "points").vertices
         points = np.asarray(points, dtype=np.float64)
     else:
         raise InvalidInput(str(path), f"unsupported point file type {suffix!r} (use {', '.join(POINT_SUFFIXES)})")
     if points.shape[0] == 0:
         raise InvalidInput(str(path), "no points")
+    check_count(points.shape[0], max_landmarks, "landmarks", str(path))
     bad = np.flatnonzero(~np.all(np.isfinite(points), axis=1))
     if bad.size:
         raise InvalidInput(str(path), f"point {bad[0]} has a non-finite coordinate")
@@ -332,8 +357,33 @@ def _load_trimesh(path: Path, what: str):
     return loaded
 
 
-def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES):
+def check_gltf_uris(path: Path) -> None:
+    """Refuse a glTF whose buffers or images point outside its own folder (``../``, absolute paths, URLs):
+    a mesh upload must never make the server read another file."""
+    from urllib.parse import unquote, urlparse
+
+    from lidia_core.jsonio import loads
+
+    document = loads(path.read_bytes(), str(path))
+    if not isinstance(document, dict):
+        raise InvalidInput(str(path), "a glTF file is a JSON object")
+    folder = path.parent.resolve()
+    for kind in ("buffers", "images"):
+        entries = document.get(kind) or []
+        for i, entry in enumerate(entries if isinstance(entries, list) else []):
+            uri = entry.get("uri") if isinstance(entry, dict) else None
+            if not isinstance(uri, str) or uri.startswith("data:"):
+                continue
+            parsed = urlparse(uri)
+            target = (folder / unquote(parsed.path)).resolve()
+            if parsed.scheme or parsed.netloc or uri.startswith("/") or not target.is_relative_to(folder):
+                raise InvalidInput(f"{path}: {kind}[{i}].uri", "must name a file in the glTF's own folder")
+
+
+def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES, max_faces: int | None = None):
     """A triangle mesh from any format trimesh reads; multi-part scenes are flattened with their transforms.
+    ``max_faces`` is checked from the header (PLY, binary STL, OFF) or the lines (OBJ, ASCII STL) first, and
+    on the loaded mesh again. glTF buffers must lie in the file's own folder.
 
     returns : ``trimesh.Trimesh`` (not yet cleaned of degenerate faces: :class:`Scene` does that)
     """
@@ -342,12 +392,18 @@ def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES):
     path = check_file(path, max_file_bytes, "mesh")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise InvalidInput(str(path), f"unsupported mesh type {path.suffix!r} (use {', '.join(MESH_SUFFIXES)})")
+    bound = mesh_face_bound(path)
+    if bound is not None:
+        check_count(bound, max_faces, "mesh faces", str(path))
+    if path.suffix.lower() == ".gltf":
+        check_gltf_uris(path)
     loaded = _load_trimesh(path, "mesh")
     if isinstance(loaded, trimesh.Scene):
         meshes = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
         loaded = trimesh.util.concatenate(meshes) if meshes else None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise InvalidInput(str(path), "contains no triangles")
+    check_count(len(loaded.faces), max_faces, "mesh faces", str(path))
     if not np.all(np.isfinite(loaded.vertices)):
         raise InvalidInput(str(path), "has non-finite vertex coordinates")
     return loaded
@@ -381,6 +437,14 @@ def consistency(points: np.ndarray, mesh, delta: float) -> tuple[dict, np.ndarra
     return figures, normals
 
 
+def _check_coordinates(points: np.ndarray, what: str) -> None:
+    """Refuse coordinates beyond ±MAX_MAP_COORDINATE metres (after scale and transform)."""
+    far = np.flatnonzero(np.any(np.abs(points) > MAX_MAP_COORDINATE, axis=1))
+    if far.size:
+        raise InvalidInput(what, f"point {far[0]} lies beyond ±{MAX_MAP_COORDINATE:g} m (after scale); "
+                           "coordinates that far overflow the information sums")  # fmt: skip
+
+
 def build_bundle(
     points: np.ndarray,
     ids: np.ndarray | None,
@@ -398,6 +462,7 @@ def build_bundle(
 
     notes = list(notes or [])
     points = np.asarray(points, dtype=np.float64) * options.scale
+    _check_coordinates(points, "landmarks")
     landmarks = LandmarkMap(points, ids, options.sigma)
     scene = normals = None
     figures: dict = {"landmarks_bbox": np.stack([points.min(axis=0), points.max(axis=0)]).tolist()}
@@ -406,6 +471,7 @@ def build_bundle(
         if options.transform is not None:
             vertices = vertices @ options.transform[:3, :3].T + options.transform[:3, 3]
         vertices = vertices * options.scale
+        _check_coordinates(vertices, "mesh")
         scene = Scene(vertices, np.asarray(mesh.faces))
         n_dropped = scene.n_degenerate_dropped
         if n_dropped:
@@ -465,7 +531,7 @@ def ingest_colmap(
     options: IngestOptions = IngestOptions(),
 ) -> MapBundle:
     """A map from a COLMAP model: its points3D (filtered) and one of its cameras, or ``camera``."""
-    model = read_colmap(model_dir, options.max_file_bytes)
+    model = read_colmap(model_dir, options.max_file_bytes, options.max_landmarks)
     notes = []
     keep = (model.track_lengths >= options.min_track_length) & (model.errors <= options.max_reprojection_error)
     if not keep.any():
@@ -487,7 +553,7 @@ def ingest_colmap(
         notes += cam_notes
     elif camera_id is not None:
         raise InvalidInput("camera", "give either a camera id or a camera file, not both")
-    mesh = read_mesh(mesh_path, options.max_file_bytes) if mesh_path is not None else None
+    mesh = read_mesh(mesh_path, options.max_file_bytes, options.max_faces) if mesh_path is not None else None
     sources = {"kind": "colmap", "landmarks": _source(Path(model_dir)), "camera_id": camera_id,
                "mesh": _source(Path(mesh_path)) if mesh_path is not None else None}  # fmt: skip
     return build_bundle(model.points[keep], model.ids[keep], camera, mesh, options, sources, notes)
@@ -501,8 +567,8 @@ def ingest_points(
     options: IngestOptions = IngestOptions(),
 ) -> MapBundle:
     """A map from a point file (PLY, NPY, CSV) and a camera."""
-    points, ids = read_points(points_path, options.max_file_bytes)
-    mesh = read_mesh(mesh_path, options.max_file_bytes) if mesh_path is not None else None
+    points, ids = read_points(points_path, options.max_file_bytes, options.max_landmarks)
+    mesh = read_mesh(mesh_path, options.max_file_bytes, options.max_faces) if mesh_path is not None else None
     sources = {"kind": "points", "landmarks": _source(Path(points_path)),
                "mesh": _source(Path(mesh_path)) if mesh_path is not None else None}  # fmt: skip
     return build_bundle(points, ids, camera, mesh, options, sources)

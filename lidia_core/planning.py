@@ -157,7 +157,7 @@ def _rrt_star(
     start, goal, sample: Callable[[], np.ndarray], distance: Callable[[np.ndarray, np.ndarray], np.ndarray],
     steer: Callable[[np.ndarray, np.ndarray], np.ndarray], edge_ok: Callable[[np.ndarray, np.ndarray], bool],
     quality: Callable[[np.ndarray], float], iterations: int, step: float, gamma: float, epsilon: float,
-    dim: int, goal_tolerance: float, bias_seed: int = 0,
+    dim: int, goal_tolerance: float, bias_seed: int = 0, stop: Callable[[], None] | None = None,
 ):  # fmt: skip
     """Generic RRT* with the ratio cost of eq. (31); returns (tree, best goal node or -1, history)."""
     rng_bias = np.random.default_rng(bias_seed)
@@ -173,6 +173,8 @@ def _rrt_star(
         return length / (epsilon + qsum)
 
     for it in range(1, iterations + 1):
+        if stop is not None:  # raises to end the work (a deadline, a client that went away)
+            stop()
         # Goal bias: one sample in twenty is the goal itself (drawn from the same stream, so the models share it).
         x_rand = goal if rng_bias.random() < GOAL_BIAS else sample()
         d_all = distance(tree.states[: tree.n], x_rand)
@@ -247,12 +249,13 @@ def _slerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
 def plan_on_sphere(
     landmarks: LandmarkMap, scene: Scene | None, camera: Camera, lights: list[Light], center, radius: float,
     start, goal, *, model: str = "lidia", metric: str = "trace", iterations: int = 500, step: float = 0.15,
-    epsilon: float = 1e-3, seed: int = 0, normals=None,
+    epsilon: float = 1e-3, seed: int = 0, normals=None, stop: Callable[[], None] | None = None,
 ) -> PlanResult:  # fmt: skip
     """RRT* over camera positions on the sphere (``center (3,)``, ``radius`` m), each pose looking at the centre.
 
     start, goal : (3,) positions (projected onto the sphere) or directions from the centre
     step        : largest geodesic step, radians; goal reached within one step
+    stop        : called before each iteration; it raises to end the work early
     """
     t0 = time.perf_counter()
     center = as_finite_array(center, "center", (3,))
@@ -282,7 +285,7 @@ def plan_on_sphere(
 
     tree, best, _, history = _rrt_star(
         s, g, sample, distance, steer, lambda a, b: True, lambda x: float(q(poses(x))[0]), iterations,
-        radius * step, radius * 2.0 * np.sqrt(2.0) * 1.5, epsilon, 3, radius * step, seed + 1,
+        radius * step, radius * 2.0 * np.sqrt(2.0) * 1.5, epsilon, 3, radius * step, seed + 1, stop,
     )  # fmt: skip
     return _result(tree, best, history, poses, lambda states: center + radius * states, iterations, t0, model, epsilon)
 
@@ -314,6 +317,7 @@ def plan_in_box(
     *, model: str = "lidia", metric: str = "trace", orientation: str = "target", target=None, n_directions: int = 200,
     robot_radius: float = 0.0, quality_floor: float | None = None, floor_spacing: float | None = None,
     iterations: int = 500, step: float = 1.0, epsilon: float = 1e-3, seed: int = 0, normals=None,
+    stop: Callable[[], None] | None = None,
 ) -> PlanResult:  # fmt: skip
     """RRT* over positions in the box ``[box_min, box_max]`` avoiding the mesh.
 
@@ -321,6 +325,7 @@ def plan_in_box(
                     ``model``; the edges' intermediate poses look along the direction of their nearer node)
     quality_floor : if given, every pose on the path (nodes, and samples along edges every ``floor_spacing`` m,
                     default step / 4) must have at least this quality
+    stop          : called before each iteration; it raises to end the work early
     """
     from lidia_core.viewpoint import best_view
 
@@ -412,7 +417,7 @@ def plan_in_box(
     gamma = 2.0 * np.linalg.norm(hi - lo)
     tree, best, _, history = _rrt_star(
         s, g, sample, distance, steer, edge_ok, lambda x: float(q(pose_at(x)[None])[0]), iterations, step, gamma,
-        epsilon, 3, step, seed + 1,
+        epsilon, 3, step, seed + 1, stop,
     )  # fmt: skip
     return _result(tree, best, history, lambda states: np.array([pose_at(p) for p in states]), lambda states: states.copy(),
                    iterations, t0, model, epsilon)  # fmt: skip

@@ -12,7 +12,7 @@ Each orientation then costs four half-space tests per unoccluded landmark and on
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,13 +100,15 @@ def _may_see(directions: np.ndarray, offsets32: np.ndarray, camera: Camera) -> n
 TIE_TOLERANCE = 1e-9
 
 
-def _tie_break(q: np.ndarray, T_all: np.ndarray, offsets32: np.ndarray, camera: Camera, lit_in_view) -> int:
+def _tie_break(q: np.ndarray, T_all: np.ndarray, offsets32: np.ndarray, camera: Camera, lit_in_view, stop=None) -> int:
     """The best orientation; among those within a relative 1e-9 of the best, the one that centres its chosen
     landmarks: whose optical axis is nearest the mean bearing of the landmarks it counts. Remaining ties go to
     the first in lattice order.
 
     The information depends on the camera position and on which landmarks are seen, not otherwise on the
-    rotation, so many orientations at one position tie exactly (the whole object in view, say).
+    rotation, so many orientations at one position tie exactly (the whole object in view, say). The tied
+    orientations are taken in chunks of at most ``_ORIENTATION_CHUNK_PAIRS`` (orientation, landmark) pairs, so
+    memory stays bounded however many tie; ``stop()`` is called between chunks.
     """
     top = float(np.max(q))
     if not np.isfinite(top):
@@ -115,15 +117,22 @@ def _tie_break(q: np.ndarray, T_all: np.ndarray, offsets32: np.ndarray, camera: 
         ties = np.flatnonzero(q >= top - TIE_TOLERANCE * max(abs(top), 1e-300))
     if ties.size <= 1:
         return int(np.argmax(q))
-    T = T_all[ties]
-    mask = fov_mask_relative32(offsets32, T, camera)
-    if lit_in_view is not None:
-        mask, _ = lit_in_view(T, mask)
     bearings = offsets32 / np.linalg.norm(offsets32, axis=1, keepdims=True)
-    mean_bearing = mask.astype(np.float32) @ bearings  # (M, 3): one product for every tied orientation
-    norm = np.linalg.norm(mean_bearing, axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        centring = np.where(norm > 0, np.einsum("mi,mi->m", T[:, 2, :3], mean_bearing) / norm, -np.inf)
+    per_chunk = max(1, _ORIENTATION_CHUNK_PAIRS // max(1, offsets32.shape[0]))
+    centring = np.empty(ties.size)
+    for a in range(0, ties.size, per_chunk):
+        if stop is not None:
+            stop()
+        T = T_all[ties[a : a + per_chunk]]
+        mask = fov_mask_relative32(offsets32, T, camera)
+        if lit_in_view is not None:
+            mask, _ = lit_in_view(T, mask)
+        mean_bearing = mask.astype(np.float32) @ bearings  # (M, 3): one product for the chunk's orientations
+        norm = np.linalg.norm(mean_bearing, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            centring[a : a + per_chunk] = np.where(
+                norm > 0, np.einsum("mi,mi->m", T[:, 2, :3], mean_bearing) / norm, -np.inf
+            )
     return int(ties[int(np.argmax(centring))])
 
 
@@ -150,6 +159,7 @@ def best_view(
     light_masks: MaskProvider | None = None,
     normals=None,
     graded: GradedParams | None = None,
+    stop: Callable[[], None] | None = None,
 ) -> BestViewResult:
     """Score every lattice direction (× roll) at one position and pick the best under LIDIA and under FIF.
 
@@ -160,6 +170,8 @@ def best_view(
     Ties (within a relative 1e-9 of the best) go to the orientation whose optical axis is nearest the mean
     bearing of the landmarks it counts (it centres them in the image), then to the first in lattice order
     (direction-major, then roll).
+    stop       : called between chunks of orientations; it raises (e.g. :class:`lidia_core.errors.Cancelled`)
+                 to end the work early. Memory is bounded by the chunks plus O(N · R) for the poses and qualities.
     """
     if not isinstance(landmarks, LandmarkMap):
         raise InvalidInput("landmarks", "expected a LandmarkMap")
@@ -260,8 +272,19 @@ def best_view(
         both = np.concatenate(columns, axis=1)
 
     k_info = info.shape[1]
+    about = C if perturbation == "world" else None
+
+    def to_metric(raw):
+        return raw[:, 0] if metric == "trace" else fim_metric(raw.reshape(-1, 6, 6), metric, about)
 
     def run(idx: np.ndarray):
+        if stop is not None:
+            stop()
+        fif_part, lidia_part, graded_part, cast = run_raw(idx)
+        # Each chunk's 6 × 6 sums are reduced to their metric at once: O(N · R) floats are kept, not 36 × that.
+        return to_metric(fif_part), to_metric(lidia_part), (to_metric(graded_part) if use_graded else None), cast
+
+    def run_raw(idx: np.ndarray):
         T = T_all[idx]
         mask = fov_mask_relative32(offsets32, T, camera)
         if both is not None:
@@ -279,22 +302,16 @@ def best_view(
         parts = list(thread_pool().map(run, spans))
     else:
         parts = [run(span) for span in spans]
-    fif_raw = np.zeros((n_orient, k_info))
-    lidia_raw = np.zeros((n_orient, k_info))
-    graded_raw = np.zeros((n_orient, k_info)) if use_graded else None
+    # An orientation that sees nothing has empty sums: its metric is that of the zero matrix.
+    empty = to_metric(np.zeros((1, k_info)))[0]
+    fif_q = np.full(n_orient, empty)
+    lidia_q = np.full(n_orient, empty)
+    graded_q = np.full(n_orient, empty) if use_graded else None
     for span, (fif_part, lidia_part, graded_part, cast) in zip(spans, parts):
-        fif_raw[span], lidia_raw[span] = fif_part, lidia_part
+        fif_q[span], lidia_q[span] = fif_part, lidia_part
         if use_graded:
-            graded_raw[span] = graded_part
+            graded_q[span] = graded_part
         n_rays += cast
-
-    about = C if perturbation == "world" else None
-
-    def to_metric(raw):
-        return raw[:, 0] if metric == "trace" else fim_metric(raw.reshape(-1, 6, 6), metric, about)
-
-    fif_q, lidia_q = to_metric(fif_raw), to_metric(lidia_raw)
-    graded_q = to_metric(graded_raw) if use_graded else None
 
     counted = {
         "fif": None,
@@ -305,7 +322,7 @@ def best_view(
     for name, q in (("lidia", lidia_q), ("fif", fif_q), ("graded", graded_q)):
         if q is None:
             continue
-        k = _tie_break(q, T_all, offsets32, camera, counted[name])
+        k = _tie_break(q, T_all, offsets32, camera, counted[name], stop)
         # Report the winner's quality from the exact float64 field-of-view test, as score() would.
         T = T_all[k : k + 1]
         mask = fov_mask(Xg, T, camera)

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import json
 import logging
+import re
+import threading
 from contextlib import asynccontextmanager
 
+import anyio
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -14,9 +17,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from lidia_core import __version__
 from lidia_core.errors import LidiaError, TooLarge
 from lidia_core.quality import compile_kernels
+from lidia_service.auth import token_matches
 from lidia_service.engine import Engine
-from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for
+from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for, problem_headers
 from lidia_service.rest import POSE_CONVENTIONS, router
+from lidia_service.schemas import POSE_LIMIT
 from lidia_service.settings import Settings
 
 log = logging.getLogger("lidia.service")
@@ -26,10 +31,22 @@ def _problem_response(body: dict, headers: dict | None = None) -> JSONResponse:
     return JSONResponse(body, status_code=body["status"], media_type=PROBLEM_JSON, headers=headers)
 
 
-class BodyLimit:
-    """Outermost ASGI middleware: refuse bodies over their limit with a problem+json 413, declared or streamed.
+#: POST routes whose body is a JSON document.
+JSON_ROUTE = re.compile(r"/v1/maps/[^/]+/(quality|best-view|plan)/?")
+#: DELETE of one map.
+MAP_ROUTE = re.compile(r"/v1/maps/[^/]+/?")
 
-    Uploads (``POST /v1/maps``) may carry ``max_upload_bytes``; every other body ``max_body_bytes``.
+
+class BodyLimit:
+    """Outermost ASGI middleware: what can be refused before a body is read, is refused here.
+
+    - writes (``POST /v1/maps``, ``DELETE /v1/maps/{id}``) without the bearer token, when one is set: 401;
+    - a JSON route's body of another media type: 415;
+    - bodies over their limit, declared or streamed: 413. Uploads may carry ``max_upload_bytes``, every other
+      body ``max_body_bytes``.
+
+    It also sets the pose limit the request models check before validating any pose (a batch over
+    ``max_poses`` is a 413 before pydantic builds a single pose).
     """
 
     def __init__(self, app, settings: Settings):
@@ -39,9 +56,24 @@ class BodyLimit:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        upload = scope["method"] == "POST" and scope["path"].rstrip("/") == "/v1/maps"
+        method, path = scope["method"], scope["path"]
+        headers = dict(scope.get("headers") or [])
+        upload = method == "POST" and path.rstrip("/") == "/v1/maps"
+        write = upload or (method == "DELETE" and MAP_ROUTE.fullmatch(path) is not None)
+        token = self.settings.api_token
+        if write and token is not None and not token_matches(token, headers.get(b"authorization")):
+            body = problem_body(401, "unauthorized", "Missing or wrong bearer token",
+                                "this operation needs a valid bearer token", path)  # fmt: skip
+            return await _problem_response(body, {"WWW-Authenticate": "Bearer"})(scope, receive, send)
+        if method == "POST" and JSON_ROUTE.fullmatch(path):
+            media = headers.get(b"content-type")
+            kind = media.split(b";")[0].strip().lower() if media is not None else b"application/json"
+            if kind != b"application/json" and not kind.endswith(b"+json"):
+                body = problem_body(415, "unsupported-media-type", "Unsupported media type",
+                                    f"this route takes application/json, not {kind.decode('latin-1')}", path)  # fmt: skip
+                return await _problem_response(body)(scope, receive, send)
         limit = self.settings.max_upload_bytes if upload else self.settings.max_body_bytes
-        declared = dict(scope.get("headers") or []).get(b"content-length")
+        declared = headers.get(b"content-length")
         if declared is not None:
             try:
                 too_big = int(declared) > limit
@@ -77,7 +109,63 @@ class BodyLimit:
                 return await _problem_response(body)(scope, receive, send)
             await send(message)
 
-        return await self.app(scope, counting_receive, guarded_send)
+        pose_limit = POSE_LIMIT.set(self.settings.max_poses)
+        try:
+            return await self.app(scope, counting_receive, guarded_send)
+        finally:
+            POSE_LIMIT.reset(pose_limit)
+
+
+class ClientWatch:
+    """ASGI middleware: once a POST's body is read, watch for the client going away.
+
+    The route finds a ``threading.Event`` in ``request.state.client_gone``, set when the connection closes, and
+    hands ``is_set`` to the engine, so a long operation stops between its chunks when nobody waits for it.
+    """
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["method"] != "POST":
+            return await self.app(scope, receive, send)
+        gone = threading.Event()
+        gone_async = anyio.Event()
+        body_done = anyio.Event()
+        scope.setdefault("state", {})["client_gone"] = gone
+
+        def mark_gone():
+            gone.set()
+            gone_async.set()
+
+        async def app_receive():
+            if body_done.is_set():  # the watcher owns receive() now
+                await gone_async.wait()
+                return {"type": "http.disconnect"}
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                mark_gone()
+            elif message["type"] == "http.request" and not message.get("more_body", False):
+                body_done.set()
+            return message
+
+        async def watch():
+            await body_done.wait()
+            while (await receive())["type"] != "http.disconnect":
+                pass
+            mark_gone()
+
+        error = None
+        async with anyio.create_task_group() as tasks:
+            tasks.start_soon(watch)
+            try:
+                await self.app(scope, app_receive, send)
+            except Exception as exc:  # re-raised as itself, not inside an exception group
+                error = exc
+            finally:
+                tasks.cancel_scope.cancel()
+        if error is not None:
+            raise error
 
 
 def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
@@ -111,6 +199,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         lifespan=lifespan,
     )
     app.include_router(router)
+    app.add_middleware(ClientWatch)
     app.add_middleware(BodyLimit, settings=settings)
     if settings.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
@@ -123,8 +212,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         problem = problem_class(exc)
         if problem.status >= 500:
             log.exception("internal error on %s", request.url.path, exc_info=exc)
-        headers = {"WWW-Authenticate": "Bearer"} if problem.status == 401 else None
-        return _problem_response(problem_for(exc, request.url.path), headers)
+        return _problem_response(problem_for(exc, request.url.path), problem_headers(exc))
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError):

@@ -25,6 +25,7 @@ from pydantic import Field
 
 from lidia_core import InvalidInput, ScoreResult
 from lidia_core.errors import TooLarge
+from lidia_core.jsonio import loads
 from lidia_service.schemas import POSE_LAYOUTS, CameraFrame, LightSpec, Metric, Options, Perturbation, Strict
 
 POSE_BATCH_ENCODING = "application/octet-stream;lidia.PoseBatch.f64le.v1"
@@ -56,10 +57,7 @@ def _unframe(payload: bytes, magic: bytes, what: str) -> tuple[dict, memoryview]
     (size,) = struct.unpack("<I", payload[4:8])
     if size > _MAX_HEADER or 8 + size > len(payload):
         raise InvalidInput("payload", f"{what} header length {size} does not fit the payload")
-    try:
-        header = json.loads(bytes(payload[8 : 8 + size]).decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InvalidInput("payload.header", f"not JSON ({exc})") from None
+    header = loads(bytes(payload[8 : 8 + size]), "payload.header")
     start = 8 + size + ((-(8 + size)) % 8)
     return header, memoryview(payload)[start:]
 

@@ -11,19 +11,22 @@ from __future__ import annotations
 import os
 import threading
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
 
 from lidia_core import illumination_cache_key, illumination_mask
+from lidia_core.budget import Budget
 from lidia_core.demo import demo_map
 from lidia_core.errors import MapNotFound, TooLarge
 from lidia_core.lights import Light
 from lidia_core.quality import prepare_map
 from lidia_core.store import MapStore, StoredMap, check_name
 from lidia_service import handlers
+from lidia_service.errors import Busy
 from lidia_service.schemas import BestViewRequest, BestViewResponse, QualityRequest, QualityResponse
 from lidia_service.settings import Settings
 
@@ -132,6 +135,52 @@ class Engine:
         self._demo: StoredMap | None = None
         self._demo_lock = threading.Lock()
         self.zenoh_up: Callable[[], bool] | None = None
+        self._slots = threading.BoundedSemaphore(settings.max_concurrent)
+        self.rejected = Counter("lidia_rejected_total", "Heavy operations refused because every slot was taken",
+                                ["operation"], registry=self.registry)  # fmt: skip
+
+    @contextmanager
+    def heavy(self, operation: str, gone: Callable[[], bool] | None = None) -> Iterator[Budget]:
+        """One of ``max_concurrent`` slots for a heavy operation (Busy, a 503 with Retry-After, when none is
+        free), and the operation's ``stop`` callable: its deadline, and ``gone()`` (a client that went away)."""
+        if not self._slots.acquire(timeout=self.settings.queue_wait_s):
+            self.rejected.labels(operation).inc()
+            raise Busy(f"{self.settings.max_concurrent} heavy operations are running; try again shortly")
+        try:
+            yield Budget(self.settings.operation_timeout_s, gone, poll_s=0.0)
+        finally:
+            self._slots.release()
+
+    def check_best_view_work(self, stored: StoredMap, request: BestViewRequest) -> None:
+        """Refuse (TooLarge) a best-view whose orientations or (orientation, landmark) pairs are over the limits."""
+        from lidia_core.viewpoint import default_rolls
+
+        n_rolls = len(request.rolls_deg) if request.rolls_deg is not None else int(default_rolls(stored.camera).size)
+        n_orient = request.n_directions * n_rolls
+        limit = self.settings.max_orientations
+        if n_orient > limit:
+            raise TooLarge(f"best-view asks for {request.n_directions} directions × {n_rolls} rolls = {n_orient} "
+                           f"orientations; the limit is {limit} (LIDIA_MAX_ORIENTATIONS)")  # fmt: skip
+        work = n_orient * len(stored.landmarks)
+        if work > self.settings.max_view_work:
+            raise TooLarge(f"best-view work of {n_orient} orientations × {len(stored.landmarks)} landmarks = {work} "
+                           f"is over the limit of {self.settings.max_view_work} (LIDIA_MAX_VIEW_WORK)")  # fmt: skip
+
+    def check_plan_work(self, stored: StoredMap, request) -> None:
+        """Refuse (TooLarge) a plan whose iterations × cost of a node is over ``max_plan_work``.
+
+        A node costs one score of a pose (its landmarks), × the planner's 200 directions when every node takes its
+        best view, × 5 with a quality floor (the edge's samples are scored too).
+        """
+        node = len(stored.landmarks)
+        if request.mode == "box" and request.orientation == "best_view":
+            node *= 200
+        if request.quality_floor is not None:
+            node *= 5
+        work = request.iterations * node
+        if work > self.settings.max_plan_work:
+            raise TooLarge(f"plan work of {request.iterations} iterations × {node} per node = {work} is over the "
+                           f"limit of {self.settings.max_plan_work} (LIDIA_MAX_PLAN_WORK)")  # fmt: skip
 
     # ------------------------------------------------------------------------------------------------------------
     def _demo_map(self) -> StoredMap:
@@ -198,20 +247,28 @@ class Engine:
         return self.store.manifest(map_id)
 
     # ------------------------------------------------------------------------------------------------------------
-    def score(self, map_id: str, request: QualityRequest) -> QualityResponse:
+    def score(self, map_id: str, request: QualityRequest, gone: Callable[[], bool] | None = None) -> QualityResponse:
         if len(request.poses) > self.settings.max_poses:
             raise TooLarge(f"{len(request.poses)} poses in one request; the limit is {self.settings.max_poses}")
         stored = self.get_map(map_id)
-        response = handlers.score_request(stored, request, self.light_masks(stored))
+        with self.heavy("quality", gone):
+            response = handlers.score_request(stored, request, self.light_masks(stored))
         self.poses.inc(len(request.poses))
         return response
 
-    def best_view(self, map_id: str, request: BestViewRequest) -> BestViewResponse:
+    def best_view(
+        self, map_id: str, request: BestViewRequest, gone: Callable[[], bool] | None = None
+    ) -> BestViewResponse:
         stored = self.get_map(map_id)
-        return handlers.best_view_request(stored, request, self.light_masks(stored))
+        self.check_best_view_work(stored, request)
+        with self.heavy("best_view", gone) as stop:
+            return handlers.best_view_request(stored, request, self.light_masks(stored), stop=stop)
 
-    def plan(self, map_id: str, request):
-        return handlers.plan_request(self.get_map(map_id), request)
+    def plan(self, map_id: str, request, gone: Callable[[], bool] | None = None):
+        stored = self.get_map(map_id)
+        self.check_plan_work(stored, request)
+        with self.heavy("plan", gone) as stop:
+            return handlers.plan_request(stored, request, stop=stop)
 
     def save_map(self, name: str, bundle, replace: bool = False) -> dict:
         if name == "demo":

@@ -88,7 +88,7 @@ def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskP
 
 
 def best_view_request(
-    stored: StoredMap, request: BestViewRequest, light_masks: MaskProvider = None
+    stored: StoredMap, request: BestViewRequest, light_masks: MaskProvider = None, stop: Callable | None = None
 ) -> BestViewResponse:
     """The best orientation at the request's position under each predictor."""
     p = request.position
@@ -97,7 +97,7 @@ def best_view_request(
         stored.landmarks, stored.scene, stored.camera, [p.x, p.y, p.z], lights_from_specs(request.lights),
         n_directions=request.n_directions, rolls=rolls, metric=request.metric,
         perturbation=request.perturbation, light_masks=light_masks,
-        normals=stored.normals if stored.scene is not None else None,
+        normals=stored.normals if stored.scene is not None else None, stop=stop,
     )  # fmt: skip
     best = {
         name: ViewChoiceOut(
@@ -124,14 +124,14 @@ def _xyz(p) -> list[float]:
     return [p.x, p.y, p.z]
 
 
-def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
+def plan_request(stored: StoredMap, request: PlanRequest, stop: Callable | None = None) -> PlanResponse:
     """Plan a path on a map under the request's lights."""
     from lidia_core.planning import plan_in_box, plan_on_sphere
 
     lights = lights_from_specs(request.lights)
     common = {"model": request.model, "metric": request.metric, "iterations": request.iterations,
               "epsilon": request.epsilon, "seed": request.seed,
-              "normals": stored.normals if request.model == "graded" else None}  # fmt: skip
+              "normals": stored.normals if request.model == "graded" else None, "stop": stop}  # fmt: skip
     args = (stored.landmarks, stored.scene, stored.camera, lights)
     if request.mode == "sphere":
         result = plan_on_sphere(*args, _xyz(request.sphere.center), request.sphere.radius, _xyz(request.start),

@@ -3,7 +3,6 @@ in the threadpool, never on the event loop."""
 
 from __future__ import annotations
 
-import hmac
 import shutil
 import tempfile
 import time
@@ -17,11 +16,13 @@ from fastapi.responses import PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from lidia_core import InvalidInput
-from lidia_core.errors import MapExists, TooLarge
+from lidia_core.errors import Cancelled, DeadlineExceeded, MapExists, TooLarge
 from lidia_core.ingest import MESH_SUFFIXES, POINT_SUFFIXES, IngestOptions, ingest_colmap, ingest_points
 from lidia_core.ingest import camera_from_dict as _camera_from_dict
+from lidia_core.jsonio import loads
 from lidia_core.landmarks import SIGMA_MIN
 from lidia_core.store import check_name
+from lidia_service.auth import token_matches
 from lidia_service.engine import Engine
 from lidia_service.errors import ServiceUnavailable, Unauthorized
 from lidia_service.schemas import (
@@ -57,6 +58,12 @@ PROBLEMS = {
     422: _problem("invalid input (urn:lidia:problem:invalid-input); field names the culprit"),
     500: _problem("internal error or a corrupted stored map (urn:lidia:problem:map-corrupt)"),
 }
+#: What a heavy operation may also answer.
+HEAVY_PROBLEMS = {
+    415: _problem("a body that is not application/json (urn:lidia:problem:unsupported-media-type)"),
+    503: _problem("every slot for heavy operations is taken, with Retry-After (urn:lidia:problem:busy)"),
+    504: _problem("the operation ran past LIDIA_OPERATION_TIMEOUT_S (urn:lidia:problem:deadline-exceeded)"),
+}
 WRITE_PROBLEMS = {
     401: _problem("missing or wrong bearer token (urn:lidia:problem:unauthorized)"),
     409: _problem("map name taken (urn:lidia:problem:map-exists)"),
@@ -77,12 +84,16 @@ EngineDep = Annotated[Engine, Depends(get_engine)]
 def require_token(request: Request, engine: EngineDep) -> None:
     """Creating and deleting maps needs ``Authorization: Bearer <LIDIA_API_TOKEN>`` when a token is set."""
     token = engine.settings.api_token
-    if not token:
+    if token is None:
         return
-    header = request.headers.get("authorization", "")
-    scheme, _, given = header.partition(" ")
-    if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.encode()):
+    if not token_matches(token, request.headers.get("authorization")):
         raise Unauthorized("this operation needs a valid bearer token")
+
+
+def _gone(request: Request):
+    """``is_set`` of the event the ClientWatch middleware sets when the client goes away (None without it)."""
+    event = getattr(request.state, "client_gone", None)
+    return event.is_set if event is not None else None
 
 
 def _timed(engine: Engine, operation: str, work):
@@ -91,6 +102,9 @@ def _timed(engine: Engine, operation: str, work):
         result = work()
         outcome = "ok"
         return result
+    except Cancelled as exc:
+        outcome = "deadline" if isinstance(exc, DeadlineExceeded) else "cancelled"
+        raise
     finally:
         engine.observe(operation, "rest", time.perf_counter() - start, outcome)
 
@@ -210,17 +224,10 @@ def create_map(
     limit = engine.settings.max_upload_bytes
 
     def work():
-        import json
-
         options = IngestOptions(scale=scale, sigma=sigma, min_track_length=min_track_length, max_file_bytes=limit)
         cam = None
         if camera is not None:
-            try:
-                cam = _camera_from_dict(json.loads(camera))
-            except ValueError as exc:
-                if isinstance(exc, InvalidInput):
-                    raise
-                raise InvalidInput("camera", f"not valid JSON ({exc})") from None
+            cam = _camera_from_dict(loads(camera, "camera"))
         with tempfile.TemporaryDirectory(prefix="lidia-upload-") as tmp:
             directory = Path(tmp)
             source = _save_upload(landmarks, directory, "landmarks", POINT_SUFFIXES + (".zip",), limit)
@@ -240,34 +247,37 @@ def create_map(
 @router.post(
     "/v1/maps/{map_id}/quality",
     operation_id="score_poses",
+    responses=HEAVY_PROBLEMS,
     tags=["quality"],
     response_model=QualityResponse,
     summary="Predict the localization quality of a batch of poses (LIDIA and FIF)",
     description=POSE_CONVENTIONS,
 )
-def score_poses(map_id: MapId, request: QualityRequest, engine: EngineDep) -> QualityResponse:
-    return _timed(engine, "quality", lambda: engine.score(map_id, request))
+def score_poses(map_id: MapId, request: QualityRequest, engine: EngineDep, http: Request) -> QualityResponse:
+    return _timed(engine, "quality", lambda: engine.score(map_id, request, _gone(http)))
 
 
 @router.post(
     "/v1/maps/{map_id}/best-view",
     operation_id="best_view",
+    responses=HEAVY_PROBLEMS,
     tags=["quality"],
     response_model=BestViewResponse,
     summary="The best viewing direction from a position under LIDIA and under FIF",
     description=POSE_CONVENTIONS,
 )
-def best_view(map_id: MapId, request: BestViewRequest, engine: EngineDep) -> BestViewResponse:
-    return _timed(engine, "best_view", lambda: engine.best_view(map_id, request))
+def best_view(map_id: MapId, request: BestViewRequest, engine: EngineDep, http: Request) -> BestViewResponse:
+    return _timed(engine, "best_view", lambda: engine.best_view(map_id, request, _gone(http)))
 
 
 @router.post(
     "/v1/maps/{map_id}/plan",
     operation_id="plan_path",
+    responses=HEAVY_PROBLEMS,
     tags=["planning"],
     response_model=PlanResponse,
     summary="Plan a path with RRT* that keeps the camera localizable (cost eq. 31), under LIDIA or FIF",
     description=POSE_CONVENTIONS + " step_deg applies to the sphere mode, step_m to the box mode.",
 )
-def plan_path(map_id: MapId, request: PlanRequest, engine: EngineDep) -> PlanResponse:
-    return _timed(engine, "plan", lambda: engine.plan(map_id, request))
+def plan_path(map_id: MapId, request: PlanRequest, engine: EngineDep, http: Request) -> PlanResponse:
+    return _timed(engine, "plan", lambda: engine.plan(map_id, request, _gone(http)))

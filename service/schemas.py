@@ -23,10 +23,11 @@ Lights
 
 from __future__ import annotations
 
+import contextvars
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from lidia_core import InvalidInput, Spotlight, Sun
 from lidia_core.geometry import (
@@ -136,6 +137,21 @@ class LightsFile(Strict):
     lights: list[LightSpec]
 
 
+#: The most poses a request may hold, set by the service around the validation of a request (None: no limit).
+#: Checked on the raw list before any pose is validated, so an over-long batch costs no model building.
+POSE_LIMIT: contextvars.ContextVar[int | None] = contextvars.ContextVar("lidia_pose_limit", default=None)
+
+
+def check_pose_count(poses):
+    """Refuse (BatchOverLimit, a 413) a raw ``poses`` list longer than :data:`POSE_LIMIT`."""
+    from lidia_service.errors import BatchOverLimit
+
+    limit = POSE_LIMIT.get()
+    if limit is not None and isinstance(poses, list) and len(poses) > limit:
+        raise BatchOverLimit(f"{len(poses)} poses in one request; the limit is {limit}")
+    return poses
+
+
 class QualityRequest(Strict):
     """Score a batch of poses under the given lights."""
 
@@ -145,6 +161,8 @@ class QualityRequest(Strict):
     metric: Metric = "trace"
     perturbation: Perturbation = "world"
     include_landmark_ids: bool = False
+
+    _pose_count = field_validator("poses", mode="before")(check_pose_count)
 
 
 class PoseQuality(BaseModel):

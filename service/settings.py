@@ -19,7 +19,18 @@ setting                    environment                  meaning (default)
 ``zenoh_mode``             ``LIDIA_ZENOH_MODE``         peer, client or router (peer)
 ``instance``               ``LIDIA_INSTANCE``           name in the liveliness token ``lidia/v1/alive/{instance}``
 ``zenoh_workers``          ``LIDIA_ZENOH_WORKERS``      threads answering zenoh queries (4)
+``max_view_work``          ``LIDIA_MAX_VIEW_WORK``      best-view: directions × rolls × landmarks (3e9)
+``max_orientations``       ``LIDIA_MAX_ORIENTATIONS``   best-view: directions × rolls (1,000,000)
+``max_plan_work``          ``LIDIA_MAX_PLAN_WORK``      plan: iterations × cost of a node (see the README) (2e7)
+``operation_timeout_s``    ``LIDIA_OPERATION_TIMEOUT_S`` deadline of one heavy operation, seconds (60)
+``max_concurrent``         ``LIDIA_MAX_CONCURRENT``     heavy operations at once (8)
+``queue_wait_s``           ``LIDIA_QUEUE_WAIT_S``       how long one waits for a slot before its 503 (1 s)
+``max_landmarks``          ``LIDIA_MAX_LANDMARKS``      landmarks of an ingested map (5,000,000)
+``max_faces``              ``LIDIA_MAX_FACES``          mesh faces of an ingested map (5,000,000)
 =========================  ===========================  ==========================================================
+
+Heavy operations are scoring, best-view, planning and ingest. An empty or whitespace-only ``api_token`` and a
+token with characters outside printable ASCII are configuration errors.
 """
 
 from __future__ import annotations
@@ -72,6 +83,27 @@ class Settings(BaseSettings):
     zenoh_mode: Literal["peer", "client", "router"] = "peer"
     instance: str = Field(default_factory=default_instance)
     zenoh_workers: int = Field(default=4, gt=0, le=256)
+    max_view_work: int = Field(default=3_000_000_000, gt=0)
+    max_orientations: int = Field(default=1_000_000, gt=0)
+    max_plan_work: int = Field(default=20_000_000, gt=0)
+    operation_timeout_s: float = Field(default=60.0, gt=0, allow_inf_nan=False)
+    max_concurrent: int = Field(default=8, gt=0, le=1024)
+    queue_wait_s: float = Field(default=1.0, ge=0, le=60, allow_inf_nan=False)
+    max_landmarks: int = Field(default=5_000_000, gt=0)
+    max_faces: int = Field(default=5_000_000, gt=0)
+
+    @field_validator("api_token")
+    @classmethod
+    def _usable_token(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        if not value.strip():
+            raise ValueError("api_token is empty or whitespace: set a real token or unset LIDIA_API_TOKEN")
+        if value != value.strip():
+            raise ValueError("api_token has leading or trailing whitespace, which no Authorization header can carry")
+        if not all(33 <= ord(c) <= 126 for c in value):
+            raise ValueError("api_token must be printable ASCII without spaces (HTTP headers cannot carry the rest)")
+        return value
 
     @field_validator("instance")
     @classmethod

@@ -24,6 +24,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pydantic import ValidationError
 
 from lidia_core import InvalidInput
+from lidia_core.errors import TooLarge
+from lidia_core.jsonio import loads
 from lidia_service import handlers
 from lidia_service.binary import (
     POSE_BATCH_ENCODING,
@@ -34,6 +36,7 @@ from lidia_service.binary import (
 from lidia_service.engine import Engine
 from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for
 from lidia_service.schemas import (
+    POSE_LIMIT,
     BestViewRequest,
     Options,
     PlanRequest,
@@ -49,13 +52,27 @@ JSON = "application/json"
 PREFIX = "lidia/v1"
 
 
+#: Where the session listens when neither a config file nor ``zenoh_listen`` says: loopback only, like REST.
+LOOPBACK_LISTEN = {"peer": ["tcp/127.0.0.1:0"], "router": ["tcp/127.0.0.1:7447"], "client": []}
+
+
 def zenoh_config(settings: Settings):
-    """A zenoh Config from the settings: a config file if given, then mode and endpoints on top."""
+    """A zenoh Config from the settings: a config file if given, then mode and endpoints on top.
+
+    Without a config file the session is private to this machine unless told otherwise: it listens on loopback
+    only (``zenoh_listen`` widens it), multicast scouting is off unless listen endpoints are given, and a message
+    may be no longer than ``max_body_bytes`` (zenoh refuses longer ones before they reach a queryable).
+    """
     import zenoh
 
     config = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config else zenoh.Config()
     if settings.zenoh_config is None or settings.zenoh_mode != "peer":
         config.insert_json5("mode", json.dumps(settings.zenoh_mode))
+    if settings.zenoh_config is None:
+        config.insert_json5("transport/link/rx/max_message_size", json.dumps(settings.max_body_bytes + (1 << 16)))
+        if not settings.zenoh_listen:
+            config.insert_json5("listen/endpoints", json.dumps(LOOPBACK_LISTEN[settings.zenoh_mode]))
+            config.insert_json5("scouting/multicast/enabled", "false")
     if settings.zenoh_listen:
         config.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
     if settings.zenoh_connect:
@@ -121,7 +138,9 @@ class ZenohService:
         start, outcome, operation = time.perf_counter(), "error", work.__name__.strip("_")
         try:
             with query:
+                pose_limit = POSE_LIMIT.set(self.engine.settings.max_poses)
                 try:
+                    self._check_size(query)
                     payload, encoding = work(query)
                     query.reply(query.key_expr, payload, encoding=encoding)
                     outcome = "ok"
@@ -133,8 +152,17 @@ class ZenohService:
                     if problem_class(exc).status >= 500:
                         log.exception("zenoh query on %s failed", query.key_expr)
                     self._reply_problem(query, problem_for(exc, str(query.key_expr)))
+                finally:
+                    POSE_LIMIT.reset(pose_limit)
         finally:
             self.engine.observe(operation, "zenoh", time.perf_counter() - start, outcome)
+
+    def _check_size(self, query) -> None:
+        """Refuse a payload over ``max_body_bytes`` (TooLarge) before a byte of it is copied or parsed."""
+        limit = self.engine.settings.max_body_bytes
+        size = len(query.payload) if query.payload is not None else 0
+        if size > limit:
+            raise TooLarge(f"the payload of {size} bytes is over the limit of {limit}")
 
     @staticmethod
     def _reply_problem(query, body: dict) -> None:
@@ -147,10 +175,7 @@ class ZenohService:
     @staticmethod
     def _json(query, model):
         raw = query.payload.to_bytes() if query.payload is not None else b"{}"
-        try:
-            document = json.loads(raw.decode("utf-8")) if raw else {}
-        except (UnicodeDecodeError, ValueError) as exc:
-            raise InvalidInput("payload", f"not JSON ({exc})") from None
+        document = loads(raw, "payload") if raw else {}
         return model.model_validate(document)
 
     # ------------------------------------------------------------------------------------------------------------
@@ -167,7 +192,8 @@ class ZenohService:
             stored = self.engine.get_map(map_id)
             options = Options(metric=header.metric, perturbation=header.perturbation)
             T_cw = T_cw_from_layout(header.layout, values, header.camera_frame)
-            result = handlers.score_arrays(stored, T_cw, header.lights, options, self.engine.light_masks(stored))
+            with self.engine.heavy("quality"):
+                result = handlers.score_arrays(stored, T_cw, header.lights, options, self.engine.light_masks(stored))
             self.engine.poses.inc(len(result))
             return encode_quality_batch(
                 stored.name, stored.checksum, result, options, header.camera_frame
