@@ -9,21 +9,36 @@ Layout under the store root::
     maps/<name>/mesh_faces.npy        (F, 3) <i4 or <i8
     maps/<name>/landmark_normals.npy  (L, 3) <f8  (only with a mesh)
     .staging/                         maps being written; .trash/: maps being replaced or removed
+    .uploads/                         files of uploads being ingested (the service)
+    .locks/<writer>.lock              one per process writing to the store, locked (flock) while it lives
+    .journal/<name>.json              a replace in progress where the kernel cannot swap two directories
 
 A map is written completely under ``.staging`` (files fsynced), then renamed into ``maps/`` in one step, so no
 reader ever sees half a map. Names are slugs ``[a-z0-9][a-z0-9_-]{0,63}``; anything else is refused before it
 reaches the filesystem. ``demo`` is reserved for the built-in demo map.
+
+The store heals after a crash. Every folder under ``.staging``, ``.trash`` and ``.uploads`` is named after its
+writer (``<writer>~...``); :meth:`MapStore.heal` (run when the service starts) removes those whose writer no
+longer holds its lock. A replace where ``renameat2(RENAME_EXCHANGE)`` is missing (NFS) is two renames: a
+journal written before them names the old map's trash folder and the new map's staging folder, and whoever finds
+the journal of a dead writer (``heal`` at start, ``load`` of a missing map) rolls it forward (the new map, written
+completely before the journal) or back (the old one), so a reader sees one of them, never neither.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
 import threading
+import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -106,6 +121,49 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def finite_json(value):
+    """``value`` with every non-finite float replaced by None (JSON has no NaN or infinity)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_json(v) for v in value]
+    return value
+
+
+def _write_json(path: Path, document) -> None:
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(document, fh, indent=2, sort_keys=True, allow_nan=False)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _lock_held(lock_path: Path) -> bool:
+    """Whether some live writer holds ``lock_path`` (an flock that cannot be taken now)."""
+    import fcntl
+
+    try:
+        fd = os.open(lock_path, os.O_RDWR)
+    except FileNotFoundError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            return True
+        raise
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
+
+
+#: Tests set this to force the two-rename replace (as on NFS, where renameat2 has no RENAME_EXCHANGE).
+FORCE_RENAME_FALLBACK = False
+
+
 def _exchange(a: Path, b: Path) -> bool:
     """Atomically swap two directories (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
     try:
@@ -114,6 +172,8 @@ def _exchange(a: Path, b: Path) -> bool:
         libc = ctypes.CDLL(None, use_errno=True)
         renameat2 = libc.renameat2
     except (OSError, AttributeError):
+        return False
+    if FORCE_RENAME_FALLBACK:
         return False
     AT_FDCWD, RENAME_EXCHANGE = -100, 2
     result = renameat2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE)
@@ -128,12 +188,121 @@ def _write_array(directory: Path, filename: str, array: np.ndarray) -> None:
         os.fsync(fh.fileno())
 
 
+#: Called between the two renames of a journalled replace, if set (tests kill the process there).
+BETWEEN_RENAMES_HOOK = None
+
+
+def _between_renames() -> None:
+    if BETWEEN_RENAMES_HOOK is not None:
+        BETWEEN_RENAMES_HOOK()
+
+
 class MapStore:
     """Maps on disk under ``root``. Thread-safe; writes are atomic renames."""
 
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root)
         self._lock = threading.Lock()
+        self._writer: str | None = None
+        self._writer_fd: int | None = None
+        self._writer_lock = threading.Lock()
+
+    # ------------------------------------------------------------------------------------------------------------
+    @property
+    def writer(self) -> str:
+        """This store object's writer id, its lock file created and locked on first use."""
+        import fcntl
+
+        with self._writer_lock:
+            if self._writer is None:
+                (self.root / ".locks").mkdir(parents=True, exist_ok=True)
+                writer = f"w{os.getpid()}-{uuid.uuid4().hex[:12]}"
+                fd = os.open(self.root / ".locks" / f"{writer}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+                fcntl.flock(fd, fcntl.LOCK_EX)
+                self._writer, self._writer_fd = writer, fd
+            return self._writer
+
+    def _writer_alive(self, writer: str) -> bool:
+        if writer == self._writer:
+            return True
+        return _lock_held(self.root / ".locks" / f"{writer}.lock")
+
+    def heal(self) -> dict:
+        """Finish or undo what dead writers left: replay journals, then remove their staging, trash and upload
+        folders and lock files. Folders of live writers are left alone. Returns what was done, by kind."""
+        done = {"journals": 0, "removed": 0}
+        journal_dir = self.root / ".journal"
+        if journal_dir.is_dir():
+            for journal in sorted(journal_dir.glob("*.json")):
+                done["journals"] += self._replay(journal)
+        for sub in (".staging", ".trash", ".uploads"):
+            folder = self.root / sub
+            if not folder.is_dir():
+                continue
+            for entry in folder.iterdir():
+                writer = entry.name.split("~", 1)[0] if "~" in entry.name else None
+                if writer is not None and self._writer_alive(writer):
+                    continue
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry, ignore_errors=True)
+                else:
+                    entry.unlink(missing_ok=True)
+                done["removed"] += 1
+        locks = self.root / ".locks"
+        if locks.is_dir():
+            for lock in locks.glob("*.lock"):
+                if not self._writer_alive(lock.stem):
+                    lock.unlink(missing_ok=True)
+        return done
+
+    def _replay(self, journal: Path) -> int:
+        """Roll one journal of a dead writer forward or back; 1 if it was replayed, 0 if its writer lives."""
+        try:
+            entry = json.loads(journal.read_text(encoding="utf-8"))
+            name, writer = check_name(entry["name"]), str(entry["writer"])
+            staging, trash = self.root / ".staging" / entry["staging"], self.root / ".trash" / entry["trash"]
+        except (OSError, ValueError, KeyError, TypeError, InvalidInput):
+            journal.unlink(missing_ok=True)  # unreadable: written half (before its fsync); nothing was renamed
+            return 1
+        if self._writer_alive(writer):
+            return 0
+        target = self._path(name)
+        with self._lock:
+            if not target.exists():
+                if staging.is_dir():  # complete before the journal was written: roll forward
+                    os.rename(staging, target)
+                elif trash.is_dir():  # roll back
+                    os.rename(trash, target)
+                if self.maps_dir.is_dir():
+                    _fsync_dir(self.maps_dir)
+            journal.unlink(missing_ok=True)
+        shutil.rmtree(trash, ignore_errors=True)
+        shutil.rmtree(staging, ignore_errors=True)
+        return 1
+
+    def _recover(self, name: str, wait_s: float = 2.0) -> bool:
+        """For a map that is missing: wait out a live writer's replace, or replay a dead one's journal.
+        True when a journal was found (so the map may be there now)."""
+        journal = self.root / ".journal" / f"{name}.json"
+        deadline = time.monotonic() + wait_s
+        found = False
+        while journal.exists():
+            found = True
+            if self._replay(journal) or time.monotonic() > deadline:
+                break
+            time.sleep(0.01)  # a live writer between its two renames: a few milliseconds
+        return found
+
+    @contextmanager
+    def upload_folder(self) -> Iterator[Path]:
+        """A private folder under ``.uploads`` for the files of one upload, removed afterwards (or by
+        :meth:`heal` if this process dies first)."""
+        folder = self.root / ".uploads" / f"{self.writer}~{uuid.uuid4().hex}"
+        folder.mkdir(parents=True)
+        try:
+            yield folder
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
 
     @property
     def maps_dir(self) -> Path:
@@ -162,7 +331,7 @@ class MapStore:
         target = self._path(name)
         if target.exists() and not replace:
             raise MapExists(f"a map named {name!r} already exists (use replace to overwrite it)")
-        staging = self.root / ".staging" / f"{name}-{uuid.uuid4().hex}"
+        staging = self.root / ".staging" / f"{self.writer}~{name}-{uuid.uuid4().hex}"
         staging.mkdir()
         try:
             manifest = self._write(staging, name, bundle)
@@ -173,10 +342,7 @@ class MapStore:
                     # Swap in one step where the kernel can; otherwise two renames (a reader in between sees
                     # no map, never half of one).
                     if not _exchange(staging, target):
-                        trash = self.root / ".trash" / f"{name}-{uuid.uuid4().hex}"
-                        os.rename(target, trash)
-                        os.rename(staging, target)
-                        shutil.rmtree(trash, ignore_errors=True)
+                        self._replace_by_journal(name, staging, target)
                 else:
                     try:
                         os.rename(staging, target)
@@ -186,6 +352,23 @@ class MapStore:
         finally:
             shutil.rmtree(staging, ignore_errors=True)
         return manifest
+
+    def _replace_by_journal(self, name: str, staging: Path, target: Path) -> None:
+        """Two renames, recoverable: the journal names both folders before the first rename."""
+        trash = self.root / ".trash" / f"{self.writer}~{name}-{uuid.uuid4().hex}"
+        journal_dir = self.root / ".journal"
+        journal_dir.mkdir(parents=True, exist_ok=True)
+        journal = journal_dir / f"{name}.json"
+        tmp = journal_dir / f".{name}.{uuid.uuid4().hex}.tmp"
+        _write_json(tmp, {"name": name, "writer": self.writer, "staging": staging.name, "trash": trash.name})
+        os.rename(tmp, journal)
+        _fsync_dir(journal_dir)
+        os.rename(target, trash)
+        _between_renames()
+        os.rename(staging, target)
+        _fsync_dir(self.maps_dir)
+        journal.unlink()
+        shutil.rmtree(trash, ignore_errors=True)
 
     def _write(self, directory: Path, name: str, bundle: MapBundle) -> dict:
         lm = bundle.landmarks
@@ -221,11 +404,8 @@ class MapStore:
             "mesh_checksum": bundle.scene.checksum if bundle.scene is not None else None,
             **bundle.info,
         }
-        path = directory / "manifest.json"
-        with open(path, "w", encoding="utf-8") as fh:
-            json.dump(manifest, fh, indent=2, sort_keys=True)
-            fh.flush()
-            os.fsync(fh.fileno())
+        manifest = finite_json(manifest)  # NaN and infinities become null: the manifest stays valid JSON
+        _write_json(directory / "manifest.json", manifest)
         _fsync_dir(directory)
         return manifest
 
@@ -233,7 +413,7 @@ class MapStore:
     def manifest(self, name: str) -> dict:
         """The manifest of a stored map (MapNotFound, MapCorrupt)."""
         path = self._path(name)
-        if not path.is_dir():
+        if not path.is_dir() and not (self._recover(name) and path.is_dir()):
             raise MapNotFound(f"no map named {name!r}")
         try:
             with open(path / "manifest.json", encoding="utf-8") as fh:
@@ -258,7 +438,9 @@ class MapStore:
             try:
                 inode = path.stat().st_ino
             except FileNotFoundError:
-                raise MapNotFound(f"no map named {name!r}") from None
+                if not self._recover(name) or not path.exists():
+                    raise MapNotFound(f"no map named {name!r}") from None
+                inode = path.stat().st_ino
             try:
                 return self._load_once(name, path)
             except (MapCorrupt, MapNotFound):
@@ -315,7 +497,7 @@ class MapStore:
         """Remove a map (MapNotFound if there is none)."""
         path = self._path(name)
         (self.root / ".trash").mkdir(parents=True, exist_ok=True)
-        trash = self.root / ".trash" / f"{name}-{uuid.uuid4().hex}"
+        trash = self.root / ".trash" / f"{self.writer}~{name}-{uuid.uuid4().hex}"
         with self._lock:
             try:
                 os.rename(path, trash)

@@ -8,6 +8,7 @@ zenoh layer hands queries to its own pool).
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 from collections import OrderedDict
@@ -29,6 +30,8 @@ from lidia_service import handlers
 from lidia_service.errors import Busy
 from lidia_service.schemas import BestViewRequest, BestViewResponse, QualityRequest, QualityResponse
 from lidia_service.settings import Settings
+
+log = logging.getLogger("lidia.service")
 
 disable_created_metrics()  # *_created series only clutter this service's metrics
 
@@ -119,6 +122,7 @@ class Engine:
     def __init__(self, settings: Settings):
         self.settings = settings
         self.store = MapStore(settings.store)
+        self.healed = self._heal_store()
         self.registry = CollectorRegistry()
         self.cache_events = Counter("lidia_cache_events_total", "Cache hits, misses and evictions",
                                     ["kind", "event"], registry=self.registry)  # fmt: skip
@@ -181,6 +185,18 @@ class Engine:
         if work > self.settings.max_plan_work:
             raise TooLarge(f"plan work of {request.iterations} iterations × {node} per node = {work} is over the "
                            f"limit of {self.settings.max_plan_work} (LIDIA_MAX_PLAN_WORK)")  # fmt: skip
+
+    def _heal_store(self) -> dict | None:
+        """Finish or undo what crashed writers left in the store (see :meth:`MapStore.heal`)."""
+        try:
+            done = self.store.heal()
+        except OSError as exc:  # an unreadable store shows in /readyz; starting is still possible
+            log.warning("could not heal the store at %s: %s", self.settings.store, exc)
+            return None
+        if done["journals"] or done["removed"]:
+            log.warning("store healed at start: %d journals replayed, %d leftover folders removed",
+                        done["journals"], done["removed"])  # fmt: skip
+        return done
 
     # ------------------------------------------------------------------------------------------------------------
     def _demo_map(self) -> StoredMap:

@@ -4,7 +4,6 @@ in the threadpool, never on the event loop."""
 from __future__ import annotations
 
 import shutil
-import tempfile
 import time
 import zipfile
 from pathlib import Path, PurePosixPath
@@ -15,7 +14,7 @@ from fastapi import Path as PathParam
 from fastapi.responses import PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from lidia_core import InvalidInput
+from lidia_core import InvalidInput, LidiaError
 from lidia_core.errors import Cancelled, DeadlineExceeded, MapExists, TooLarge
 from lidia_core.ingest import MESH_SUFFIXES, POINT_SUFFIXES, IngestOptions, ingest_colmap, ingest_points
 from lidia_core.ingest import camera_from_dict as _camera_from_dict
@@ -223,25 +222,66 @@ def create_map(
         raise MapExists(f"a map named {name!r} already exists (set replace to overwrite it)")
     limit = engine.settings.max_upload_bytes
 
+    settings = engine.settings
+
     def work():
-        options = IngestOptions(scale=scale, sigma=sigma, min_track_length=min_track_length, max_file_bytes=limit)
+        options = IngestOptions(scale=scale, sigma=sigma, min_track_length=min_track_length, max_file_bytes=limit,
+                                max_landmarks=settings.max_landmarks, max_faces=settings.max_faces)  # fmt: skip
         cam = None
         if camera is not None:
             cam = _camera_from_dict(loads(camera, "camera"))
-        with tempfile.TemporaryDirectory(prefix="lidia-upload-") as tmp:
-            directory = Path(tmp)
-            source = _save_upload(landmarks, directory, "landmarks", POINT_SUFFIXES + (".zip",), limit)
-            mesh_path = _save_upload(mesh, directory, "mesh", MESH_SUFFIXES, limit) if mesh is not None else None
-            if source.suffix == ".zip":
-                model = _extract_colmap_zip(source, directory, limit)
-                bundle = ingest_colmap(model, mesh_path=mesh_path, camera=cam, camera_id=camera_id, options=options)
-            else:
-                if cam is None:
-                    raise InvalidInput("camera", "a point file needs a camera JSON")
-                bundle = ingest_points(source, camera=cam, mesh_path=mesh_path, options=options)
+        with engine.heavy("create_map"), engine.store.upload_folder() as directory:
+            # What the client called its files: the only names error messages and the manifest show.
+            names = {str(directory): "upload"}
+            try:
+                source = _save_upload(landmarks, directory, "landmarks", POINT_SUFFIXES + (".zip",), limit)
+                names[str(source)] = _client_name(landmarks, source)
+                mesh_path = None
+                if mesh is not None:
+                    mesh_path = _save_upload(mesh, directory, "mesh", MESH_SUFFIXES, limit)
+                    names[str(mesh_path)] = _client_name(mesh, mesh_path)
+                if source.suffix == ".zip":
+                    model = _extract_colmap_zip(source, directory, limit)
+                    names[str(model)] = names[str(source)]
+                    bundle = ingest_colmap(model, mesh_path=mesh_path, camera=cam, camera_id=camera_id,
+                                           options=options)  # fmt: skip
+                else:
+                    if cam is None:
+                        raise InvalidInput("camera", "a point file needs a camera JSON")
+                    bundle = ingest_points(source, camera=cam, mesh_path=mesh_path, options=options)
+            except LidiaError as exc:
+                raise _without_paths(exc, names) from None
+            for key in ("landmarks", "mesh"):
+                entry = bundle.info.get("sources", {}).get(key)
+                if isinstance(entry, dict) and "path" in entry:
+                    entry["path"] = _hide_paths(entry["path"], names)
             return engine.save_map(name, bundle, replace=replace)
 
     return _timed(engine, "create_map", work)
+
+
+def _client_name(upload: UploadFile, saved: Path) -> str:
+    """The client's file name (its last component, at most 200 characters), else the saved file's name."""
+    name = PurePosixPath((upload.filename or "").replace("\\", "/")).name[:200]
+    return name or saved.name
+
+
+def _hide_paths(text: str, names: dict[str, str]) -> str:
+    """``text`` with the server's upload paths replaced by the client's names (longest path first)."""
+    for path in sorted(names, key=len, reverse=True):
+        text = text.replace(path, names[path])
+    return text
+
+
+def _without_paths(exc: LidiaError, names: dict[str, str]) -> LidiaError:
+    """The same error with the server's upload paths replaced in its field and message."""
+    if isinstance(exc, InvalidInput):
+        message = str(exc)[len(exc.field) + 2 :]
+        return InvalidInput(_hide_paths(exc.field, names), _hide_paths(message, names))
+    try:
+        return type(exc)(_hide_paths(str(exc), names))
+    except TypeError:  # pragma: no cover - every LidiaError takes its message
+        return exc
 
 
 @router.post(
