@@ -137,9 +137,20 @@ def _stderr_console():
     return Console(stderr=True)
 
 
+def check_out_path(path: Path) -> Path:
+    """An output file whose folder exists (InvalidInput, exit 3, otherwise): checked before the work starts."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InvalidInput(str(path), f"the folder {folder} does not exist")
+    if path.is_dir():
+        raise InvalidInput(str(path), "is a folder; give a file name")
+    return path
+
+
 def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
     """Write through a temporary file in the same directory, then rename over ``path``."""
-    path = Path(path)
+    path = check_out_path(path)
     fd, tmp = tempfile.mkstemp(
         dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.", suffix=path.suffix
     )
@@ -484,6 +495,8 @@ def score_cmd(
     from lidia_service.handlers import score_request
     from lidia_service.schemas import QualityRequest
 
+    if out is not None:
+        check_out_path(out)
     request_doc = read_poses_file(poses, camera_frame)
     if lights is not None:
         request_doc["lights"] = read_lights_file(lights)
@@ -605,8 +618,14 @@ def serve(
     zenoh_mode: Annotated[str | None, typer.Option("--zenoh-mode", help="peer, client or router.")] = None,
     no_zenoh: Annotated[bool, typer.Option("--no-zenoh", help="Serve REST only.")] = False,
     demo_map_: Annotated[bool, typer.Option("--demo", help="Serve the built-in demo map as 'demo'.")] = False,
+    allow_open_writes: Annotated[
+        bool, typer.Option("--allow-open-writes", help="Listen beyond loopback without LIDIA_API_TOKEN (writes open).")
+    ] = False,  # fmt: skip
 ) -> None:
-    """Run the REST API (uvicorn) and the zenoh queryables in one process over one engine."""
+    """Run the REST API (uvicorn) and the zenoh queryables in one process over one engine.
+
+    A --host other than loopback needs LIDIA_API_TOKEN (creating and deleting maps), unless --allow-open-writes.
+    """
     import uvicorn
     from pydantic import ValidationError
 
@@ -629,9 +648,24 @@ def serve(
         raise InvalidInput(loc, msg) from None
     if settings.zenoh_config is not None and not settings.zenoh_config.is_file():
         raise InvalidInput(str(settings.zenoh_config), "zenoh config file does not exist")
+    if settings.api_token is None and not allow_open_writes and not _is_loopback(settings.host):
+        raise InvalidInput("--host", f"{settings.host} is reachable from other machines: set LIDIA_API_TOKEN so "
+                           "that only its holders create and delete maps (or pass --allow-open-writes)")  # fmt: skip
     typer.echo(f"lidia: serving on http://{settings.host}:{settings.port} (zenoh {'on' if settings.zenoh else 'off'}, "
                f"store {settings.store})", err=True)  # fmt: skip
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+
+
+def _is_loopback(host: str) -> bool:
+    """Whether ``host`` is a loopback address (127.0.0.0/8, ::1) or ``localhost``."""
+    import ipaddress
+
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -716,6 +750,8 @@ def plan_cmd(
         if quality_floor is not None:
             doc["quality_floor"] = quality_floor
     request = parse_model(PlanRequest, doc, "plan")
+    if plot is not None:
+        check_out_path(plot)
     response = plan_request(stored, request)
     if plot is not None:
         _plan_plot(stored, request, plot, lights is not None)

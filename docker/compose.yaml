@@ -1,5 +1,8 @@
-# LIDIA with a zenoh router. From the repository root:
+# LIDIA with a zenoh router. From the repository root, with a token of your own in docker/lidia.env:
+#     cp docker/lidia.env.example docker/lidia.env   # then set LIDIA_API_TOKEN in it
 #     docker compose -f docker/compose.yaml up --build
+# The service listens on every interface of the container, so creating and deleting maps needs the token
+# (compose refuses to start without docker/lidia.env; `lidia serve` refuses 0.0.0.0 without a token).
 # Robots reach the router at tcp/<docker-host>:7447 and the REST API at http://<docker-host>:8000.
 name: lidia
 
@@ -22,6 +25,9 @@ services:
     restart: on-failure
     ports:
       - "8000:8000"
+    env_file:
+      - path: lidia.env
+        required: true
     environment:
       LIDIA_HOST: "0.0.0.0"
       LIDIA_PORT: "8000"

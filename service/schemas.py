@@ -27,7 +27,7 @@ import contextvars
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from lidia_core import InvalidInput, Spotlight, Sun
 from lidia_core.geometry import (
@@ -44,6 +44,17 @@ MAX_COORDINATE = 1e9
 Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE, allow_inf_nan=False)]
 Unit = Annotated[float, Field(ge=-2.0, le=2.0, allow_inf_nan=False)]
 Vec3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+
+
+def _integral_float(value):
+    """JSON Schema's integers include 65536.0: take a float with no fractional part as the integer it is."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 2**63:
+        return int(value)
+    return value
+
+
+#: An integer field that also takes a float with no fractional part (65536.0), as JSON Schema's "integer" does.
+Integer = Annotated[int, BeforeValidator(_integral_float)]
 
 #: Rotation taking optical-frame vectors into the ROS camera_link (body) frame: optical z = body x, etc.
 R_BODY_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -313,7 +324,7 @@ class BestViewRequest(Strict):
 
     position: Point = Field(description="camera position in the map frame, metres")
     lights: list[LightSpec] = []
-    n_directions: Annotated[int, Field(ge=1, le=200_000)] = 1000
+    n_directions: Annotated[Integer, Field(ge=1, le=200_000)] = 1000
     rolls_deg: (
         Annotated[
             list[Annotated[float, Field(ge=-360.0, le=360.0, allow_inf_nan=False)]], Field(min_length=1, max_length=36)
@@ -396,12 +407,12 @@ class PlanRequest(Strict):
     )
     robot_radius: Annotated[float, Field(ge=0.0, le=1e6, allow_inf_nan=False)] = 0.0
     quality_floor: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] | None = None
-    iterations: Annotated[int, Field(ge=1, le=20_000)] = 500
+    iterations: Annotated[Integer, Field(ge=1, le=20_000)] = 500
     step_deg: Annotated[float, Field(gt=0.0, le=180.0, allow_inf_nan=False)] = 8.6
     step_m: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1.0
     epsilon: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1e-3
     metric: Metric = "trace"
-    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
+    seed: Annotated[Integer, Field(ge=0, le=2**31 - 1)] = 0
 
     @model_validator(mode="after")
     def _mode_fields(self) -> PlanRequest:
