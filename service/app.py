@@ -67,7 +67,7 @@ class BodyLimit:
             return await _problem_response(body, {"WWW-Authenticate": "Bearer"})(scope, receive, send)
         if method == "POST" and JSON_ROUTE.fullmatch(path):
             media = headers.get(b"content-type")
-            kind = media.split(b";")[0].strip().lower() if media is not None else b"application/json"
+            kind = media.split(b";")[0].strip().lower() if media is not None else b"(no Content-Type)"
             if kind != b"application/json" and not kind.endswith(b"+json"):
                 body = problem_body(415, "unsupported-media-type", "Unsupported media type",
                                     f"this route takes application/json, not {kind.decode('latin-1')}", path)  # fmt: skip
