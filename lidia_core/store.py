@@ -214,13 +214,38 @@ class MapStore:
         import fcntl
 
         with self._writer_lock:
-            if self._writer is None:
+            while self._writer is None:
                 (self.root / ".locks").mkdir(parents=True, exist_ok=True)
                 writer = f"w{os.getpid()}-{uuid.uuid4().hex[:12]}"
-                fd = os.open(self.root / ".locks" / f"{writer}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+                path = self.root / ".locks" / f"{writer}.lock"
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
                 fcntl.flock(fd, fcntl.LOCK_EX)
+                try:
+                    same = os.stat(path).st_ino == os.fstat(fd).st_ino
+                except FileNotFoundError:  # a heal elsewhere removed it before the lock was taken: again
+                    same = False
+                if not same:
+                    os.close(fd)
+                    continue
                 self._writer, self._writer_fd = writer, fd
             return self._writer
+
+    def close(self) -> None:
+        """Give up this writer's lock (its lock file is removed; leftovers become :meth:`heal`'s)."""
+        with self._writer_lock:
+            if self._writer_fd is not None:
+                try:
+                    (self.root / ".locks" / f"{self._writer}.lock").unlink(missing_ok=True)
+                except OSError:
+                    pass
+                os.close(self._writer_fd)
+                self._writer, self._writer_fd = None, None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # at interpreter exit the modules may be gone already
+            pass
 
     def _writer_alive(self, writer: str) -> bool:
         if writer == self._writer:
