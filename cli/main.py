@@ -82,6 +82,15 @@ def translate_errors(command: F) -> F:
             except LidiaError as exc:
                 code = next(c for cls, c in _EXIT_CODES if isinstance(exc, cls))
                 fail(str(exc), code)
+            except Exception as exc:
+                from pydantic import ValidationError
+
+                if not isinstance(exc, ValidationError) or exc.title != "Settings":
+                    raise
+                from lidia_service.schemas import validation_message
+
+                loc, msg = validation_message(exc)  # a LIDIA_* variable that does not validate
+                fail(f"configuration: LIDIA_{loc.upper()}: {msg}", EXIT_INVALID_INPUT)
             finally:
                 from lidia_core.ingest import IngestWarning
 
@@ -301,6 +310,7 @@ def _options(scale, transform, sigma, min_track_length=0, max_reprojection_error
     from lidia_core.ingest import IngestOptions
     from lidia_service.settings import Settings
 
+    settings = Settings()
     return IngestOptions(
         scale=scale,
         transform=_parse_transform(transform),
@@ -308,7 +318,9 @@ def _options(scale, transform, sigma, min_track_length=0, max_reprojection_error
         min_track_length=min_track_length,
         max_reprojection_error=float("inf") if max_reprojection_error is None else max_reprojection_error,
         consistency_delta=delta,
-        max_file_bytes=Settings().max_upload_bytes,
+        max_file_bytes=settings.max_upload_bytes,
+        max_landmarks=settings.max_landmarks,
+        max_faces=settings.max_faces,
     )
 
 

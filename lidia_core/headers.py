@@ -74,6 +74,19 @@ def count_lines(path: Path) -> int:
     return n
 
 
+def count_occurrences(path: Path, token: bytes, at_line_start: bool = False) -> int:
+    """How often ``token`` occurs in a file (at the start of a line only, if asked), streaming in blocks."""
+    needle = b"\n" + token if at_line_start else token
+    n = 0
+    carry = b"\n" if at_line_start else b""
+    with open(path, "rb") as fh:
+        while block := fh.read(1 << 22):
+            joined = carry + block
+            n += joined.count(needle)
+            carry = joined[-(len(needle) - 1) :] if len(needle) > 1 else b""
+    return n
+
+
 def stl_faces(path: Path) -> int | None:
     """The triangle count of a binary STL (None for an ASCII one)."""
     size = path.stat().st_size
@@ -87,19 +100,20 @@ def stl_faces(path: Path) -> int | None:
 
 
 def mesh_face_bound(path: Path) -> int | None:
-    """A mesh file's triangles from its header, or its lines where it has none (OBJ, ASCII STL), before trimesh
-    loads it; None where the format gives nothing cheaply (GLB/glTF). Ingest counts the loaded faces again."""
+    """A mesh file's faces from its header, or from its face records where it has none (OBJ ``f`` lines, ASCII
+    STL facets), before trimesh loads it; None where the format gives nothing cheaply (GLB/glTF). Ingest counts
+    the loaded triangles again."""
     suffix = path.suffix.lower()
     if suffix == ".ply":
         return ply_counts(path).get("face", 0)
     if suffix == ".stl":
         faces = stl_faces(path)
-        return faces if faces is not None else count_lines(path)
+        return faces if faces is not None else count_occurrences(path, b"facet")
     if suffix == ".off":
         with open(path, "rb") as fh:
             head = fh.read(4096).split()
         numbers = [t for t in head[1:4] if t.isdigit()] if head and head[0].endswith(b"OFF") else []
         return int(numbers[1]) if len(numbers) >= 2 else count_lines(path)
-    if suffix == ".obj":
-        return count_lines(path)
+    if suffix == ".obj":  # a polygon line is one face here; trimesh's triangles are counted again after loading
+        return count_occurrences(path, b"f ", at_line_start=True)
     return None

@@ -21,7 +21,7 @@ import numpy as np
 
 from lidia_core.errors import InvalidInput, TooLarge
 from lidia_core.geometry import Camera, as_finite_array
-from lidia_core.headers import check_count, count_lines, mesh_face_bound, npy_header, ply_counts
+from lidia_core.headers import check_count, count_lines, count_occurrences, mesh_face_bound, npy_header, ply_counts
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.raycast import Scene
 from lidia_core.store import MapBundle
@@ -243,8 +243,9 @@ def read_colmap(
     if kind == "bin":
         _check_binary_headers(model_dir, max_landmarks)
     else:
-        check_count(count_lines(model_dir / "points3D.txt") - 3, max_landmarks, "landmarks (lines)",
-                    str(model_dir / "points3D.txt"))  # fmt: skip
+        text = model_dir / "points3D.txt"
+        records = count_lines(text) - 1 - count_occurrences(text, b"#", at_line_start=True)
+        check_count(records, max_landmarks, "landmarks (lines)", str(text))
     try:
         import pycolmap
     except ImportError as exc:  # pragma: no cover - a declared dependency
@@ -294,7 +295,9 @@ def read_points(
             raise InvalidInput(str(path), f"expected numbers, got dtype {arr.dtype}")
         points = arr.astype(np.float64)
     elif suffix == ".csv":
-        check_count(count_lines(path) - 1, max_landmarks, "landmarks (lines)", str(path))
+        with open(path, "rb") as fh:
+            header = 0 if _all_numbers(fh.readline().decode("utf-8", "replace")) else 1
+        check_count(count_lines(path) - 1 - header, max_landmarks, "landmarks (lines)", str(path))
         points, ids = _read_csv(path)
     elif suffix == ".ply":
         check_count(ply_counts(path).get("vertex", 0), max_landmarks, "landmarks", str(path))
@@ -311,14 +314,22 @@ def read_points(
     return points, ids
 
 
+def _all_numbers(line: str) -> bool:
+    try:
+        [float(c) for c in line.split(",")]
+    except ValueError:
+        return False
+    return True
+
+
 def _read_csv(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
     except UnicodeDecodeError:
         raise InvalidInput(str(path), "not a text file") from None
     rows, ncols, start = [], None, 0
-    if lines and any(c.isalpha() for c in lines[0].replace("nan", "").replace("inf", "")):
-        start = 1  # a header line
+    if lines and not _all_numbers(lines[0]):
+        start = 1  # a header line (a first row in scientific notation, 1e-01, is data)
     for lineno, line in enumerate(lines[start:], start=start + 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
