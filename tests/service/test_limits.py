@@ -249,3 +249,59 @@ def test_unusable_tokens_are_configuration_errors(token, tmp_path):
 
     with pytest.raises(ValidationError, match="api_token"):
         Settings(store=tmp_path, api_token=token, instance="t")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# uploads: limits from headers, coordinates, the client's names only
+# ----------------------------------------------------------------------------------------------------------------
+CAMERA = json.dumps({"fx": 500, "fy": 500, "cx": 320, "cy": 240, "width": 640, "height": 480})
+
+
+def _npy(array) -> bytes:
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array))
+    return buf.getvalue()
+
+
+def test_upload_errors_and_manifests_name_the_clients_file_never_a_server_path(http, limited):
+    from tests.core.test_ingest_limits import lying_npy
+
+    path = lying_npy(limited.settings.store.parent / "lie.npy")
+    r = http.post(
+        "/v1/maps", data={"name": "lie", "camera": CAMERA}, files={"landmarks": ("my points.npy", path.read_bytes())}
+    )
+    body = assert_problem(r, 422, "invalid-input")
+    assert "my points.npy" in body["field"] and "claims shape" in body["detail"]
+    assert str(limited.settings.store) not in r.text and ".uploads" not in r.text and "/tmp" not in r.text
+    import numpy as np
+
+    points = np.random.default_rng(2).normal(size=(30, 3)) * 5
+    r = http.post(
+        "/v1/maps", data={"name": "named", "camera": CAMERA}, files={"landmarks": ("dir/../field.npy", _npy(points))}
+    )
+    assert r.status_code == 201, r.text
+    assert r.json()["sources"]["landmarks"]["path"] == "field.npy"
+    assert str(limited.settings.store) not in http.get("/v1/maps/named").text
+    assert not any((limited.settings.store / ".uploads").iterdir())  # the upload's folder is gone
+
+
+def test_upload_over_the_landmark_limit_is_413_and_far_coordinates_422(http):
+    import numpy as np
+
+    many = np.random.default_rng(3).normal(size=(1001, 3))
+    body = assert_problem(http.post("/v1/maps", data={"name": "many", "camera": CAMERA},
+                                    files={"landmarks": ("many.npy", _npy(many))}), 413, "too-large")  # fmt: skip
+    assert "1001 landmarks, over the limit of 1000" in body["detail"] and body["detail"].startswith("many.npy")
+    far = many[:20].copy()
+    far[3, 1] = 1e300
+    body = assert_problem(http.post("/v1/maps", data={"name": "far", "camera": CAMERA},
+                                    files={"landmarks": ("far.npy", _npy(far))}), 422, "invalid-input")  # fmt: skip
+    assert "beyond ±1e+09 m" in body["detail"]
+    assert_problem(http.get("/v1/maps/far"), 404, "map-not-found")
+    complex_points = np.ones((5, 3), dtype=np.complex128)
+    assert_problem(http.post("/v1/maps", data={"name": "cplx", "camera": CAMERA},
+                             files={"landmarks": ("c.npy", _npy(complex_points))}), 422, "invalid-input")  # fmt: skip
