@@ -369,3 +369,28 @@ def test_the_healthcheck_passes_against_lidia_serve_and_fails_without_it(instruc
             server.kill()
             server.wait()
         server.stderr.close()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# writes are not open in the container
+# ----------------------------------------------------------------------------------------------------------------
+def test_compose_requires_the_token_from_an_env_file(monkeypatch, lidia, container_env):
+    env_files = lidia.get("env_file") or []
+    entries = [e if isinstance(e, dict) else {"path": e, "required": True} for e in env_files]
+    assert any(e["path"] == "lidia.env" and e.get("required", True) for e in entries), "lidia.env must be required"
+    assert "LIDIA_API_TOKEN" not in compose_environment(lidia), "the token belongs in the env file, not in git"
+    example = DOCKER / "lidia.env.example"
+    pairs = dict(line.split("=", 1) for line in example.read_text().splitlines() if line and not line.startswith("#"))
+    assert set(pairs) == {"LIDIA_API_TOKEN"}
+    s = settings_from_env(monkeypatch, {**{k: v for k, v in container_env.items() if k.startswith(PREFIX)}, **pairs})
+    assert s.api_token == pairs["LIDIA_API_TOKEN"] and s.host == "0.0.0.0"
+    assert "docker/lidia.env" in (ROOT / ".gitignore").read_text()
+
+
+def test_the_container_command_refuses_to_start_without_the_token(monkeypatch, instructions, lidia, container_env):
+    argv = container_argv(instructions, lidia)
+    assert "--allow-open-writes" not in argv
+    env = {k: v for k, v in container_env.items() if k.startswith(PREFIX)}
+    env.update(LIDIA_STORE=str(ROOT / ".pytest-never-created"), LIDIA_ZENOH="false", LIDIA_API_TOKEN=None)
+    result = CliRunner().invoke(cli_app, argv[1:], env=env)
+    assert result.exit_code == 3 and "LIDIA_API_TOKEN" in result.stderr, result.output
