@@ -39,6 +39,9 @@ LOW_CONSISTENCY_SHARE = 0.5
 #: Default δ of the consistency check, relative to the mesh's bounding-box diagonal.
 CONSISTENCY_DELTA_REL = 0.01
 
+#: Landmarks per call of trimesh's closest-point query in the consistency check (bounds its memory).
+CLOSEST_POINT_CHUNK = 8192
+
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".glb", ".gltf", ".off")
 POINT_SUFFIXES = (".ply", ".npy", ".csv")
 
@@ -431,7 +434,13 @@ def consistency(points: np.ndarray, mesh, delta: float) -> tuple[dict, np.ndarra
     """
     import trimesh
 
-    _, distance, triangle = trimesh.proximity.closest_point(mesh, points)
+    # In chunks: trimesh's closest_point holds about 9 KB per query point at once (1.8 GB for 200,000).
+    distance = np.empty(points.shape[0])
+    triangle = np.empty(points.shape[0], dtype=np.int64)
+    for a in range(0, points.shape[0], CLOSEST_POINT_CHUNK):
+        _, distance[a : a + CLOSEST_POINT_CHUNK], triangle[a : a + CLOSEST_POINT_CHUNK] = (
+            trimesh.proximity.closest_point(mesh, points[a : a + CLOSEST_POINT_CHUNK])
+        )
     # The normals by our own cross product: trimesh zeroes those of faces under an absolute area of 1e-13 m²,
     # which a small (but valid) mesh has, and a zero normal is refused by the graded model.
     corners = np.asarray(mesh.vertices)[np.asarray(mesh.faces)[triangle]]
