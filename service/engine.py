@@ -33,6 +33,9 @@ from lidia_service.settings import Settings
 
 log = logging.getLogger("lidia.service")
 
+#: (pose, landmark) pairs scored between two checks of an operation's deadline and client.
+SCORE_CHUNK_PAIRS = 20_000_000
+
 disable_created_metrics()  # *_created series only clutter this service's metrics
 
 
@@ -267,10 +270,28 @@ class Engine:
         if len(request.poses) > self.settings.max_poses:
             raise TooLarge(f"{len(request.poses)} poses in one request; the limit is {self.settings.max_poses}")
         stored = self.get_map(map_id)
-        with self.heavy("quality", gone):
-            response = handlers.score_request(stored, request, self.light_masks(stored))
+        self.check_score_work(stored, len(request.poses))
+        n_landmarks = max(1, len(stored.landmarks))
+        per_chunk = max(1, SCORE_CHUNK_PAIRS // n_landmarks)
+        with self.heavy("quality", gone) as stop:
+            if len(request.poses) <= per_chunk:
+                response = handlers.score_request(stored, request, self.light_masks(stored))
+            else:  # in chunks of poses, with the deadline and the client checked between them
+                parts = []
+                for a in range(0, len(request.poses), per_chunk):
+                    stop()
+                    chunk = request.model_copy(update={"poses": request.poses[a : a + per_chunk]})
+                    parts.append(handlers.score_request(stored, chunk, self.light_masks(stored)))
+                response = parts[0].model_copy(update={"results": [r for p in parts for r in p.results]})
         self.poses.inc(len(request.poses))
         return response
+
+    def check_score_work(self, stored: StoredMap, n_poses: int) -> None:
+        """Refuse (TooLarge) a batch whose poses × landmarks is over ``max_score_work``."""
+        work = n_poses * len(stored.landmarks)
+        if work > self.settings.max_score_work:
+            raise TooLarge(f"scoring {n_poses} poses × {len(stored.landmarks)} landmarks = {work} is over the "
+                           f"limit of {self.settings.max_score_work} (LIDIA_MAX_SCORE_WORK)")  # fmt: skip
 
     def best_view(
         self, map_id: str, request: BestViewRequest, gone: Callable[[], bool] | None = None

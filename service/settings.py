@@ -19,6 +19,7 @@ setting                    environment                  meaning (default)
 ``zenoh_mode``             ``LIDIA_ZENOH_MODE``         peer, client or router (peer)
 ``instance``               ``LIDIA_INSTANCE``           name in the liveliness token ``lidia/v1/alive/{instance}``
 ``zenoh_workers``          ``LIDIA_ZENOH_WORKERS``      threads answering zenoh queries (4)
+``max_score_work``         ``LIDIA_MAX_SCORE_WORK``     scoring: poses × landmarks (5e9)
 ``max_view_work``          ``LIDIA_MAX_VIEW_WORK``      best-view: directions × rolls × landmarks (3e9)
 ``max_orientations``       ``LIDIA_MAX_ORIENTATIONS``   best-view: directions × rolls (1,000,000)
 ``max_plan_work``          ``LIDIA_MAX_PLAN_WORK``      plan: iterations × cost of a node (see the README) (2e7)
@@ -83,6 +84,7 @@ class Settings(BaseSettings):
     zenoh_mode: Literal["peer", "client", "router"] = "peer"
     instance: str = Field(default_factory=default_instance)
     zenoh_workers: int = Field(default=4, gt=0, le=256)
+    max_score_work: int = Field(default=5_000_000_000, gt=0)
     max_view_work: int = Field(default=3_000_000_000, gt=0)
     max_orientations: int = Field(default=1_000_000, gt=0)
     max_plan_work: int = Field(default=20_000_000, gt=0)

@@ -190,6 +190,7 @@ class ZenohService:
                 raise InvalidInput("encoding", f"unsupported binary format {encoding!r}; use {POSE_BATCH_ENCODING!r}")
             header, values = decode_pose_batch(query.payload.to_bytes(), self.engine.settings.max_poses)
             stored = self.engine.get_map(map_id)
+            self.engine.check_score_work(stored, header.n)
             options = Options(metric=header.metric, perturbation=header.perturbation)
             T_cw = T_cw_from_layout(header.layout, values, header.camera_frame)
             with self.engine.heavy("quality"):

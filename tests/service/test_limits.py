@@ -305,3 +305,25 @@ def test_upload_over_the_landmark_limit_is_413_and_far_coordinates_422(http):
     complex_points = np.ones((5, 3), dtype=np.complex128)
     assert_problem(http.post("/v1/maps", data={"name": "cplx", "camera": CAMERA},
                              files={"landmarks": ("c.npy", _npy(complex_points))}), 422, "invalid-input")  # fmt: skip
+
+
+def test_scoring_in_chunks_of_poses_equals_the_core_and_its_work_is_bounded(http, limited, monkeypatch):
+    import numpy as np
+
+    import lidia_service.engine as engine_module
+    from lidia_core import score
+    from lidia_core.demo import demo_scene
+    from tests.service.test_rest_api import ring_request
+
+    request, T = ring_request(40)
+    monkeypatch.setattr(engine_module, "SCORE_CHUNK_PAIRS", 3000 * 7)  # 7 poses a chunk on the demo map
+    body = http.post("/v1/maps/demo/quality", json=request).json()
+    demo = demo_scene()
+    from lidia_core import Sun
+
+    expected = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(request["lights"][0]["direction"])])
+    np.testing.assert_allclose([r["lidia"] for r in body["results"]], expected.lidia, rtol=1e-12)
+    assert [r["n_fov"] for r in body["results"]] == expected.n_fov.tolist()
+    monkeypatch.setattr(limited.engine.settings, "max_score_work", 3000 * 39)
+    detail = assert_problem(http.post("/v1/maps/demo/quality", json=request), 413, "too-large")["detail"]
+    assert "LIDIA_MAX_SCORE_WORK" in detail and "40 poses × 3000 landmarks" in detail
