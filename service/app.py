@@ -21,7 +21,7 @@ from lidia_service.auth import token_matches
 from lidia_service.engine import Engine
 from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for, problem_headers
 from lidia_service.rest import POSE_CONVENTIONS, router
-from lidia_service.schemas import POSE_LIMIT
+from lidia_service.schemas import POSE_LIMIT, PoseKeyCounter
 from lidia_service.settings import Settings
 
 log = logging.getLogger("lidia.service")
@@ -84,17 +84,23 @@ class BodyLimit:
                                     f"the body of {int(declared)} bytes is over the limit of {limit}", scope["path"])  # fmt: skip
                 return await _problem_response(body)(scope, receive, send)
         received = 0
-        exceeded = False
+        exceeded: str | None = None
         replaced = False
+        poses = PoseKeyCounter() if method == "POST" and path.rstrip("/").endswith("/quality") else None
 
         async def counting_receive():
             nonlocal received, exceeded
             message = await receive()
             if message["type"] == "http.request":
-                received += len(message.get("body", b""))
+                chunk = message.get("body", b"")
+                received += len(chunk)
                 if received > limit:
-                    exceeded = True
-                    raise TooLarge(f"the body is over the limit of {limit} bytes")
+                    exceeded = f"the body is over the limit of {limit} bytes"
+                    raise TooLarge(exceeded)
+                if poses is not None and poses.feed(chunk) > self.settings.max_poses:
+                    exceeded = (f"at least {poses.count} poses in one request; the limit is "
+                                f"{self.settings.max_poses}")  # fmt: skip
+                    raise TooLarge(exceeded)
             return message
 
         async def guarded_send(message):
@@ -104,8 +110,7 @@ class BodyLimit:
                 return
             if exceeded and message["type"] == "http.response.start":
                 replaced = True
-                body = problem_body(413, "too-large", "Request over its size limit",
-                                    f"the body is over the limit of {limit} bytes", scope["path"])  # fmt: skip
+                body = problem_body(413, "too-large", "Request over its size limit", exceeded, scope["path"])
                 return await _problem_response(body)(scope, receive, send)
             await send(message)
 

@@ -153,6 +153,28 @@ class LightsFile(Strict):
 POSE_LIMIT: contextvars.ContextVar[int | None] = contextvars.ContextVar("lidia_pose_limit", default=None)
 
 
+class PoseKeyCounter:
+    """A lower bound of the poses in a JSON body, counted on its raw bytes as they arrive, before any parsing.
+
+    Every pose has exactly one of the keys ``"orientation"``, ``"q_cw"`` or ``"T_cw"``, and no light has any of
+    them, so their count is the pose count of a well-formed request (a key written with escapes is missed: the
+    exact count, on the parsed list, still follows in :func:`check_pose_count`).
+    """
+
+    KEYS = (b'"orientation"', b'"q_cw"', b'"T_cw"')
+
+    def __init__(self):
+        self.count = 0
+        self._tail = b""
+
+    def feed(self, chunk: bytes) -> int:
+        joined = self._tail + chunk
+        # Keys wholly inside the carried tail were counted with the previous chunk.
+        self.count += sum(joined.count(key) - self._tail.count(key) for key in self.KEYS)
+        self._tail = joined[-12:]  # one byte shorter than the longest key: a key split by a chunk is found
+        return self.count
+
+
 def check_pose_count(poses):
     """Refuse (BatchOverLimit, a 413) a raw ``poses`` list longer than :data:`POSE_LIMIT`."""
     from lidia_service.errors import BatchOverLimit

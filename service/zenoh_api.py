@@ -40,6 +40,7 @@ from lidia_service.schemas import (
     BestViewRequest,
     Options,
     PlanRequest,
+    PoseKeyCounter,
     QualityRequest,
     T_cw_from_layout,
     validation_message,
@@ -199,6 +200,10 @@ class ZenohService:
             return encode_quality_batch(
                 stored.name, stored.checksum, result, options, header.camera_frame
             ), QUALITY_BATCH_ENCODING
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        counted = PoseKeyCounter().feed(raw)  # before the JSON is parsed
+        if counted > self.engine.settings.max_poses:
+            raise TooLarge(f"at least {counted} poses in one request; the limit is {self.engine.settings.max_poses}")
         request = self._json(query, QualityRequest)
         return self.engine.score(map_id, request).model_dump_json().encode(), JSON
 

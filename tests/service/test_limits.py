@@ -327,3 +327,34 @@ def test_scoring_in_chunks_of_poses_equals_the_core_and_its_work_is_bounded(http
     monkeypatch.setattr(limited.engine.settings, "max_score_work", 3000 * 39)
     detail = assert_problem(http.post("/v1/maps/demo/quality", json=request), 413, "too-large")["detail"]
     assert "LIDIA_MAX_SCORE_WORK" in detail and "40 poses × 3000 landmarks" in detail
+
+
+def test_an_over_long_batch_is_413_while_its_body_streams_in(http, zs):
+    body = json.dumps({"poses": [{"T_cw": 0}] * 60_000}).encode()  # 780 KB, under the body limit
+    assert len(body) < MAX_BODY
+    start = time.perf_counter()
+    detail = assert_problem(http.post("/v1/maps/demo/quality", content=body,
+                                      headers={"content-type": "application/json"}), 413, "too-large")["detail"]  # fmt: skip
+    assert detail.startswith("at least") and f"the limit is {MAX_POSES}" in detail
+    assert time.perf_counter() - start < 2.0
+    ok, payload, _, _ = zget(zs, "lidia/v1/maps/demo/quality", body)
+    assert not ok and json.loads(payload)["detail"].startswith("at least")
+
+
+def test_the_pose_key_counter_counts_each_pose_once_however_the_body_is_split():
+    import random
+
+    from lidia_service.schemas import PoseKeyCounter
+
+    poses = [{"q_cw": [1, 0, 0, 0], "t_cw": [0, 0, 0]}, {"T_cw": [[1, 0, 0, 0]] * 4},
+             {"position": {"x": 1, "y": 2, "z": 3}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}]  # fmt: skip
+    lights = [{"type": "spot", "position": [0, 0, 0], "direction": [0, 0, 1], "half_angle_deg": 20}]
+    body = json.dumps({"poses": poses * 40, "lights": lights}).encode()
+    rng = random.Random(0)
+    for _ in range(100):
+        counter, i = PoseKeyCounter(), 0
+        while i < len(body):
+            k = rng.randint(1, 20)
+            counter.feed(body[i : i + k])
+            i += k
+        assert counter.count == 120
