@@ -29,7 +29,8 @@ RUN groupadd --gid 10001 lidia \
     && mkdir -p /data/store \
     && chown -R 10001:10001 /data
 
-# Every setting is a LIDIA_* variable (service/settings.py). Inside a container the server listens on all interfaces.
+# Every setting is a LIDIA_* variable (service/settings.py). Inside a container the server listens on all interfaces,
+# so `lidia serve` needs LIDIA_API_TOKEN (docker run -e LIDIA_API_TOKEN=...; compose reads docker/lidia.env).
 ENV LIDIA_STORE=/data/store \
     LIDIA_HOST=0.0.0.0 \
     LIDIA_PORT=8000

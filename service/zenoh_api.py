@@ -61,8 +61,9 @@ def zenoh_config(settings: Settings):
     """A zenoh Config from the settings: a config file if given, then mode and endpoints on top.
 
     Without a config file the session is private to this machine unless told otherwise: it listens on loopback
-    only (``zenoh_listen`` widens it), multicast scouting is off unless listen endpoints are given, and a message
-    may be no longer than ``max_body_bytes`` (zenoh refuses longer ones before they reach a queryable).
+    only (``zenoh_listen`` widens it), multicast scouting is off unless listen endpoints are given, and zenoh
+    itself drops messages over twice ``max_body_bytes`` (their querier sees its timeout); payloads between the
+    limit and that get their 413 reply from the queryable.
     """
     import zenoh
 
@@ -70,7 +71,7 @@ def zenoh_config(settings: Settings):
     if settings.zenoh_config is None or settings.zenoh_mode != "peer":
         config.insert_json5("mode", json.dumps(settings.zenoh_mode))
     if settings.zenoh_config is None:
-        config.insert_json5("transport/link/rx/max_message_size", json.dumps(settings.max_body_bytes + (1 << 16)))
+        config.insert_json5("transport/link/rx/max_message_size", json.dumps(2 * settings.max_body_bytes + (1 << 20)))
         if not settings.zenoh_listen:
             config.insert_json5("listen/endpoints", json.dumps(LOOPBACK_LISTEN[settings.zenoh_mode]))
             config.insert_json5("scouting/multicast/enabled", "false")
