@@ -176,12 +176,14 @@ class Engine:
     def check_plan_work(self, stored: StoredMap, request) -> None:
         """Refuse (TooLarge) a plan whose iterations × cost of a node is over ``max_plan_work``.
 
-        A node costs one score of a pose (its landmarks), × the planner's 200 directions when every node takes its
-        best view, × 5 with a quality floor (the edge's samples are scored too).
+        A node costs one score of a pose (its landmarks), × the planner's 200 directions × the camera's default rolls
+        when every node takes its best view, × 5 with a quality floor (the edge's samples are scored too).
         """
+        from lidia_core.viewpoint import default_rolls
+
         node = len(stored.landmarks)
         if request.mode == "box" and request.orientation == "best_view":
-            node *= 200
+            node *= 200 * int(default_rolls(stored.camera).size)
         if request.quality_floor is not None:
             node *= 5
         work = request.iterations * node
