@@ -14,6 +14,7 @@ import math
 import os
 import struct
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -68,6 +69,8 @@ class IngestOptions:
     max_landmarks          : refuse maps with more landmarks (read from the file's header where it has one,
                              before loading); None: no limit
     max_faces              : refuse meshes with more faces (likewise); None: no limit
+    stop                   : called between chunks of the map/mesh consistency check (the long part of an
+                             ingest); it raises to end the work early (a deadline); None: never
     """
 
     scale: float = 1.0
@@ -80,6 +83,7 @@ class IngestOptions:
     max_file_bytes: int = MAX_FILE_BYTES
     max_landmarks: int | None = None
     max_faces: int | None = None
+    stop: Callable[[], None] | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.scale, (int, float)) and math.isfinite(self.scale) and self.scale > 0):
@@ -426,7 +430,7 @@ def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES, max
 # ----------------------------------------------------------------------------------------------------------------
 # Putting a map together
 # ----------------------------------------------------------------------------------------------------------------
-def consistency(points: np.ndarray, mesh, delta: float) -> tuple[dict, np.ndarray]:
+def consistency(points: np.ndarray, mesh, delta: float, stop=None) -> tuple[dict, np.ndarray]:
     """How well the landmarks sit on the mesh, and the nearest face's normal at each landmark.
 
     points  : (L, 3) float64; mesh : trimesh.Trimesh (map frame, metres); delta : metres
@@ -438,6 +442,8 @@ def consistency(points: np.ndarray, mesh, delta: float) -> tuple[dict, np.ndarra
     distance = np.empty(points.shape[0])
     triangle = np.empty(points.shape[0], dtype=np.int64)
     for a in range(0, points.shape[0], CLOSEST_POINT_CHUNK):
+        if stop is not None:
+            stop()
         _, distance[a : a + CLOSEST_POINT_CHUNK], triangle[a : a + CLOSEST_POINT_CHUNK] = (
             trimesh.proximity.closest_point(mesh, points[a : a + CLOSEST_POINT_CHUNK])
         )
@@ -501,7 +507,7 @@ def build_bundle(
             notes.append(f"dropped {n_unused} mesh vertices no remaining face uses")
         clean = trimesh.Trimesh(scene.vertices, scene.faces, process=False)
         delta = options.consistency_delta or CONSISTENCY_DELTA_REL * scene.diameter
-        figures, normals = consistency(landmarks.points, clean, delta)
+        figures, normals = consistency(landmarks.points, clean, delta, options.stop)
         eps = options.surface_epsilon
         if eps is None:
             eps = min(delta, max(scene.surface_epsilon, 2.0 * figures["p90_distance_m"]))

@@ -147,14 +147,17 @@ class Engine:
                                 ["operation"], registry=self.registry)  # fmt: skip
 
     @contextmanager
-    def heavy(self, operation: str, gone: Callable[[], bool] | None = None) -> Iterator[Budget]:
+    def heavy(
+        self, operation: str, gone: Callable[[], bool] | None = None, seconds: float | None = None
+    ) -> Iterator[Budget]:
         """One of ``max_concurrent`` slots for a heavy operation (Busy, a 503 with Retry-After, when none is
-        free), and the operation's ``stop`` callable: its deadline, and ``gone()`` (a client that went away)."""
+        free), and the operation's ``stop`` callable: its deadline (``seconds``, default ``operation_timeout_s``),
+        and ``gone()`` (a client that went away)."""
         if not self._slots.acquire(timeout=self.settings.queue_wait_s):
             self.rejected.labels(operation).inc()
             raise Busy(f"{self.settings.max_concurrent} heavy operations are running; try again shortly")
         try:
-            yield Budget(self.settings.operation_timeout_s, gone, poll_s=0.0)
+            yield Budget(self.settings.operation_timeout_s if seconds is None else seconds, gone, poll_s=0.0)
         finally:
             self._slots.release()
 

@@ -205,6 +205,7 @@ def _extract_colmap_zip(archive: Path, directory: Path, limit: int) -> Path:
 )
 def create_map(
     engine: EngineDep,
+    http: Request,
     name: Annotated[str, Form(description="map name, [a-z0-9][a-z0-9_-]{0,63}", pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")],
     landmarks: Annotated[UploadFile, File(description="landmarks: .ply/.npy/.csv, or .zip of a COLMAP model")],
     mesh: Annotated[UploadFile | None, File(description="scene mesh: PLY, OBJ, STL, GLB/glTF, OFF")] = None,
@@ -225,12 +226,14 @@ def create_map(
     settings = engine.settings
 
     def work():
-        options = IngestOptions(scale=scale, sigma=sigma, min_track_length=min_track_length, max_file_bytes=limit,
-                                max_landmarks=settings.max_landmarks, max_faces=settings.max_faces)  # fmt: skip
         cam = None
         if camera is not None:
             cam = _camera_from_dict(loads(camera, "camera"))
-        with engine.heavy("create_map"), engine.store.upload_folder() as directory:
+        with engine.heavy("create_map", _gone(http), settings.ingest_timeout_s) as stop, \
+                engine.store.upload_folder() as directory:  # fmt: skip
+            options = IngestOptions(scale=scale, sigma=sigma, min_track_length=min_track_length,
+                                    max_file_bytes=limit, max_landmarks=settings.max_landmarks,
+                                    max_faces=settings.max_faces, stop=stop)  # fmt: skip
             # What the client called its files: the only names error messages and the manifest show.
             names = {str(directory): "upload"}
             try:

@@ -358,3 +358,15 @@ def test_the_pose_key_counter_counts_each_pose_once_however_the_body_is_split():
             counter.feed(body[i : i + k])
             i += k
         assert counter.count == 120
+
+
+def test_an_ingest_past_its_deadline_is_504_and_stores_nothing(tmp_path):
+    from tests.service.test_rest_api import _upload_files
+
+    settings = Settings(store=tmp_path / "store", zenoh=False, instance="ing", ingest_timeout_s=1e-6)
+    demo, files = _upload_files(tmp_path)
+    with running(settings) as srv, httpx.Client(base_url=srv.url, timeout=30) as client:
+        r = client.post("/v1/maps", data={"name": "late", "camera": json.dumps(demo.camera.to_dict())}, files=files)
+        assert_problem(r, 504, "deadline-exceeded")
+        assert_problem(client.get("/v1/maps/late"), 404, "map-not-found")
+    assert not any((tmp_path / "store" / ".uploads").iterdir())
