@@ -35,6 +35,10 @@ def _lifespan():
 
     with TestClient(_app):
         yield
+    if "LIDIA_FUZZ_STORE" not in os.environ:  # our own temporary store
+        import shutil
+
+        shutil.rmtree(_store, ignore_errors=True)
 
 
 @schema.exclude(operation_id=["delete_map"]).parametrize()
