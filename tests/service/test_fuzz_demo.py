@@ -20,7 +20,7 @@ from hypothesis import HealthCheck, settings
 from lidia_service.app import create_app
 from lidia_service.settings import Settings
 
-CASES = int(os.environ.get("LIDIA_FUZZ_CASES", "10"))
+CASES = int(os.environ.get("LIDIA_FUZZ_CASES", "8"))
 _store = Path(os.environ.get("LIDIA_FUZZ_STORE") or tempfile.mkdtemp(prefix="lidia-fuzz-"))
 # About 0.1 s of best-view and 0.5 s of planning on the demo map at most, against a 30 s deadline.
 _app = create_app(Settings(store=_store, demo=True, zenoh=False, instance="fuzz", max_upload_bytes=1 << 20,

@@ -122,7 +122,7 @@ def test_plan_past_its_deadline_is_504_and_stops(tmp_path):
         body = assert_problem(client.post("/v1/maps/demo/plan", json=LONG_PLAN), 504, "deadline-exceeded")
         assert time.perf_counter() - start < 3.0  # 6000 iterations would take many seconds
         assert "0.3 s" in body["detail"]
-        r = client.post("/v1/maps/demo/best-view", json={"position": {"x": 14, "y": 0, "z": 4}, "n_directions": 200000})
+        r = client.post("/v1/maps/demo/best-view", json={"position": {"x": 14, "y": 0, "z": 4}, "n_directions": 60000})
         assert_problem(r, 504, "deadline-exceeded")
         assert metric_value(client, "lidia_requests_total", operation="plan", outcome="deadline") == 1
 
