@@ -26,7 +26,7 @@ setting                    environment                  meaning (default)
 ``operation_timeout_s``    ``LIDIA_OPERATION_TIMEOUT_S`` deadline of one heavy operation, seconds (60)
 ``ingest_timeout_s``       ``LIDIA_INGEST_TIMEOUT_S``   deadline of one upload's ingest, seconds (900)
 ``max_concurrent``         ``LIDIA_MAX_CONCURRENT``     heavy operations at once (8)
-``queue_wait_s``           ``LIDIA_QUEUE_WAIT_S``       how long one waits for a slot before its 503 (1 s)
+``queue_wait_s``           ``LIDIA_QUEUE_WAIT_S``       how long one waits for a slot before its 503 (2 s)
 ``max_landmarks``          ``LIDIA_MAX_LANDMARKS``      landmarks of an ingested map (5,000,000)
 ``max_faces``              ``LIDIA_MAX_FACES``          mesh faces of an ingested map (5,000,000)
 =========================  ===========================  ==========================================================
@@ -92,7 +92,7 @@ class Settings(BaseSettings):
     operation_timeout_s: float = Field(default=60.0, gt=0, allow_inf_nan=False)
     ingest_timeout_s: float = Field(default=900.0, gt=0, allow_inf_nan=False)
     max_concurrent: int = Field(default=8, gt=0, le=1024)
-    queue_wait_s: float = Field(default=1.0, ge=0, le=60, allow_inf_nan=False)
+    queue_wait_s: float = Field(default=2.0, ge=0, le=60, allow_inf_nan=False)
     max_landmarks: int = Field(default=5_000_000, gt=0)
     max_faces: int = Field(default=5_000_000, gt=0)
 
