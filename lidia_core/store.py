@@ -305,7 +305,7 @@ class MapStore:
         shutil.rmtree(staging, ignore_errors=True)
         return 1
 
-    def _recover(self, name: str, wait_s: float = 2.0) -> bool:
+    def recover(self, name: str, wait_s: float = 2.0) -> bool:
         """For a map that is missing: wait out a live writer's replace, or replay a dead one's journal.
         True when a journal was found (so the map may be there now)."""
         journal = self.root / ".journal" / f"{name}.json"
@@ -438,7 +438,7 @@ class MapStore:
     def manifest(self, name: str) -> dict:
         """The manifest of a stored map (MapNotFound, MapCorrupt)."""
         path = self._path(name)
-        if not path.is_dir() and not (self._recover(name) and path.is_dir()):
+        if not path.is_dir() and not (self.recover(name) and path.is_dir()):
             raise MapNotFound(f"no map named {name!r}")
         try:
             with open(path / "manifest.json", encoding="utf-8") as fh:
@@ -463,7 +463,7 @@ class MapStore:
             try:
                 inode = path.stat().st_ino
             except FileNotFoundError:
-                if not self._recover(name) or not path.exists():
+                if not self.recover(name) or not path.exists():
                     raise MapNotFound(f"no map named {name!r}") from None
                 inode = path.stat().st_ino
             try:

@@ -224,7 +224,10 @@ class Engine:
         try:
             st = os.stat(path)
         except FileNotFoundError:
-            raise MapNotFound(f"no map named {map_id!r}") from None
+            # A replace by another process that died between its two renames (a shared store): replay its journal.
+            if not self.store.recover(map_id) or not path.exists():
+                raise MapNotFound(f"no map named {map_id!r}") from None
+            st = os.stat(path)
         key = f"map:{map_id}:{st.st_ino}:{st.st_mtime_ns}"
 
         def build():

@@ -370,3 +370,15 @@ def test_an_ingest_past_its_deadline_is_504_and_stores_nothing(tmp_path):
         assert_problem(r, 504, "deadline-exceeded")
         assert_problem(client.get("/v1/maps/late"), 404, "map-not-found")
     assert not any((tmp_path / "store" / ".uploads").iterdir())
+
+
+def test_a_running_service_recovers_a_map_another_replica_left_between_renames(tmp_path):
+    from lidia_core.store import MapStore
+    from lidia_service.engine import Engine
+    from tests.core.test_store import bundle
+    from tests.core.test_store_healing import _killed_replace
+
+    MapStore(tmp_path).save("seed", bundle(seed=2))
+    engine = Engine(Settings(store=tmp_path, zenoh=False, instance="replica"))  # started before the crash
+    _killed_replace(tmp_path)  # another process on the same store dies mid-replace
+    assert engine.get_map("craft").checksum == bundle(seed=1).landmarks.checksum
