@@ -26,7 +26,7 @@ from pydantic import Field
 from lidia_core import InvalidInput, ScoreResult
 from lidia_core.errors import TooLarge
 from lidia_core.jsonio import loads
-from lidia_service.schemas import POSE_LAYOUTS, CameraFrame, LightSpec, Metric, Options, Perturbation, Strict
+from lidia_service.schemas import POSE_LAYOUTS, CameraFrame, Integer, LightSpec, Metric, Options, Perturbation, Strict
 
 POSE_BATCH_ENCODING = "application/octet-stream;lidia.PoseBatch.f64le.v1"
 QUALITY_BATCH_ENCODING = "application/octet-stream;lidia.QualityBatch.f64le.v1"
@@ -36,7 +36,7 @@ _MAX_HEADER = 1 << 20
 
 class PoseBatchHeader(Strict):
     layout: str = Field(pattern="^(T_cw|q_cw_t_cw|ros)$")
-    n: int = Field(ge=0)
+    n: Integer = Field(ge=0)
     lights: list[LightSpec] = []
     camera_frame: CameraFrame = "optical"
     metric: Metric = "trace"
