@@ -45,6 +45,8 @@ class BodyLimit:
     - bodies over their limit, declared or streamed: 413. Uploads may carry ``max_upload_bytes``, every other
       body ``max_body_bytes``.
 
+    - a quality body whose raw bytes already hold more than ``max_poses`` pose keys: 413, while it streams in.
+
     It also sets the pose limit the request models check before validating any pose (a batch over
     ``max_poses`` is a 413 before pydantic builds a single pose).
     """
