@@ -33,13 +33,9 @@ def _check(path: Path, what: str = "input") -> Path:
 
 
 def _json(path: Path, what: str = "input"):
-    text = _check(path, what).read_bytes()  # outside the try: a missing file says so, not "not valid JSON"
-    try:
-        return json.loads(text.decode("utf-8"))
-    except UnicodeDecodeError:
-        raise InvalidInput(str(path), "not valid JSON (not UTF-8 text)") from None
-    except json.JSONDecodeError as exc:
-        raise InvalidInput(f"{path}:{exc.lineno}:{exc.colno}", f"not valid JSON ({exc.msg})") from None
+    from lidia_core.jsonio import loads
+
+    return loads(_check(path, what).read_bytes(), str(path))  # outside a try: a missing file says so
 
 
 def read_poses_file(path: Path, camera_frame: str | None = None) -> dict:

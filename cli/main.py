@@ -119,6 +119,15 @@ def translate_errors(command: F) -> F:
             except LidiaError as exc:
                 code = next(c for cls, c in _EXIT_CODES if isinstance(exc, cls))
                 fail(str(exc), code)
+            except Exception as exc:
+                from pydantic import ValidationError
+
+                if not isinstance(exc, ValidationError) or exc.title != "Settings":
+                    raise
+                from lidia_service.schemas import validation_message
+
+                loc, msg = validation_message(exc)  # a LIDIA_* variable that does not validate
+                fail(f"configuration: LIDIA_{loc.upper()}: {msg}", EXIT_INVALID_INPUT)
             finally:
                 from lidia_core.ingest import IngestWarning
 
@@ -183,9 +192,20 @@ def _stderr_console():
     return Console(stderr=True)
 
 
+def check_out_path(path: Path) -> Path:
+    """An output file whose folder exists (InvalidInput, exit 3, otherwise): checked before the work starts."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InvalidInput(str(path), f"the folder {folder} does not exist")
+    if path.is_dir():
+        raise InvalidInput(str(path), "is a folder; give a file name")
+    return path
+
+
 def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
     """Write through a temporary file in the same directory, then rename over ``path``."""
-    path = Path(path)
+    path = check_out_path(path)
     fd, tmp = tempfile.mkstemp(
         dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.", suffix=path.suffix
     )
@@ -324,10 +344,9 @@ def _parse_transform(value: str | None):
         return None
     path = Path(value)
     if path.is_file():
-        try:
-            matrix = json.loads(path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, ValueError) as exc:
-            raise InvalidInput(str(path), f"transform file is not JSON ({exc})") from None
+        from lidia_core.jsonio import loads
+
+        matrix = loads(path.read_bytes(), str(path))
     else:
         try:
             numbers = [float(x) for x in value.split(",")]
@@ -345,6 +364,7 @@ def _options(scale, transform, sigma, min_track_length=0, max_reprojection_error
     from lidia_core.ingest import IngestOptions
     from lidia_service.settings import Settings
 
+    settings = Settings()
     return IngestOptions(
         scale=scale,
         transform=_parse_transform(transform),
@@ -352,7 +372,9 @@ def _options(scale, transform, sigma, min_track_length=0, max_reprojection_error
         min_track_length=min_track_length,
         max_reprojection_error=float("inf") if max_reprojection_error is None else max_reprojection_error,
         consistency_delta=delta,
-        max_file_bytes=Settings().max_upload_bytes,
+        max_file_bytes=settings.max_upload_bytes,
+        max_landmarks=settings.max_landmarks,
+        max_faces=settings.max_faces,
     )
 
 
@@ -532,12 +554,9 @@ def _read_json_file(path: Path):
     from lidia_service.settings import Settings
 
     path = check_file(path, Settings().max_upload_bytes, "JSON")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise InvalidInput(f"{path}:{exc.lineno}:{exc.colno}", f"not valid JSON ({exc.msg})") from None
-    except UnicodeDecodeError:
-        raise InvalidInput(str(path), "not valid JSON (not UTF-8 text)") from None
+    from lidia_core.jsonio import loads
+
+    return loads(path.read_bytes(), str(path))
 
 
 @app.command("score")
@@ -578,6 +597,8 @@ def score_cmd(
     from lidia_service.handlers import score_request
     from lidia_service.schemas import QualityRequest
 
+    if out is not None:
+        check_out_path(out)
     if (poses is None) == (poses_from_colmap is None):
         raise InvalidInput("--poses", "give exactly one of --poses FILE or --poses-from-colmap DIR")
     if poses_from_colmap is not None:
@@ -752,8 +773,14 @@ def serve(
     demo_map_: Annotated[bool, typer.Option("--demo", metavar="", help="Serve the built-in demo map as 'demo'.")] = False,
     view: Annotated[str | None, typer.Option("--view", help="Also show this map's 3D view (needs [view]).")] = None,
     view_port: Annotated[int, typer.Option("--view-port", min=0, max=65535, help="Port of the 3D view.")] = 8080,
+    allow_open_writes: Annotated[
+        bool, typer.Option("--allow-open-writes", metavar="", help="Listen beyond loopback without LIDIA_API_TOKEN (writes open).")
+    ] = False,  # fmt: skip
 ) -> None:
-    """Run the REST API (uvicorn) and the zenoh queryables in one process over one engine."""
+    """Run the REST API (uvicorn) and the zenoh queryables in one process over one engine.
+
+    A --host other than loopback needs LIDIA_API_TOKEN (creating and deleting maps), unless --allow-open-writes.
+    """
     import uvicorn
     from pydantic import ValidationError
 
@@ -776,6 +803,9 @@ def serve(
         raise InvalidInput(loc, msg) from None
     if settings.zenoh_config is not None and not settings.zenoh_config.is_file():
         raise InvalidInput(str(settings.zenoh_config), "zenoh config file does not exist")
+    if settings.api_token is None and not allow_open_writes and not _is_loopback(settings.host):
+        raise InvalidInput("--host", f"{settings.host} is reachable from other machines: set LIDIA_API_TOKEN so "
+                           "that only its holders create and delete maps (or pass --allow-open-writes)")  # fmt: skip
     from lidia_cli.startup import StartupError, bind_http, http_address, open_zenoh
 
     sock = session = None
@@ -808,6 +838,18 @@ def serve(
         sock.close()
         if session is not None:
             session.close()
+
+
+def _is_loopback(host: str) -> bool:
+    """Whether ``host`` is a loopback address (127.0.0.0/8, ::1) or ``localhost``."""
+    import ipaddress
+
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -919,6 +961,8 @@ def plan_cmd(
         if quality_floor is not None:
             doc["quality_floor"] = quality_floor
     request = resolve_plan_request(stored, parse_model(PlanRequest, doc, "plan"))
+    if plot is not None:
+        check_out_path(plot)
     if plot is not None:
         from lidia_core.evaluation import require_extras
 

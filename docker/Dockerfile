@@ -38,7 +38,8 @@ RUN mkdir -p "$NUMBA_CACHE_DIR" \
     && python -c "from lidia_core.quality import compile_kernels; compile_kernels()" \
     && chown -R 10001:10001 "$NUMBA_CACHE_DIR"
 
-# Every setting is a LIDIA_* variable (service/settings.py). Inside a container the server listens on all interfaces.
+# Every setting is a LIDIA_* variable (service/settings.py). Inside a container the server listens on all interfaces,
+# so `lidia serve` needs LIDIA_API_TOKEN (docker run -e LIDIA_API_TOKEN=...; compose reads docker/lidia.env).
 ENV LIDIA_STORE=/data/store \
     LIDIA_HOST=0.0.0.0 \
     LIDIA_PORT=8000

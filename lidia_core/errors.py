@@ -54,3 +54,15 @@ class BuiltinMap(LidiaError):
     """The map is built in (``demo``): it cannot be removed or replaced."""
 
     code = "map_builtin"
+
+
+class Cancelled(LidiaError):
+    """An operation was stopped before its end because its caller asked for it (a client that went away)."""
+
+    code = "cancelled"
+
+
+class DeadlineExceeded(Cancelled):
+    """An operation ran past its deadline and was stopped between two chunks of its work."""
+
+    code = "deadline_exceeded"

@@ -15,6 +15,7 @@ import math
 import os
 import struct
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,6 +23,7 @@ import numpy as np
 
 from lidia_core.errors import InvalidInput, TooLarge
 from lidia_core.geometry import Camera, as_finite_array
+from lidia_core.headers import check_count, count_lines, count_occurrences, mesh_face_bound, npy_header, ply_counts
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.raycast import Scene
 from lidia_core.store import MapBundle
@@ -29,11 +31,18 @@ from lidia_core.store import MapBundle
 #: Default limit on the size of one input file.
 MAX_FILE_BYTES = 2 << 30
 
+#: Landmark and mesh coordinates (after scale) beyond ±this many metres are refused: far below where squares
+#: overflow float64 (1.3e154), so distances, information and their sums stay finite.
+MAX_MAP_COORDINATE = 1e9
+
 #: Below this share of landmarks within δ of the mesh, ingest warns that map and mesh look misaligned.
 LOW_CONSISTENCY_SHARE = 0.5
 
 #: Default δ of the consistency check, relative to the mesh's bounding-box diagonal.
 CONSISTENCY_DELTA_REL = 0.01
+
+#: Landmarks per call of trimesh's closest-point query in the consistency check (bounds its memory).
+CLOSEST_POINT_CHUNK = 8192
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".glb", ".gltf", ".off")
 POINT_SUFFIXES = (".ply", ".npy", ".csv")
@@ -58,6 +67,11 @@ class IngestOptions:
                              at most δ (landmarks from SfM lie off the surface by their noise, and one below its
                              own face must not count as hidden by it)
     max_file_bytes         : refuse larger input files
+    max_landmarks          : refuse maps with more landmarks (read from the file's header where it has one,
+                             before loading); None: no limit
+    max_faces              : refuse meshes with more faces (likewise); None: no limit
+    stop                   : called between chunks of the map/mesh consistency check (the long part of an
+                             ingest); it raises to end the work early (a deadline); None: never
     """
 
     scale: float = 1.0
@@ -68,6 +82,9 @@ class IngestOptions:
     consistency_delta: float | None = None
     surface_epsilon: float | None = None
     max_file_bytes: int = MAX_FILE_BYTES
+    max_landmarks: int | None = None
+    max_faces: int | None = None
+    stop: Callable[[], None] | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.scale, (int, float)) and math.isfinite(self.scale) and self.scale > 0):
@@ -166,10 +183,9 @@ def camera_from_dict(spec: dict, source: str = "camera") -> Camera:
 def read_camera_json(path: str | os.PathLike, max_bytes: int = 1 << 20) -> Camera:
     """A Camera from a JSON file (see :func:`camera_from_dict`)."""
     path = check_file(path, max_bytes, "camera")
-    try:
-        spec = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InvalidInput(str(path), f"not valid JSON ({exc})") from None
+    from lidia_core.jsonio import loads
+
+    spec = loads(path.read_bytes(), str(path))
     try:
         return camera_from_dict(spec)
     except InvalidInput as exc:
@@ -198,7 +214,7 @@ def camera_from_colmap(cam) -> tuple[Camera, list[str]]:
 _BINARY_MIN_RECORD = {"cameras.bin": 24, "images.bin": 64, "points3D.bin": 51}
 
 
-def _check_binary_headers(model_dir: Path) -> None:
+def _check_binary_headers(model_dir: Path, max_landmarks: int | None = None) -> None:
     """Refuse binary files whose record count cannot fit in the file (truncated or garbage), before pycolmap
     would try to allocate for it."""
     for name, record in _BINARY_MIN_RECORD.items():
@@ -210,6 +226,8 @@ def _check_binary_headers(model_dir: Path) -> None:
             (count,) = struct.unpack("<Q", fh.read(8))
         if count * record > size - 8:
             raise InvalidInput(str(path), f"truncated or not a COLMAP file: header says {count} records")
+        if name == "points3D.bin":
+            check_count(count, max_landmarks, "landmarks", str(path))
 
 
 @dataclass(frozen=True, eq=False)
@@ -233,8 +251,11 @@ class ColmapModel:
     image_T_cw: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
 
 
-def read_colmap(model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -> ColmapModel:
-    """Read a COLMAP sparse model folder, text or binary, with pycolmap."""
+def read_colmap(
+    model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES, max_landmarks: int | None = None
+) -> ColmapModel:
+    """Read a COLMAP sparse model folder, text or binary, with pycolmap; ``max_landmarks`` is checked from
+    points3D's header (binary) or line count (text) before pycolmap reads it."""
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
         raise InvalidInput(str(model_dir), "COLMAP model folder does not exist")
@@ -255,7 +276,11 @@ def read_colmap(model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYT
     for f in ("cameras", "images", "points3D"):
         check_file(model_dir / f"{f}.{kind}", max_file_bytes, "COLMAP")
     if kind == "bin":
-        _check_binary_headers(model_dir)
+        _check_binary_headers(model_dir, max_landmarks)
+    else:
+        text = model_dir / "points3D.txt"
+        records = count_lines(text) - 1 - count_occurrences(text, b"#", at_line_start=True)
+        check_count(records, max_landmarks, "landmarks (lines)", str(text))
     try:
         import pycolmap
     except ImportError as exc:  # pragma: no cover - a declared dependency
@@ -285,8 +310,11 @@ def read_colmap(model_dir: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYT
 # ----------------------------------------------------------------------------------------------------------------
 # Point files and meshes
 # ----------------------------------------------------------------------------------------------------------------
-def read_points(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -> tuple[np.ndarray, np.ndarray | None]:
-    """Landmarks from a PLY point cloud, a ``.npy`` (L, 3) array or a CSV ``x,y,z[,id]`` (optional header).
+def read_points(
+    path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES, max_landmarks: int | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Landmarks from a PLY point cloud, a ``.npy`` (L, 3) array of real numbers or a CSV ``x,y,z[,id]``
+    (optional header). ``max_landmarks`` is checked from the header (PLY, NPY) or the line count (CSV) first.
 
     returns : points (L, 3) float64, ids (L,) int64 or None
     """
@@ -294,6 +322,9 @@ def read_points(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -
     suffix = path.suffix.lower()
     ids = None
     if suffix == ".npy":
+        shape, _ = npy_header(path)  # refuses lying shapes and complex or non-numeric dtypes before loading
+        if len(shape) == 2 and shape[1] == 3:
+            check_count(shape[0], max_landmarks, "landmarks", str(path))
         try:
             arr = np.load(path, allow_pickle=False)
         except (ValueError, OSError, EOFError) as exc:
@@ -304,18 +335,31 @@ def read_points(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES) -
             raise InvalidInput(str(path), f"expected numbers, got dtype {arr.dtype}")
         points = arr.astype(np.float64)
     elif suffix == ".csv":
+        with open(path, "rb") as fh:
+            header = 0 if _all_numbers(fh.readline().decode("utf-8", "replace")) else 1
+        check_count(count_lines(path) - 1 - header, max_landmarks, "landmarks (lines)", str(path))
         points, ids = _read_csv(path)
     elif suffix == ".ply":
+        check_count(ply_counts(path).get("vertex", 0), max_landmarks, "landmarks", str(path))
         points = _load_trimesh(path, "points").vertices
         points = np.asarray(points, dtype=np.float64)
     else:
         raise InvalidInput(str(path), f"unsupported point file type {suffix!r} (use {', '.join(POINT_SUFFIXES)})")
     if points.shape[0] == 0:
         raise InvalidInput(str(path), "no points")
+    check_count(points.shape[0], max_landmarks, "landmarks", str(path))
     bad = np.flatnonzero(~np.all(np.isfinite(points), axis=1))
     if bad.size:
         raise InvalidInput(str(path), f"point {bad[0]} has a non-finite coordinate")
     return points, ids
+
+
+def _all_numbers(line: str) -> bool:
+    try:
+        [float(c) for c in line.split(",")]
+    except ValueError:
+        return False
+    return True
 
 
 def _read_csv(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
@@ -324,8 +368,8 @@ def _read_csv(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     except UnicodeDecodeError:
         raise InvalidInput(str(path), "not a text file") from None
     rows, ncols, start = [], None, 0
-    if lines and any(c.isalpha() for c in lines[0].replace("nan", "").replace("inf", "")):
-        start = 1  # a header line
+    if lines and not _all_numbers(lines[0]):
+        start = 1  # a header line (a first row in scientific notation, 1e-01, is data)
     for lineno, line in enumerate(lines[start:], start=start + 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
@@ -420,8 +464,33 @@ def precision_note(path: Path, vertices: np.ndarray, faces: np.ndarray) -> str |
     return f"{path}: {message}"
 
 
-def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES):
+def check_gltf_uris(path: Path) -> None:
+    """Refuse a glTF whose buffers or images point outside its own folder (``../``, absolute paths, URLs):
+    a mesh upload must never make the server read another file."""
+    from urllib.parse import unquote, urlparse
+
+    from lidia_core.jsonio import loads
+
+    document = loads(path.read_bytes(), str(path))
+    if not isinstance(document, dict):
+        raise InvalidInput(str(path), "a glTF file is a JSON object")
+    folder = path.parent.resolve()
+    for kind in ("buffers", "images"):
+        entries = document.get(kind) or []
+        for i, entry in enumerate(entries if isinstance(entries, list) else []):
+            uri = entry.get("uri") if isinstance(entry, dict) else None
+            if not isinstance(uri, str) or uri.startswith("data:"):
+                continue
+            parsed = urlparse(uri)
+            target = (folder / unquote(parsed.path)).resolve()
+            if parsed.scheme or parsed.netloc or uri.startswith("/") or not target.is_relative_to(folder):
+                raise InvalidInput(f"{path}: {kind}[{i}].uri", "must name a file in the glTF's own folder")
+
+
+def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES, max_faces: int | None = None):
     """A triangle mesh from any format trimesh reads; multi-part scenes are flattened with their transforms.
+    ``max_faces`` is checked from the header (PLY, binary STL, OFF) or the lines (OBJ, ASCII STL) first, and
+    on the loaded mesh again. glTF buffers must lie in the file's own folder.
 
     Refused (InvalidInput naming the file): a Draco-compressed glTF (trimesh cannot decode it), non-finite
     coordinates of vertices a face uses, and a float32 file whose precision loses most of the faces
@@ -441,12 +510,18 @@ def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES):
             "its geometry is Draco-compressed (KHR_draco_mesh_compression), which trimesh cannot decode: "
             "decode it first (the DracoPy package reads Draco; or export the glTF again without compression)",
         )
+    bound = mesh_face_bound(path)
+    if bound is not None:
+        check_count(bound, max_faces, "mesh faces", str(path))
+    if path.suffix.lower() == ".gltf":
+        check_gltf_uris(path)
     loaded = _load_trimesh(path, "mesh")
     if isinstance(loaded, trimesh.Scene):
         meshes = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
         loaded = trimesh.util.concatenate(meshes) if meshes else None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise InvalidInput(str(path), "contains no triangles")
+    check_count(len(loaded.faces), max_faces, "mesh faces", str(path))
     used = np.unique(np.asarray(loaded.faces).ravel())
     if used.size and (used.max() >= len(loaded.vertices) or not np.all(np.isfinite(loaded.vertices[used]))):
         raise InvalidInput(str(path), "has non-finite coordinates in vertices its faces use")
@@ -459,7 +534,7 @@ def read_mesh(path: str | os.PathLike, max_file_bytes: int = MAX_FILE_BYTES):
 # ----------------------------------------------------------------------------------------------------------------
 # Putting a map together
 # ----------------------------------------------------------------------------------------------------------------
-def consistency(points: np.ndarray, mesh, delta: float) -> tuple[dict, np.ndarray]:
+def consistency(points: np.ndarray, mesh, delta: float, stop=None) -> tuple[dict, np.ndarray]:
     """How well the landmarks sit on the mesh, and the nearest face's normal at each landmark.
 
     points  : (L, 3) float64; mesh : trimesh.Trimesh (map frame, metres); delta : metres
@@ -467,7 +542,15 @@ def consistency(points: np.ndarray, mesh, delta: float) -> tuple[dict, np.ndarra
     """
     import trimesh
 
-    _, distance, triangle = trimesh.proximity.closest_point(mesh, points)
+    # In chunks: trimesh's closest_point holds about 9 KB per query point at once (1.8 GB for 200,000).
+    distance = np.empty(points.shape[0])
+    triangle = np.empty(points.shape[0], dtype=np.int64)
+    for a in range(0, points.shape[0], CLOSEST_POINT_CHUNK):
+        if stop is not None:
+            stop()
+        _, distance[a : a + CLOSEST_POINT_CHUNK], triangle[a : a + CLOSEST_POINT_CHUNK] = (
+            trimesh.proximity.closest_point(mesh, points[a : a + CLOSEST_POINT_CHUNK])
+        )
     # The normals by our own cross product: trimesh zeroes those of faces under an absolute area of 1e-13 m²,
     # which a small (but valid) mesh has, and a zero normal is refused by the graded model.
     corners = np.asarray(mesh.vertices)[np.asarray(mesh.faces)[triangle]]
@@ -482,6 +565,14 @@ def consistency(points: np.ndarray, mesh, delta: float) -> tuple[dict, np.ndarra
         "mesh_bbox": np.asarray(mesh.bounds).tolist(),
     }
     return figures, normals
+
+
+def _check_coordinates(points: np.ndarray, what: str) -> None:
+    """Refuse coordinates beyond ±MAX_MAP_COORDINATE metres (after scale and transform)."""
+    far = np.flatnonzero(np.any(np.abs(points) > MAX_MAP_COORDINATE, axis=1))
+    if far.size:
+        raise InvalidInput(what, f"point {far[0]} lies beyond ±{MAX_MAP_COORDINATE:g} m (after scale); "
+                           "coordinates that far overflow the information sums")  # fmt: skip
 
 
 def build_bundle(
@@ -507,6 +598,7 @@ def build_bundle(
     if mesh is not None:
         notes += list(getattr(mesh, "metadata", {}).get("lidia_notes", []))
     points = np.asarray(points, dtype=np.float64) * options.scale
+    _check_coordinates(points, "landmarks")
     landmarks = LandmarkMap(points, ids, options.sigma)
     scene = normals = None
     figures: dict = {"landmarks_bbox": np.stack([points.min(axis=0), points.max(axis=0)]).tolist()}
@@ -515,6 +607,7 @@ def build_bundle(
         if options.transform is not None:
             vertices = vertices @ options.transform[:3, :3].T + options.transform[:3, 3]
         vertices = vertices * options.scale
+        _check_coordinates(vertices, "mesh")
         scene = Scene(vertices, np.asarray(mesh.faces))
         n_dropped = scene.n_degenerate_dropped
         if n_dropped:
@@ -525,7 +618,7 @@ def build_bundle(
         clean = trimesh.Trimesh(scene.vertices, scene.faces, process=False)
         delta = options.consistency_delta or CONSISTENCY_DELTA_REL * scene.diameter
         report("consistency check and normals", 0, 1)
-        figures, normals = consistency(landmarks.points, clean, delta)
+        figures, normals = consistency(landmarks.points, clean, delta, options.stop)
         report("consistency check and normals", 1, 1)
         eps = options.surface_epsilon
         if eps is None:
@@ -582,7 +675,7 @@ def ingest_colmap(
     """
     report = progress or (lambda stage, i, n: None)
     report("reading the COLMAP model", 0, 1)
-    model = read_colmap(model_dir, options.max_file_bytes)
+    model = read_colmap(model_dir, options.max_file_bytes, options.max_landmarks)
     report("reading the COLMAP model", 1, 1)
     notes = []
     keep = (model.track_lengths >= options.min_track_length) & (model.errors <= options.max_reprojection_error)
@@ -615,7 +708,7 @@ def _read_mesh_reported(mesh_path, options: IngestOptions, report):
     if mesh_path is None:
         return None
     report("reading the mesh", 0, 1)
-    mesh = read_mesh(mesh_path, options.max_file_bytes)
+    mesh = read_mesh(mesh_path, options.max_file_bytes, options.max_faces)
     report("reading the mesh", 1, 1)
     return mesh
 
@@ -631,7 +724,7 @@ def ingest_points(
     """A map from a point file (PLY, NPY, CSV) and a camera (``progress`` as in :func:`ingest_colmap`)."""
     report = progress or (lambda stage, i, n: None)
     report("reading the landmarks", 0, 1)
-    points, ids = read_points(points_path, options.max_file_bytes)
+    points, ids = read_points(points_path, options.max_file_bytes, options.max_landmarks)
     report("reading the landmarks", 1, 1)
     mesh = _read_mesh_reported(mesh_path, options, report)
     sources = {"kind": "points", "landmarks": _source(Path(points_path)),

@@ -8,24 +8,33 @@ zenoh layer hands queries to its own pool).
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
 
 from lidia_core import illumination_cache_key, illumination_mask
+from lidia_core.budget import Budget
 from lidia_core.demo import demo_map
 from lidia_core.errors import MapNotFound, TooLarge
 from lidia_core.lights import Light
 from lidia_core.quality import kept_nbytes, prepare_map
 from lidia_core.store import MapStore, StoredMap, check_name
 from lidia_service import handlers
+from lidia_service.errors import Busy
 from lidia_service.schemas import BestViewRequest, BestViewResponse, QualityRequest, QualityResponse
 from lidia_service.settings import Settings
+
+log = logging.getLogger("lidia.service")
+
+#: (pose, landmark) pairs scored between two checks of an operation's deadline and client.
+SCORE_CHUNK_PAIRS = 20_000_000
 
 disable_created_metrics()  # *_created series only clutter this service's metrics
 
@@ -116,6 +125,7 @@ class Engine:
     def __init__(self, settings: Settings):
         self.settings = settings
         self.store = MapStore(settings.store)
+        self.healed = self._heal_store()
         self.registry = CollectorRegistry()
         self.cache_events = Counter("lidia_cache_events_total", "Cache hits, misses and evictions",
                                     ["kind", "event"], registry=self.registry)  # fmt: skip
@@ -132,6 +142,69 @@ class Engine:
         self._demo: StoredMap | None = None
         self._demo_lock = threading.Lock()
         self.zenoh_up: Callable[[], bool] | None = None
+        self._slots = threading.BoundedSemaphore(settings.max_concurrent)
+        self.rejected = Counter("lidia_rejected_total", "Heavy operations refused because every slot was taken",
+                                ["operation"], registry=self.registry)  # fmt: skip
+
+    @contextmanager
+    def heavy(
+        self, operation: str, gone: Callable[[], bool] | None = None, seconds: float | None = None
+    ) -> Iterator[Budget]:
+        """One of ``max_concurrent`` slots for a heavy operation (Busy, a 503 with Retry-After, when none is
+        free), and the operation's ``stop`` callable: its deadline (``seconds``, default ``operation_timeout_s``),
+        and ``gone()`` (a client that went away)."""
+        if not self._slots.acquire(timeout=self.settings.queue_wait_s):
+            self.rejected.labels(operation).inc()
+            raise Busy(f"{self.settings.max_concurrent} heavy operations are running; try again shortly")
+        try:
+            yield Budget(self.settings.operation_timeout_s if seconds is None else seconds, gone, poll_s=0.0)
+        finally:
+            self._slots.release()
+
+    def check_best_view_work(self, stored: StoredMap, request: BestViewRequest) -> None:
+        """Refuse (TooLarge) a best-view whose orientations or (orientation, landmark) pairs are over the limits."""
+        from lidia_core.viewpoint import default_rolls
+
+        n_rolls = len(request.rolls_deg) if request.rolls_deg is not None else int(default_rolls(stored.camera).size)
+        n_orient = request.n_directions * n_rolls
+        limit = self.settings.max_orientations
+        if n_orient > limit:
+            raise TooLarge(f"best-view asks for {request.n_directions} directions × {n_rolls} rolls = {n_orient} "
+                           f"orientations; the limit is {limit} (LIDIA_MAX_ORIENTATIONS)")  # fmt: skip
+        work = n_orient * len(stored.landmarks)
+        if work > self.settings.max_view_work:
+            raise TooLarge(f"best-view work of {n_orient} orientations × {len(stored.landmarks)} landmarks = {work} "
+                           f"is over the limit of {self.settings.max_view_work} (LIDIA_MAX_VIEW_WORK)")  # fmt: skip
+
+    def check_plan_work(self, stored: StoredMap, request) -> None:
+        """Refuse (TooLarge) a plan whose iterations × cost of a node is over ``max_plan_work``.
+
+        A node costs one score of a pose (its landmarks), × the planner's 200 directions × the camera's default rolls
+        when every node takes its best view, × 5 with a quality floor (the edge's samples are scored too).
+        """
+        from lidia_core.viewpoint import default_rolls
+
+        node = len(stored.landmarks)
+        if request.mode == "box" and request.orientation == "best_view":
+            node *= 200 * int(default_rolls(stored.camera).size)
+        if request.quality_floor is not None:
+            node *= 5
+        work = request.iterations * node
+        if work > self.settings.max_plan_work:
+            raise TooLarge(f"plan work of {request.iterations} iterations × {node} per node = {work} is over the "
+                           f"limit of {self.settings.max_plan_work} (LIDIA_MAX_PLAN_WORK)")  # fmt: skip
+
+    def _heal_store(self) -> dict | None:
+        """Finish or undo what crashed writers left in the store (see :meth:`MapStore.heal`)."""
+        try:
+            done = self.store.heal()
+        except OSError as exc:  # an unreadable store shows in /readyz; starting is still possible
+            log.warning("could not heal the store at %s: %s", self.settings.store, exc)
+            return None
+        if done["journals"] or done["removed"]:
+            log.warning("store healed at start: %d journals replayed, %d leftover folders removed",
+                        done["journals"], done["removed"])  # fmt: skip
+        return done
 
     # ------------------------------------------------------------------------------------------------------------
     def _demo_map(self) -> StoredMap:
@@ -151,7 +224,10 @@ class Engine:
         try:
             st = os.stat(path)
         except FileNotFoundError:
-            raise MapNotFound(f"no map named {map_id!r}") from None
+            # A replace by another process that died between its two renames (a shared store): replay its journal.
+            if not self.store.recover(map_id) or not path.exists():
+                raise MapNotFound(f"no map named {map_id!r}") from None
+            st = os.stat(path)
         key = f"map:{map_id}:{st.st_ino}:{st.st_mtime_ns}"
 
         def build():
@@ -198,20 +274,46 @@ class Engine:
         return self.store.manifest(map_id)
 
     # ------------------------------------------------------------------------------------------------------------
-    def score(self, map_id: str, request: QualityRequest) -> QualityResponse:
+    def score(self, map_id: str, request: QualityRequest, gone: Callable[[], bool] | None = None) -> QualityResponse:
         if len(request.poses) > self.settings.max_poses:
             raise TooLarge(f"{len(request.poses)} poses in one request; the limit is {self.settings.max_poses}")
         stored = self.get_map(map_id)
-        response = handlers.score_request(stored, request, self.light_masks(stored))
+        self.check_score_work(stored, len(request.poses))
+        n_landmarks = max(1, len(stored.landmarks))
+        per_chunk = max(1, SCORE_CHUNK_PAIRS // n_landmarks)
+        with self.heavy("quality", gone) as stop:
+            if len(request.poses) <= per_chunk:
+                response = handlers.score_request(stored, request, self.light_masks(stored))
+            else:  # in chunks of poses, with the deadline and the client checked between them
+                parts = []
+                for a in range(0, len(request.poses), per_chunk):
+                    stop()
+                    chunk = request.model_copy(update={"poses": request.poses[a : a + per_chunk]})
+                    parts.append(handlers.score_request(stored, chunk, self.light_masks(stored)))
+                response = parts[0].model_copy(update={"results": [r for p in parts for r in p.results]})
         self.poses.inc(len(request.poses))
         return response
 
-    def best_view(self, map_id: str, request: BestViewRequest) -> BestViewResponse:
-        stored = self.get_map(map_id)
-        return handlers.best_view_request(stored, request, self.light_masks(stored))
+    def check_score_work(self, stored: StoredMap, n_poses: int) -> None:
+        """Refuse (TooLarge) a batch whose poses × landmarks is over ``max_score_work``."""
+        work = n_poses * len(stored.landmarks)
+        if work > self.settings.max_score_work:
+            raise TooLarge(f"scoring {n_poses} poses × {len(stored.landmarks)} landmarks = {work} is over the "
+                           f"limit of {self.settings.max_score_work} (LIDIA_MAX_SCORE_WORK)")  # fmt: skip
 
-    def plan(self, map_id: str, request):
-        return handlers.plan_request(self.get_map(map_id), request)
+    def best_view(
+        self, map_id: str, request: BestViewRequest, gone: Callable[[], bool] | None = None
+    ) -> BestViewResponse:
+        stored = self.get_map(map_id)
+        self.check_best_view_work(stored, request)
+        with self.heavy("best_view", gone) as stop:
+            return handlers.best_view_request(stored, request, self.light_masks(stored), stop=stop)
+
+    def plan(self, map_id: str, request, gone: Callable[[], bool] | None = None):
+        stored = self.get_map(map_id)
+        self.check_plan_work(stored, request)
+        with self.heavy("plan", gone) as stop:
+            return handlers.plan_request(stored, request, stop=stop)
 
     def save_map(self, name: str, bundle, replace: bool = False) -> dict:
         if name == "demo":

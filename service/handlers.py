@@ -104,7 +104,7 @@ def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskP
 
 
 def best_view_request(
-    stored: StoredMap, request: BestViewRequest, light_masks: MaskProvider = None
+    stored: StoredMap, request: BestViewRequest, light_masks: MaskProvider = None, stop: Callable | None = None
 ) -> BestViewResponse:
     """The best orientation at the request's position under each predictor."""
     p = request.position
@@ -114,7 +114,7 @@ def best_view_request(
         n_directions=request.n_directions, rolls=rolls, metric=request.metric,
         perturbation=request.perturbation, light_masks=light_masks,
         normals=stored.normals if stored.scene is not None else None, lighting=request.lighting,
-        visibility=request.visibility,
+        visibility=request.visibility, stop=stop,
     )  # fmt: skip
     best = {
         name: ViewChoiceOut(
@@ -173,7 +173,7 @@ def resolve_plan_request(stored: StoredMap, request: PlanRequest) -> PlanRequest
     return request.model_copy(update=update)
 
 
-def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
+def plan_request(stored: StoredMap, request: PlanRequest, stop: Callable | None = None) -> PlanResponse:
     """Plan a path on a map under the request's lights (defaults filled by :func:`resolve_plan_request`)."""
     from lidia_core.planning import plan_in_box, plan_on_sphere
 
@@ -183,7 +183,7 @@ def plan_request(stored: StoredMap, request: PlanRequest) -> PlanResponse:
               "epsilon": request.epsilon, "seed": request.seed,
               "normals": stored.normals if stored.scene is not None else None,
               "perturbation": request.perturbation, "lighting": request.lighting,
-              "visibility": request.visibility}  # fmt: skip
+              "visibility": request.visibility, "stop": stop}  # fmt: skip
     args = (stored.landmarks, stored.scene, stored.camera, lights)
     if request.mode == "sphere":
         result = plan_on_sphere(*args, _xyz(request.sphere.center), request.sphere.radius, _xyz(request.start),

@@ -3,9 +3,7 @@ in the threadpool, never on the event loop."""
 
 from __future__ import annotations
 
-import hmac
 import shutil
-import tempfile
 import time
 import zipfile
 from pathlib import Path, PurePosixPath
@@ -16,12 +14,14 @@ from fastapi import Path as PathParam
 from fastapi.responses import PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from lidia_core import InvalidInput
-from lidia_core.errors import MapExists, TooLarge
+from lidia_core import InvalidInput, LidiaError
+from lidia_core.errors import Cancelled, DeadlineExceeded, MapExists, TooLarge
 from lidia_core.ingest import MESH_SUFFIXES, POINT_SUFFIXES, IngestOptions, ingest_colmap, ingest_points
 from lidia_core.ingest import camera_from_dict as _camera_from_dict
+from lidia_core.jsonio import loads
 from lidia_core.landmarks import SIGMA_MIN
 from lidia_core.store import check_name
+from lidia_service.auth import token_matches
 from lidia_service.engine import Engine
 from lidia_service.errors import ServiceUnavailable, Unauthorized
 from lidia_service.schemas import (
@@ -57,6 +57,12 @@ PROBLEMS = {
     422: _problem("invalid input (urn:lidia:problem:invalid-input); field names the culprit"),
     500: _problem("internal error or a corrupted stored map (urn:lidia:problem:map-corrupt)"),
 }
+#: What a heavy operation may also answer.
+HEAVY_PROBLEMS = {
+    415: _problem("a body that is not application/json (urn:lidia:problem:unsupported-media-type)"),
+    503: _problem("every slot for heavy operations is taken, with Retry-After (urn:lidia:problem:busy)"),
+    504: _problem("the operation ran past LIDIA_OPERATION_TIMEOUT_S (urn:lidia:problem:deadline-exceeded)"),
+}
 WRITE_PROBLEMS = {
     401: _problem("missing or wrong bearer token (urn:lidia:problem:unauthorized)"),
     409: _problem("map name taken (urn:lidia:problem:map-exists)"),
@@ -78,12 +84,16 @@ EngineDep = Annotated[Engine, Depends(get_engine)]
 def require_token(request: Request, engine: EngineDep) -> None:
     """Creating and deleting maps needs ``Authorization: Bearer <LIDIA_API_TOKEN>`` when a token is set."""
     token = engine.settings.api_token
-    if not token:
+    if token is None:
         return
-    header = request.headers.get("authorization", "")
-    scheme, _, given = header.partition(" ")
-    if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.encode()):
+    if not token_matches(token, request.headers.get("authorization")):
         raise Unauthorized("this operation needs a valid bearer token")
+
+
+def _gone(request: Request):
+    """``is_set`` of the event the ClientWatch middleware sets when the client goes away (None without it)."""
+    event = getattr(request.state, "client_gone", None)
+    return event.is_set if event is not None else None
 
 
 def _timed(engine: Engine, operation: str, work):
@@ -92,6 +102,9 @@ def _timed(engine: Engine, operation: str, work):
         result = work()
         outcome = "ok"
         return result
+    except Cancelled as exc:
+        outcome = "deadline" if isinstance(exc, DeadlineExceeded) else "cancelled"
+        raise
     finally:
         engine.observe(operation, "rest", time.perf_counter() - start, outcome)
 
@@ -200,6 +213,7 @@ def _extract_colmap_zip(archive: Path, directory: Path, limit: int) -> Path:
 )
 def create_map(
     engine: EngineDep,
+    http: Request,
     name: Annotated[str, Form(description="map name, [a-z0-9][a-z0-9_-]{0,63}", pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")],
     landmarks: Annotated[UploadFile, File(description="landmarks: .ply/.npy/.csv, or .zip of a COLMAP model")],
     mesh: Annotated[UploadFile | None, File(description="scene mesh: PLY, OBJ, STL, GLB/glTF, OFF")] = None,
@@ -226,71 +240,109 @@ def create_map(
         raise MapExists(f"a map named {name!r} already exists (set replace to overwrite it)")
     limit = engine.settings.max_upload_bytes
 
+    settings = engine.settings
+
     def work():
-        import json
-
-        from lidia_core.ingest import similarity_from_text
-
-        options = IngestOptions(
-            scale=scale, sigma=sigma, min_track_length=min_track_length, max_file_bytes=limit, consistency_delta=delta,
-            transform=similarity_from_text(transform) if transform is not None else None,
-            max_reprojection_error=max_reprojection_error if max_reprojection_error is not None else float("inf"),
-        )  # fmt: skip
         cam = None
         if camera is not None:
+            cam = _camera_from_dict(loads(camera, "camera"))
+        with engine.heavy("create_map", _gone(http), settings.ingest_timeout_s) as stop, \
+                engine.store.upload_folder() as directory:  # fmt: skip
+            from lidia_core.ingest import similarity_from_text
+
+            options = IngestOptions(
+                scale=scale, sigma=sigma, min_track_length=min_track_length, max_file_bytes=limit,
+                max_landmarks=settings.max_landmarks, max_faces=settings.max_faces, stop=stop,
+                consistency_delta=delta, transform=similarity_from_text(transform) if transform is not None else None,
+                max_reprojection_error=max_reprojection_error if max_reprojection_error is not None else float("inf"),
+            )  # fmt: skip
+            # What the client called its files: the only names error messages and the manifest show.
+            names = {str(directory): "upload"}
             try:
-                cam = _camera_from_dict(json.loads(camera))
-            except ValueError as exc:
-                if isinstance(exc, InvalidInput):
-                    raise
-                raise InvalidInput("camera", f"not valid JSON ({exc})") from None
-        with tempfile.TemporaryDirectory(prefix="lidia-upload-") as tmp:
-            directory = Path(tmp)
-            source = _save_upload(landmarks, directory, "landmarks", POINT_SUFFIXES + (".zip",), limit)
-            mesh_path = _save_upload(mesh, directory, "mesh", MESH_SUFFIXES, limit) if mesh is not None else None
-            if source.suffix == ".zip":
-                model = _extract_colmap_zip(source, directory, limit)
-                bundle = ingest_colmap(model, mesh_path=mesh_path, camera=cam, camera_id=camera_id, options=options)
-            else:
-                if cam is None:
-                    raise InvalidInput("camera", "a point file needs a camera JSON")
-                bundle = ingest_points(source, camera=cam, mesh_path=mesh_path, options=options)
+                source = _save_upload(landmarks, directory, "landmarks", POINT_SUFFIXES + (".zip",), limit)
+                names[str(source)] = _client_name(landmarks, source)
+                mesh_path = None
+                if mesh is not None:
+                    mesh_path = _save_upload(mesh, directory, "mesh", MESH_SUFFIXES, limit)
+                    names[str(mesh_path)] = _client_name(mesh, mesh_path)
+                if source.suffix == ".zip":
+                    model = _extract_colmap_zip(source, directory, limit)
+                    names[str(model)] = names[str(source)]
+                    bundle = ingest_colmap(model, mesh_path=mesh_path, camera=cam, camera_id=camera_id,
+                                           options=options)  # fmt: skip
+                else:
+                    if cam is None:
+                        raise InvalidInput("camera", "a point file needs a camera JSON")
+                    bundle = ingest_points(source, camera=cam, mesh_path=mesh_path, options=options)
+            except LidiaError as exc:
+                raise _without_paths(exc, names) from None
+            for key in ("landmarks", "mesh"):
+                entry = bundle.info.get("sources", {}).get(key)
+                if isinstance(entry, dict) and "path" in entry:
+                    entry["path"] = _hide_paths(entry["path"], names)
             return engine.save_map(name, bundle, replace=replace)
 
     return _timed(engine, "create_map", work)
 
 
+def _client_name(upload: UploadFile, saved: Path) -> str:
+    """The client's file name (its last component, at most 200 characters), else the saved file's name."""
+    name = PurePosixPath((upload.filename or "").replace("\\", "/")).name[:200]
+    return name or saved.name
+
+
+def _hide_paths(text: str, names: dict[str, str]) -> str:
+    """``text`` with the server's upload paths replaced by the client's names (longest path first)."""
+    for path in sorted(names, key=len, reverse=True):
+        text = text.replace(path, names[path])
+    return text
+
+
+def _without_paths(exc: LidiaError, names: dict[str, str]) -> LidiaError:
+    """The same error with the server's upload paths replaced in its field and message."""
+    if isinstance(exc, InvalidInput):
+        message = str(exc)[len(exc.field) + 2 :]
+        return InvalidInput(_hide_paths(exc.field, names), _hide_paths(message, names))
+    try:
+        return type(exc)(_hide_paths(str(exc), names))
+    except TypeError:  # pragma: no cover - every LidiaError takes its message
+        return exc
+
+
 @router.post(
     "/v1/maps/{map_id}/quality",
     operation_id="score_poses",
+    responses=HEAVY_PROBLEMS,
     tags=["quality"],
     response_model=QualityResponse,
     summary="Predict the localization quality of a batch of poses (LIDIA and FIF)",
     description=POSE_CONVENTIONS,
 )
-def score_poses(map_id: MapId, request: QualityRequest, engine: EngineDep) -> Response:
-    return _json_response(_timed(engine, "quality", lambda: engine.score(map_id, request)))
+def score_poses(map_id: MapId, request: QualityRequest, engine: EngineDep, http: Request) -> Response:
+    return _json_response(_timed(engine, "quality", lambda: engine.score(map_id, request, _gone(http))))
 
 
 @router.post(
     "/v1/maps/{map_id}/best-view",
     operation_id="best_view",
+    responses=HEAVY_PROBLEMS,
     tags=["quality"],
     response_model=BestViewResponse,
     summary="The best viewing direction from a position under LIDIA and under FIF",
     description=POSE_CONVENTIONS,
 )
-def best_view(map_id: MapId, request: BestViewRequest, engine: EngineDep) -> Response:
-    return _json_response(_timed(engine, "best_view", lambda: engine.best_view(map_id, request)))
+def best_view(map_id: MapId, request: BestViewRequest, engine: EngineDep, http: Request) -> Response:
+    return _json_response(_timed(engine, "best_view", lambda: engine.best_view(map_id, request, _gone(http))))
 
 
 @router.post(
     "/v1/maps/{map_id}/plan",
     operation_id="plan_path",
+    responses=HEAVY_PROBLEMS,
     tags=["planning"],
     response_model=PlanResponse,
     summary="Plan a path with RRT* that keeps the camera localizable (cost eq. 31), under LIDIA or FIF",
     description=POSE_CONVENTIONS + " step_deg applies to the sphere mode, step_m to the box mode.",
 )
-def plan_path(map_id: MapId, request: PlanRequest, engine: EngineDep) -> Response:
-    return _json_response(_timed(engine, "plan", lambda: engine.plan(map_id, request)))
+def plan_path(map_id: MapId, request: PlanRequest, engine: EngineDep, http: Request) -> Response:
+    return _json_response(_timed(engine, "plan", lambda: engine.plan(map_id, request, _gone(http))))

@@ -23,10 +23,11 @@ Lights
 
 from __future__ import annotations
 
+import contextvars
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from lidia_core import InvalidInput, Spotlight, Sun
 from lidia_core.geometry import (
@@ -43,6 +44,17 @@ MAX_COORDINATE = 1e9
 Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE, allow_inf_nan=False)]
 Unit = Annotated[float, Field(ge=-2.0, le=2.0, allow_inf_nan=False)]
 Vec3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+
+
+def _integral_float(value):
+    """JSON Schema's integers include 65536.0: take a float with no fractional part as the integer it is."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 2**63:
+        return int(value)
+    return value
+
+
+#: An integer field that also takes a float with no fractional part (65536.0), as JSON Schema's "integer" does.
+Integer = Annotated[int, BeforeValidator(_integral_float)]
 
 #: Rotation taking optical-frame vectors into the ROS camera_link (body) frame: optical z = body x, etc.
 R_BODY_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -149,6 +161,43 @@ class LightsFile(Strict):
     lights: list[LightSpec]
 
 
+#: The most poses a request may hold, set by the service around the validation of a request (None: no limit).
+#: Checked on the raw list before any pose is validated, so an over-long batch costs no model building.
+POSE_LIMIT: contextvars.ContextVar[int | None] = contextvars.ContextVar("lidia_pose_limit", default=None)
+
+
+class PoseKeyCounter:
+    """A lower bound of the poses in a JSON body, counted on its raw bytes as they arrive, before any parsing.
+
+    Every pose has exactly one of the keys ``"orientation"``, ``"q_cw"`` or ``"T_cw"``, and no light has any of
+    them, so their count is the pose count of a well-formed request (a key written with escapes is missed: the
+    exact count, on the parsed list, still follows in :func:`check_pose_count`).
+    """
+
+    KEYS = (b'"orientation"', b'"q_cw"', b'"T_cw"')
+
+    def __init__(self):
+        self.count = 0
+        self._tail = b""
+
+    def feed(self, chunk: bytes) -> int:
+        joined = self._tail + chunk
+        # Keys wholly inside the carried tail were counted with the previous chunk.
+        self.count += sum(joined.count(key) - self._tail.count(key) for key in self.KEYS)
+        self._tail = joined[-12:]  # one byte shorter than the longest key: a key split by a chunk is found
+        return self.count
+
+
+def check_pose_count(poses):
+    """Refuse (BatchOverLimit, a 413) a raw ``poses`` list longer than :data:`POSE_LIMIT`."""
+    from lidia_service.errors import BatchOverLimit
+
+    limit = POSE_LIMIT.get()
+    if limit is not None and isinstance(poses, list) and len(poses) > limit:
+        raise BatchOverLimit(f"{len(poses)} poses in one request; the limit is {limit}")
+    return poses
+
+
 class QualityRequest(Strict):
     """Score a batch of poses under the given lights."""
 
@@ -163,6 +212,8 @@ class QualityRequest(Strict):
         default="exact",
         description="exact: one occlusion ray per landmark in view; fast: landmarks culled in bulk first (see README)",
     )
+
+    _pose_count = field_validator("poses", mode="before")(check_pose_count)
 
 
 class PoseQuality(BaseModel):
@@ -340,7 +391,7 @@ class BestViewRequest(Strict):
 
     position: Point = Field(description="camera position in the map frame, metres")
     lights: list[LightSpec] = []
-    n_directions: Annotated[int, Field(ge=1, le=200_000)] = 1000
+    n_directions: Annotated[Integer, Field(ge=1, le=200_000)] = 1000
     rolls_deg: (
         Annotated[
             list[Annotated[float, Field(ge=-360.0, le=360.0, allow_inf_nan=False)]], Field(min_length=1, max_length=36)
@@ -436,14 +487,14 @@ class PlanRequest(Strict):
     )
     robot_radius: Annotated[float, Field(ge=0.0, le=1e6, allow_inf_nan=False)] = 0.0
     quality_floor: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] | None = None
-    iterations: Annotated[int, Field(ge=1, le=20_000)] = 500
+    iterations: Annotated[Integer, Field(ge=1, le=20_000)] = 500
     step_deg: Annotated[float, Field(gt=0.0, le=180.0, allow_inf_nan=False)] = 8.6
     step_m: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1.0
     epsilon: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 1e-3
     metric: Metric = "trace"
     perturbation: Perturbation = Field(default="camera", description=PERTURBATION_HELP)
     lighting: Lighting = Field(default="side", description=LIGHTING_HELP)
-    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
+    seed: Annotated[Integer, Field(ge=0, le=2**31 - 1)] = 0
     visibility: Visibility = Field(
         default="exact",
         description="exact: one occlusion ray per landmark in view; fast: landmarks culled in bulk first (see README)",
