@@ -15,5 +15,9 @@ def loads(raw: str | bytes, source: str):
         return json.loads(text)
     except RecursionError:
         raise InvalidInput(source, "JSON nested too deeply") from None
-    except (UnicodeDecodeError, ValueError) as exc:
+    except json.JSONDecodeError as exc:  # where it breaks: source:line:column
+        raise InvalidInput(f"{source}:{exc.lineno}:{exc.colno}", f"not valid JSON ({exc.msg})") from None
+    except UnicodeDecodeError:
+        raise InvalidInput(source, "not valid JSON (not UTF-8 text)") from None
+    except ValueError as exc:
         raise InvalidInput(source, f"not valid JSON ({exc})") from None

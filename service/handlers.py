@@ -200,14 +200,5 @@ def plan_request(stored: StoredMap, request: PlanRequest, stop: Callable | None 
         cost=_finite_or_none(result.cost), length_m=_finite_or_none(result.length), tree_size=result.tree_size,
         iterations=result.iterations, seconds=round(result.seconds, 4), nodes=nodes,
         warnings=light_warnings(request.lights),
-        reason=None if result.found else (result.reason or no_path_reason(request, result)),
+        reason=None if result.found else result.reason,
     )  # fmt: skip
-
-
-def no_path_reason(request: PlanRequest, result) -> str:
-    """Why RRT* returned no path (start and goal in collision are refused before planning, as invalid input)."""
-    if request.mode == "box" and request.quality_floor is not None:
-        return (f"no path within {result.iterations} iterations whose every pose meets the quality floor "
-                f"{request.quality_floor:g} (lower the floor, add light or raise the iterations)")  # fmt: skip
-    return (f"the tree ({result.tree_size} nodes) did not reach the goal within {result.iterations} iterations "
-            "(raise the iterations or the step)")  # fmt: skip

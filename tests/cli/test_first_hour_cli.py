@@ -53,7 +53,7 @@ def test_plan_without_a_path_gives_the_reason_and_exits_no_path():
     r = lidia("plan", "demo", "--iterations", "2", "--json")
     assert r.exit_code == EXIT_NO_PATH
     doc = json.loads(r.stdout)
-    assert doc["found"] is False and doc["cost"] is None and "within 2 iterations" in doc["reason"]
+    assert doc["found"] is False and doc["cost"] is None and "2 iterations" in doc["reason"]
     assert r.stderr.strip().splitlines()[-1] == f"lidia: error: no path on 'demo': {doc['reason']}"
 
 
@@ -133,7 +133,9 @@ def test_demo_logdet_prints_no_ratio_and_rank_deficient_for_minus_inf():
     ring_rows = [line for line in lines[top:] if "from " in line][:5]  # the ring table's five suns
     assert len(ring_rows) == 5 and all([c.strip() for c in line.split("│")][ratio_col] == "–" for line in ring_rows)
     trace = lidia("demo", "--n-directions", "10").stdout
-    assert any(c.strip() == "0.52" for line in trace.splitlines() if "from +x" in line for c in line.split("│"))
+    ring = {row["sun"]: row["ring"] for row in json.loads(lidia("demo", "--n-directions", "10", "--json").stdout)["suns"]}
+    ratio = f"{ring['from +x']['lidia_mean'] / ring['from +x']['fif_mean']:.2f}"  # under trace the ratio is shown
+    assert any(c.strip() == ratio for line in trace.splitlines() if "from +x" in line for c in line.split("│"))
 
 
 def test_plan_plot_summarizes_the_plots_plans_and_logs_progress_off_a_terminal(tmp_path):

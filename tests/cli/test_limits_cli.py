@@ -22,7 +22,9 @@ def lidia(*args, env=None):
 
 def one_line_error(result, code: int, *words: str) -> None:
     assert result.exit_code == code, result.output
-    assert result.stderr.startswith("lidia: error: ") and result.stderr.strip().count("\n") == 0, result.stderr
+    # Progress lines of the stages started may come first (stderr is not a terminal); the error is one line.
+    errors = [line for line in result.stderr.splitlines() if not line.startswith("lidia: ingest:")]
+    assert len(errors) == 1 and errors[0].startswith("lidia: error: "), result.stderr
     assert "Traceback" not in result.output
     for word in words:
         assert word in result.stderr

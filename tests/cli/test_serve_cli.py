@@ -95,5 +95,7 @@ def test_serve_prints_its_rest_address_and_the_zenoh_endpoint_it_really_listens_
 
 @pytest.mark.parametrize("host", ["203.0.113.7", "no-such-host.invalid"])
 def test_serve_on_an_address_not_of_this_machine_exits_address(tmp_path, host):
-    r = _fails(tmp_path, "--host", host, "--port", "0", "--no-zenoh")
+    # With a token: a host beyond loopback is allowed, and this one is not of this machine.
+    r = subprocess.run([*LIDIA, "serve", "--host", host, "--port", "0", "--no-zenoh"], capture_output=True, text=True,
+                       timeout=60, env={**_env(tmp_path), "LIDIA_API_TOKEN": "a-token-for-this-test"})  # fmt: skip
     assert r.returncode == EXIT_ADDRESS and host in _one_line_before_serving(r)

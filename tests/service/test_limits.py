@@ -321,7 +321,10 @@ def test_scoring_in_chunks_of_poses_equals_the_core_and_its_work_is_bounded(http
     demo = demo_scene()
     from lidia_core import Sun
 
-    expected = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(request["lights"][0]["direction"])])
+    from lidia_core.demo import demo_map
+
+    expected = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(request["lights"][0]["direction"])],
+                     normals=demo_map().normals)  # the service scores with the map's normals  # fmt: skip
     np.testing.assert_allclose([r["lidia"] for r in body["results"]], expected.lidia, rtol=1e-12)
     assert [r["n_fov"] for r in body["results"]] == expected.n_fov.tolist()
     monkeypatch.setattr(limited.engine.settings, "max_score_work", 3000 * 39)
