@@ -70,6 +70,8 @@ def test_best_view_quality_is_score_of_its_pose_bit_for_bit(name):
     checked = 0
     for trial in range(8):
         position = lo - 0.5 * span + rng.random(3) * 2.0 * span  # around the mesh, some close to its surface
+        while scene.inside_closed(position[None])[0]:  # refused there (tests/core/test_inside_mesh.py)
+            position = lo - 0.5 * span + rng.random(3) * 2.0 * span
         lights = LIGHTS[trial % len(LIGHTS)]
         metric = ("trace", "logdet")[trial % 2]
         use_normals = normals if trial % 3 else None
