@@ -320,7 +320,6 @@ def test_scoring_in_chunks_of_poses_equals_the_core_and_its_work_is_bounded(http
     body = http.post("/v1/maps/demo/quality", json=request).json()
     demo = demo_scene()
     from lidia_core import Sun
-
     from lidia_core.demo import demo_map
 
     expected = score(demo.landmarks, demo.scene, demo.camera, T, [Sun(request["lights"][0]["direction"])],
