@@ -407,11 +407,12 @@ _NO_CURVE = frozen(np.zeros(4))
 _NO_FIMS = np.zeros((3, 0, 6, 6))
 
 
-def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int) -> list[dict]:
-    """:func:`_fused_task` for every chunk of ``plan``, on the calling thread and ``workers − 1`` pool threads,
-    each taking the next chunk not yet taken; results in plan order."""
+def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int, task: Callable | None = None) -> list[dict]:
+    """:func:`_fused_task` (or ``task``, called alike) for every chunk of ``plan``, on the calling thread and
+    ``workers − 1`` pool threads, each taking the next chunk not yet taken; results in plan order."""
+    run = task or _fused_task
     if len(plan) == 1 or workers == 1:
-        return [_fused_task(job, T[a:b], l0, l1) for a, b, l0, l1 in plan]
+        return [run(job, T[a:b], l0, l1) for a, b, l0, l1 in plan]
     results: list[dict | None] = [None] * len(plan)
     taken = itertools.count()  # next() on it is atomic under the GIL
     failed = []  # set by the first chunk that raises: the others stop taking work
@@ -422,7 +423,7 @@ def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int) -> list[dict
                 return
             a, b, l0, l1 = plan[i]
             try:
-                results[i] = _fused_task(job, T[a:b], l0, l1)
+                results[i] = run(job, T[a:b], l0, l1)
             except BaseException:
                 failed.append(i)
                 raise
@@ -555,6 +556,52 @@ def score(
     perturbation = check_perturbation(perturbation)
     if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
         raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
+    job, order = _score_job(landmarks, scene, camera, lights, metric, perturbation, include_landmark_ids,
+                            light_masks, normals, graded)  # fmt: skip
+    B = T.shape[0]
+    parts = []  # (pose a, pose b, the chunk's results), in chunk order
+    if job.fused:
+        # Every stage of a chunk is compiled code or Embree, none holds the interpreter: this thread and the pool's
+        # other threads take chunks in turn, start to end. Results are added in chunk order, so they do not depend
+        # on timing.
+        workers = worker_count()
+        plan = _chunk_plan(B, len(landmarks), chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
+        results = _run_chunks(job, T, plan, workers)
+        parts = [(a, b, part) for (a, b, *_), part in zip(plan, results)]
+    else:
+        # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares
+        # the next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has
+        # rays to cast while this thread works. NumPy work stays on one thread (no contention for the
+        # interpreter).
+        in_flight = deque()
+
+        def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
+            parts.append((a, b, _score_chunk(job, T_chunk, prepared)))
+
+        for a, b, l0, l1 in _chunk_plan(B, len(landmarks), chunk_pairs):
+            in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
+            if len(in_flight) > PIPELINE_DEPTH:
+                finish(*in_flight.popleft())
+        while in_flight:
+            finish(*in_flight.popleft())
+
+    return _score_result(landmarks, T, job, order, parts)
+
+
+def _score_job(
+    landmarks: LandmarkMap,
+    scene: Scene | None,
+    camera: Camera,
+    lights: tuple[Light, ...],
+    metric: str,
+    perturbation: str,
+    include_landmark_ids: bool,
+    light_masks: MaskProvider | None,
+    normals: np.ndarray | None,
+    graded: GradedParams | None,
+) -> tuple[_Job, np.ndarray | None]:
+    """What :func:`score` computes once per call from its (checked) inputs: the job every chunk reads, and the
+    spatial order of the map (None when the map is already ordered)."""
     world_lights = tuple(light for light in lights if light.frame == "world")
     normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
     mounted = tuple(light for light in lights if light.frame == "camera")
@@ -601,33 +648,15 @@ def score(
         detect_curve=detect_coefficients(graded) if normals is not None else _NO_CURVE,
         view_curve=view_coefficients(graded) if normals is not None else _NO_CURVE,
     )
-    B = T.shape[0]
-    parts = []  # (pose a, pose b, the chunk's results), in chunk order
-    if job.fused:
-        # Every stage of a chunk is compiled code or Embree, none holds the interpreter: this thread and the pool's
-        # other threads take chunks in turn, start to end. Results are added in chunk order, so they do not depend
-        # on timing.
-        workers = worker_count()
-        plan = _chunk_plan(B, len(landmarks), chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
-        results = _run_chunks(job, T, plan, workers)
-        parts = [(a, b, part) for (a, b, *_), part in zip(plan, results)]
-    else:
-        # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares
-        # the next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has
-        # rays to cast while this thread works. NumPy work stays on one thread (no contention for the
-        # interpreter).
-        in_flight = deque()
+    return job, order
 
-        def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
-            parts.append((a, b, _score_chunk(job, T_chunk, prepared)))
 
-        for a, b, l0, l1 in _chunk_plan(B, len(landmarks), chunk_pairs):
-            in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
-            if len(in_flight) > PIPELINE_DEPTH:
-                finish(*in_flight.popleft())
-        while in_flight:
-            finish(*in_flight.popleft())
-
+def _score_result(
+    landmarks: LandmarkMap, T: np.ndarray, job: _Job, order: np.ndarray | None, parts: list
+) -> ScoreResult:
+    """The :class:`ScoreResult` of :func:`score` from its chunks' results ``(pose a, pose b, sums)``, in chunk order."""
+    B, metric, perturbation, scene = T.shape[0], job.metric, job.perturbation, job.scene
+    include_landmark_ids = job.include_ids
     keys = ("fif", "lidia", "graded", "n_fov", "n_geo", "n_lidia")
     if len(parts) == 1:  # one chunk holds every pose and landmark: its sums are the results
         sums = parts[0][2]
@@ -660,6 +689,90 @@ def score(
         occlusion_modelled=scene is not None,
         n_rays=int(n_rays),
     )
+
+
+def score_light_sets(
+    landmarks: LandmarkMap,
+    scene: Scene | None,
+    camera: Camera,
+    T_cw,
+    light_sets: Sequence[Sequence[Light]],
+    *,
+    metric: str = "trace",
+    perturbation: str = "world",
+    light_masks: MaskProvider | None = None,
+    chunk_pairs: int = CHUNK_PAIRS,
+    normals: np.ndarray | None = None,
+    graded: GradedParams | None = None,
+) -> list[ScoreResult]:
+    """:func:`score` of the same poses under each of several light sets, sharing the camera's visibility.
+
+    P_FoV and P_geo do not depend on the light: each chunk's field-of-view pairs are found and their occlusion
+    rays cast once, and every light set's P_LIDIA, graded weights and sums are evaluated on them. Each result
+    equals ``score(landmarks, scene, camera, T_cw, light_sets[k], ...)`` bit for bit: the same chunks, the same
+    kernels, the same order of sums (sets whose camera-mounted lights take the NumPy path share their rays
+    among themselves, on that path's chunks). ``n_rays`` of each result counts the rays :func:`score` would
+    cast for that set; the occlusion rays among them were cast once for all sets.
+
+    T_cw       : (B, 4, 4) or (4, 4) float64 world-to-camera poses
+    light_sets : K sequences of Suns and Spotlights; other arguments as for :func:`score` (no landmark ids)
+    returns    : K :class:`ScoreResult`, in the order of ``light_sets``
+    """
+    if not isinstance(landmarks, LandmarkMap):
+        raise InvalidInput("landmarks", "expected a LandmarkMap")
+    if scene is not None and not isinstance(scene, Scene):
+        raise InvalidInput("scene", "expected a Scene or None")
+    if not isinstance(camera, Camera):
+        raise InvalidInput("camera", "expected a Camera")
+    T = validate_poses_T_cw(T_cw)
+    if isinstance(light_sets, (Sun, Spotlight)) or not isinstance(light_sets, Sequence):
+        raise InvalidInput("light_sets", "expected a sequence of light sets (sequences of Sun / Spotlight)")
+    sets = []
+    for k, lights in enumerate(light_sets):
+        try:
+            sets.append(check_lights(lights))
+        except InvalidInput as exc:
+            raise InvalidInput(f"light_sets[{k}].{exc.field}", str(exc).split(": ", 1)[1]) from None
+    metric = check_metric(metric)
+    perturbation = check_perturbation(perturbation)
+    if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
+        raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
+    made = [_score_job(landmarks, scene, camera, lights, metric, perturbation, False, light_masks, normals, graded)
+            for lights in sets]  # fmt: skip
+    jobs = [job for job, _ in made]
+    order = made[0][1] if made else None
+    B, n_landmarks = T.shape[0], len(landmarks)
+    parts: list[list] = [[] for _ in jobs]
+    fused = [k for k, job in enumerate(jobs) if job.fused]
+    other = [k for k, job in enumerate(jobs) if not job.fused]
+    if fused:
+        workers = worker_count()
+        plan = _chunk_plan(B, n_landmarks, chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
+        results = _run_chunks([jobs[k] for k in fused], T, plan, workers, task=_shared_fused_task)
+        for (a, b, *_), per_set in zip(plan, results):
+            for k, part in zip(fused, per_set):
+                parts[k].append((a, b, part))
+    if other:
+        in_flight = deque()
+
+        def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
+            for k in other:
+                parts[k].append((a, b, _score_chunk(jobs[k], T_chunk, prepared)))
+
+        for a, b, l0, l1 in _chunk_plan(B, n_landmarks, chunk_pairs):
+            in_flight.append((a, b, T[a:b], _prepare_chunk(jobs[other[0]], T[a:b], l0, l1)))
+            if len(in_flight) > PIPELINE_DEPTH:
+                finish(*in_flight.popleft())
+        while in_flight:
+            finish(*in_flight.popleft())
+    return [_score_result(landmarks, T, job, order, part) for job, part in zip(jobs, parts)]
+
+
+def _shared_fused_task(jobs: list[_Job], T_cw: np.ndarray, l0: int, l1: int) -> list[dict]:
+    """One chunk of the fused path for several light sets: its pairs and occlusion rays once (the rays do not
+    depend on the light), then each set's sums on them."""
+    prepared = _prepare_chunk(jobs[0], T_cw, l0, l1, here=True)
+    return [_score_chunk_fused(job, T_cw, prepared) for job in jobs]
 
 
 def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
