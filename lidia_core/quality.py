@@ -725,14 +725,7 @@ def score_light_sets(
     if not isinstance(camera, Camera):
         raise InvalidInput("camera", "expected a Camera")
     T = validate_poses_T_cw(T_cw)
-    if isinstance(light_sets, (Sun, Spotlight)) or not isinstance(light_sets, Sequence):
-        raise InvalidInput("light_sets", "expected a sequence of light sets (sequences of Sun / Spotlight)")
-    sets = []
-    for k, lights in enumerate(light_sets):
-        try:
-            sets.append(check_lights(lights))
-        except InvalidInput as exc:
-            raise InvalidInput(f"light_sets[{k}].{exc.field}", str(exc).split(": ", 1)[1]) from None
+    sets = check_light_sets(light_sets)
     metric = check_metric(metric)
     perturbation = check_perturbation(perturbation)
     if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
@@ -766,6 +759,19 @@ def score_light_sets(
         while in_flight:
             finish(*in_flight.popleft())
     return [_score_result(landmarks, T, job, order, part) for job, part in zip(jobs, parts)]
+
+
+def check_light_sets(light_sets) -> list[tuple[Light, ...]]:
+    """Validate a sequence of light sets (each a sequence of Suns and Spotlights); returns a list of tuples."""
+    if isinstance(light_sets, (Sun, Spotlight, str, bytes)) or not isinstance(light_sets, Sequence):
+        raise InvalidInput("light_sets", "expected a sequence of light sets (sequences of Sun / Spotlight)")
+    out = []
+    for k, lights in enumerate(light_sets):
+        try:
+            out.append(check_lights(lights))
+        except InvalidInput as exc:
+            raise InvalidInput(f"light_sets[{k}].{exc.field}", str(exc).split(": ", 1)[1]) from None
+    return out
 
 
 def _shared_fused_task(jobs: list[_Job], T_cw: np.ndarray, l0: int, l1: int) -> list[dict]:
