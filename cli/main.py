@@ -805,6 +805,58 @@ def eval_cmd(
     typer.echo(f"wrote {out / 'results.json'}, {out / 'table.md'} and the plots in {results['seconds']} s", err=True)
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# sweep
+# ----------------------------------------------------------------------------------------------------------------
+@app.command("sweep")
+@translate_errors
+def sweep_cmd(
+    name: Annotated[str, typer.Argument(help="Map name (or 'demo').")],
+    poses: Annotated[Path, typer.Option("--poses", help="Poses: the wire JSON, CSV or NPZ (as for score).")],
+    lights_series: Annotated[
+        Path, typer.Option("--lights-series", help='JSON array of light sets: [{"t": "...", "lights": [...]}, ...].')
+    ],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Rows to FILE (.parquet, .npz or .csv); else CSV on stdout.")
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            "--scheduler", envvar="LIDIA_DASK_SCHEDULER", help="Dask scheduler (tcp://HOST:8786); default: in-process."
+        ),
+    ] = None,
+    shared_store: Annotated[
+        bool,
+        typer.Option("--shared-store", help="The workers read the store at the same path: they load the map from it."),
+    ] = False,
+    store: StoreOption = None,
+    metric: Annotated[str | None, typer.Option(help="trace, logdet or min_eig.")] = None,
+    perturbation: Annotated[str | None, typer.Option(help="world (the paper's) or camera.")] = None,
+    camera_frame: Annotated[
+        str | None, typer.Option("--camera-frame", help="optical or body (CSV / NPZ poses).")
+    ] = None,
+    block_poses: Annotated[
+        int | None, typer.Option("--block-poses", min=1, help="Poses per task (default: ~1 s of work).")
+    ] = None,
+    connect_timeout: Annotated[
+        float, typer.Option("--connect-timeout", min=0.1, help="Seconds to wait for the scheduler.")
+    ] = 10.0,
+) -> None:
+    """Score every pose under every light set of a series, here or on a Dask cluster (pip install "lidia[cluster]").
+
+    Rows are pose-major (pose, t, light_set, lidia, fif, graded, n_fov, n_geo, n_lidia); a pose's occlusion rays
+    are cast once for all light sets. Exit code 8: the scheduler cannot be reached.
+    """
+    from lidia_cli.sweep import EXIT_CLUSTER_UNAVAILABLE, sweep_command
+    from lidia_cluster import ClusterUnavailable
+
+    try:
+        sweep_command(name, poses, lights_series, out, scheduler, shared_store, store, metric, perturbation,
+                      camera_frame, block_poses, connect_timeout, open_map, lambda s: _store(s).root)  # fmt: skip
+    except ClusterUnavailable as exc:
+        fail(str(exc), EXIT_CLUSTER_UNAVAILABLE)
+
+
 def main() -> None:
     """Console entry point."""
     app()

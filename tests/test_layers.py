@@ -10,6 +10,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN_IN_CORE = {"fastapi", "starlette", "pydantic", "pydantic_settings", "uvicorn", "zenoh", "typer", "click",
                      "rich", "lidia_service", "lidia_cli", "service", "cli"}  # fmt: skip
+FORBIDDEN_IN_CORE |= {"lidia_cluster", "dask", "distributed"}
+#: lidia_cluster consumes lidia_core (as cli/ and service/ do) and nothing of the outer layers.
+FORBIDDEN_IN_CLUSTER = FORBIDDEN_IN_CORE - {"lidia_cluster", "dask", "distributed"}
 
 
 def imported_roots(path: Path) -> set[str]:
@@ -32,3 +35,8 @@ def test_layer_check_sees_a_forbidden_import(tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text("import numpy\nfrom fastapi import FastAPI\n")
     assert imported_roots(bad) & FORBIDDEN_IN_CORE == {"fastapi"}
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "lidia_cluster").rglob("*.py")), ids=lambda p: p.name)
+def test_cluster_module_imports_only_the_core(path):
+    assert imported_roots(path) & FORBIDDEN_IN_CLUSTER == set()
