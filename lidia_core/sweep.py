@@ -37,10 +37,11 @@ TASK_SECONDS = 1.0
 #: light set) for one set's sums: measured on the demo map with 100 suns (two cores); only block sizes use them.
 VISIBILITY_SECONDS_PER_PAIR = 1.7e-7
 SETS_SECONDS_PER_PAIR = 2e-8
-#: Fewest poses in a block (unless the sweep has fewer): with at least two per core, each pose's sums stay in one
-#: chunk of :func:`~lidia_core.quality.score_light_sets` for maps up to ``CHUNK_PAIRS`` landmarks, so a block's
-#: rows do not depend on how the poses are cut into blocks.
-MIN_BLOCK_POSES = 64
+#: Fewest poses in a block (unless the sweep has fewer), even where that takes longer than TASK_SECONDS (maps of
+#: ~50k landmarks and more): with at least two poses per core of the machine that runs it, each pose's sums stay
+#: in one chunk of :func:`~lidia_core.quality.score_light_sets` for maps up to ``CHUNK_PAIRS`` landmarks, so a
+#: block's rows do not depend on how the poses are cut into blocks (up to 8 cores here; more with ``block_poses``).
+MIN_BLOCK_POSES = 16
 #: Most light sets in one block (their jobs and masks are held together).
 MAX_BLOCK_SETS = 128
 
