@@ -280,6 +280,71 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
 
 
 @_compiled()
+def accumulate_sets(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq_norms, world_perturbation,
+                    inv_sigma2, lit_sets, graded, normals, detect_sets, view_curve, full, sums, fims, n_geo,
+                    n_lidia):  # fmt: skip
+    """:func:`accumulate` for K light sets of world-fixed lights at once (no camera-mounted light), over the same
+    pairs: each pair's FIM (or its trace), viewing side and view weight are computed once, then each set adds
+    them where it lights the landmark, weighted by its own detectability. Per set, the additions are those
+    :func:`accumulate` makes, in the same order, so each set's sums are the same bits.
+
+    lit_sets    : (K, L) bool, ⋃ P_illum of each set's lights
+    detect_sets : (K, 2L) float64, each set's detectability per landmark and side (read when ``graded``)
+    sums        : (K, 3, B) float64 (traces) or fims : (K, 3, B, 6, 6) float64 (``full``), added to; FIF (row 0)
+                  is the same for every set and summed into set 0's only
+    n_geo       : (B,) int64, added to (the same for every set); n_lidia : (K, B) int64, added to
+    other arguments as for :func:`accumulate`
+    """
+    n_sets = lit_sets.shape[0]
+    F = np.empty((6, 6))
+    for k in range(n):
+        if use_occlusion and occluded[k]:
+            continue
+        b = pose_idx[k]
+        m = lm_idx[k]
+        x, y, z = points[m, 0], points[m, 1], points[m, 2]
+        vx, vy, vz = x - centers[b, 0], y - centers[b, 1], z - centers[b, 2]
+        d2 = vx * vx + vy * vy + vz * vz
+        info = 0.0
+        if full:
+            _pair_fim(F, vx, vy, vz, vx, vy, vz, d2, inv_sigma2)
+        elif world_perturbation:
+            pu = x * vx + y * vy + z * vz
+            info = ((pu * pu / d2 + sq_norms[m] + 2.0) / d2) * inv_sigma2
+        else:
+            info = (2.0 / d2 + 2.0) * inv_sigma2
+        side = 0
+        view = 0.0
+        if graded:
+            nv = normals[m, 0] * vx + normals[m, 1] * vy + normals[m, 2] * vz  # > 0: seen from behind
+            side = 1 if nv > 0.0 else 0
+            cos_view = abs(nv) / math.sqrt(d2)
+            view = _curve(min(max(cos_view, 0.0), 1.0), view_curve)
+        n_geo[b] += 1
+        for s in range(n_sets):
+            lit = lit_sets[s, m]
+            weight = detect_sets[s, 2 * m + side] * view if graded else 0.0
+            if lit:
+                n_lidia[s, b] += 1
+            if full:
+                for i in range(6):
+                    for j in range(6):
+                        if s == 0:
+                            fims[0, 0, b, i, j] += F[i, j]
+                        if lit:
+                            fims[s, 1, b, i, j] += F[i, j]
+                        if graded:
+                            fims[s, 2, b, i, j] += F[i, j] * weight
+            else:
+                if s == 0:
+                    sums[0, 0, b] += info
+                if lit:
+                    sums[s, 1, b] += info
+                if graded:
+                    sums[s, 2, b] += info * weight
+
+
+@_compiled()
 def first_bad_pose(T, tolerance):
     """The first pose whose last row is not ``[0, 0, 0, 1]`` (within 1e-9) or whose rotation block is not
     orthonormal with determinant +1 (``|R·Rᵀ − I|`` and ``|det R − 1|`` within ``tolerance``).

@@ -741,7 +741,8 @@ def score_light_sets(
     if fused:
         workers = worker_count()
         plan = _chunk_plan(B, n_landmarks, chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
-        results = _run_chunks([jobs[k] for k in fused], T, plan, workers, task=_shared_fused_task)
+        shared = _SharedSets([jobs[k] for k in fused])
+        results = _run_chunks(shared, T, plan, workers, task=_shared_fused_task)
         for (a, b, *_), per_set in zip(plan, results):
             for k, part in zip(fused, per_set):
                 parts[k].append((a, b, part))
@@ -774,11 +775,66 @@ def check_light_sets(light_sets) -> list[tuple[Light, ...]]:
     return out
 
 
-def _shared_fused_task(jobs: list[_Job], T_cw: np.ndarray, l0: int, l1: int) -> list[dict]:
+class _SharedSets:
+    """The fused-path jobs of :func:`score_light_sets`; those with world-fixed lights only are summed together by
+    :func:`lidia_core.kernels.accumulate_sets` (their lit masks and detectability tables stacked)."""
+
+    def __init__(self, jobs: list[_Job]):
+        self.jobs = jobs
+        self.world_only = [i for i, job in enumerate(jobs) if not job.lamps]
+        self.with_lamps = [i for i, job in enumerate(jobs) if job.lamps]
+        group = [jobs[i] for i in self.world_only]
+        self.lit_sets = np.stack([job.lit_world for job in group]) if group else None
+        graded = bool(group) and group[0].graded is not None
+        self.detect_sets = np.stack([job.world_detectability for job in group]) if graded else np.zeros((0, 0))
+
+
+def _shared_fused_task(shared: _SharedSets, T_cw: np.ndarray, l0: int, l1: int) -> list[dict]:
     """One chunk of the fused path for several light sets: its pairs and occlusion rays once (the rays do not
-    depend on the light), then each set's sums on them."""
+    depend on the light), then every set's sums on them: the world-lit sets in one pass, the others one by one."""
+    jobs = shared.jobs
     prepared = _prepare_chunk(jobs[0], T_cw, l0, l1, here=True)
-    return [_score_chunk_fused(job, T_cw, prepared) for job in jobs]
+    out: list[dict | None] = [None] * len(jobs)
+    for i in shared.with_lamps:
+        out[i] = _score_chunk_fused(jobs[i], T_cw, prepared)
+    if shared.world_only:
+        for i, part in zip(shared.world_only, _world_sets_chunk(shared, T_cw, prepared)):
+            out[i] = part
+    return out
+
+
+def _world_sets_chunk(shared: _SharedSets, T_cw: np.ndarray, prepared) -> list[dict]:
+    """:func:`_score_chunk_fused` of each world-lit set of ``shared``, in one compiled pass over the pairs."""
+    job = shared.jobs[shared.world_only[0]]
+    n, n_sets = T_cw.shape[0], len(shared.world_only)
+    pose_idx, lm_idx, n_fov, centers, occluded = prepared
+    hit = _EMPTY_BOOL if occluded is None else occluded()
+    k = int(lm_idx.size)
+    full = job.metric != "trace"
+    graded = job.graded is not None
+    sums = np.zeros((n_sets, 3, n)) if not full else np.zeros((0, 3, 0))
+    fims = np.zeros((n_sets, 3, n, 6, 6)) if full else np.zeros((0, 3, 0, 6, 6))
+    n_geo, n_lidia = np.zeros(n, np.int64), np.zeros((n_sets, n), np.int64)
+    kernels.accumulate_sets(
+        k, hit, occluded is not None, pose_idx, lm_idx, job.points, centers, job.sq_norms,
+        job.perturbation == "world", job.inv_sigma2, shared.lit_sets, graded,
+        job.normals if graded else _EMPTY_VECTORS, shared.detect_sets, job.view_curve, full, sums, fims, n_geo,
+        n_lidia,
+    )  # fmt: skip
+    totals = fims if full else sums
+    return [
+        {
+            "fif": totals[0, 0].copy(),  # summed once, the same for every set
+            "lidia": totals[s, 1],
+            "graded": totals[s, 2] if graded else None,
+            "n_fov": n_fov.copy(),
+            "n_geo": n_geo.copy(),
+            "n_lidia": n_lidia[s],
+            "index": None,
+            "n_rays": k if occluded is not None else 0,
+        }
+        for s in range(n_sets)
+    ]
 
 
 def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:

@@ -35,8 +35,8 @@ from lidia_core.raycast import Scene
 TASK_SECONDS = 1.0
 #: Seconds per (pose, landmark) pair for the field-of-view test and the occlusion ray, and per (pose, landmark,
 #: light set) for one set's sums: measured on the demo map with 100 suns (two cores); only block sizes use them.
-VISIBILITY_SECONDS_PER_PAIR = 1.7e-7
-SETS_SECONDS_PER_PAIR = 2e-8
+VISIBILITY_SECONDS_PER_PAIR = 6e-8
+SETS_SECONDS_PER_PAIR = 2e-9
 #: Fewest poses in a block (unless the sweep has fewer), even where that takes longer than TASK_SECONDS (maps of
 #: ~50k landmarks and more): with at least two poses per core of the machine that runs it, each pose's sums stay
 #: in one chunk of :func:`~lidia_core.quality.score_light_sets` for maps up to ``CHUNK_PAIRS`` landmarks, so a
