@@ -136,8 +136,8 @@ def main() -> None:
     parser.add_argument("--large-landmarks", type=int, default=100_000)
     parser.add_argument("--workers", default="1,2", help="cluster sizes, comma-separated")
     opts = parser.parse_args()
-    poses = opts.poses or (1000 if opts.quick else 10_000)
-    large_poses = opts.large_poses or (48 if opts.quick else 10_000)
+    poses = opts.poses or (3000 if opts.quick else 10_000)
+    large_poses = opts.large_poses or (96 if opts.quick else 10_000)
     separate = opts.separate_sets or (10 if opts.quick else opts.suns)
     workers = [int(w) for w in opts.workers.split(",") if w]
 

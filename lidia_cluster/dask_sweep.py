@@ -32,7 +32,7 @@ from lidia_core.lights import Light
 from lidia_core.quality import check_light_sets, prepare_map
 from lidia_core.raycast import Scene
 from lidia_core.store import StoredMap
-from lidia_core.sweep import Block, MaskCache, block_rows, merge_blocks, plan_blocks, pose_runs
+from lidia_core.sweep import Block, MaskCache, PreparedCache, block_rows, merge_blocks, plan_blocks, pose_runs
 
 #: Seconds to wait for the scheduler before giving up.
 CONNECT_TIMEOUT_S = 10.0
@@ -113,7 +113,7 @@ def connect(address: str, timeout: float = CONNECT_TIMEOUT_S):
 # On the workers
 # ------------------------------------------------------------------------------------------------------------
 _WORKER_LOCK = threading.Lock()
-_WORKER_STATE: OrderedDict[tuple, tuple[StoredMap, MaskCache]] = OrderedDict()
+_WORKER_STATE: OrderedDict[tuple, tuple[StoredMap, MaskCache, PreparedCache]] = OrderedDict()
 #: Maps this process has loaded (or rebuilt from a scattered copy) and prepared, for the tests and diagnostics.
 maps_loaded = 0
 
@@ -132,8 +132,8 @@ def _load(ref: StoreMapRef) -> StoredMap:
     return stored
 
 
-def worker_map(source: StoreMapRef | ScatteredMap) -> tuple[StoredMap, MaskCache]:
-    """This process's prepared copy of a map and its mask cache, loaded or prepared on first use."""
+def worker_map(source: StoreMapRef | ScatteredMap) -> tuple[StoredMap, MaskCache, PreparedCache]:
+    """This process's prepared copy of a map, its masks and its prepared light sets, loaded on first use."""
     key = (
         ("store", source.root, source.name, source.checksum)
         if isinstance(source, StoreMapRef)
@@ -148,7 +148,7 @@ def worker_map(source: StoreMapRef | ScatteredMap) -> tuple[StoredMap, MaskCache
         stored = _load(source) if isinstance(source, StoreMapRef) else source.build()
         maps_loaded += 1
         prepare_map(stored.landmarks, stored.scene)
-        entry = (stored, MaskCache(stored.landmarks, stored.scene))
+        entry = (stored, MaskCache(stored.landmarks, stored.scene), PreparedCache())
         _WORKER_STATE[key] = entry  # holds the object, so its id is not reused while cached
         while len(_WORKER_STATE) > WORKER_MAPS:
             _WORKER_STATE.popitem(last=False)
@@ -158,10 +158,10 @@ def worker_map(source: StoreMapRef | ScatteredMap) -> tuple[StoredMap, MaskCache
 def run_block(source, T_block: np.ndarray, sets_block: list, block: Block, options: dict) -> dict:
     """One task: the rows of ``block`` (its poses ``T_block`` and light sets ``sets_block``) on the worker's map."""
     try:
-        stored, masks = worker_map(source)
+        stored, masks, prepared = worker_map(source)
         return block_rows(stored.landmarks, stored.scene, stored.camera, T_block, sets_block, block,
                           normals=stored.normals if stored.scene is not None else None, light_masks=masks,
-                          **options)  # fmt: skip
+                          prepared=prepared, **options)  # fmt: skip
     except LidiaError as exc:  # travels back as one picklable message
         raise ClusterError(f"{type(exc).__name__} on a worker: {exc}") from None
 

@@ -288,14 +288,14 @@ def accumulate_sets(n, occluded, use_occlusion, pose_idx, lm_idx, points, center
     them where it lights the landmark, weighted by its own detectability. Per set, the additions are those
     :func:`accumulate` makes, in the same order, so each set's sums are the same bits.
 
-    lit_sets    : (K, L) bool, ⋃ P_illum of each set's lights
-    detect_sets : (K, 2L) float64, each set's detectability per landmark and side (read when ``graded``)
+    lit_sets    : (L, K) bool, ⋃ P_illum of each set's lights (landmark-major: a pair reads one row)
+    detect_sets : (2L, K) float64, each set's detectability per landmark and side (read when ``graded``)
     sums        : (K, 3, B) float64 (traces) or fims : (K, 3, B, 6, 6) float64 (``full``), added to; FIF (row 0)
                   is the same for every set and summed into set 0's only
     n_geo       : (B,) int64, added to (the same for every set); n_lidia : (K, B) int64, added to
     other arguments as for :func:`accumulate`
     """
-    n_sets = lit_sets.shape[0]
+    n_sets = lit_sets.shape[1]
     F = np.empty((6, 6))
     for k in range(n):
         if use_occlusion and occluded[k]:
@@ -322,8 +322,8 @@ def accumulate_sets(n, occluded, use_occlusion, pose_idx, lm_idx, points, center
             view = _curve(min(max(cos_view, 0.0), 1.0), view_curve)
         n_geo[b] += 1
         for s in range(n_sets):
-            lit = lit_sets[s, m]
-            weight = detect_sets[s, 2 * m + side] * view if graded else 0.0
+            lit = lit_sets[m, s]
+            weight = detect_sets[2 * m + side, s] * view if graded else 0.0
             if lit:
                 n_lidia[s, b] += 1
             if full:

@@ -556,6 +556,7 @@ def score(
     perturbation = check_perturbation(perturbation)
     if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
         raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
+    normals, graded = _ordered_normals(landmarks, scene, normals, graded)
     job, order = _score_job(landmarks, scene, camera, lights, metric, perturbation, include_landmark_ids,
                             light_masks, normals, graded)  # fmt: skip
     B = T.shape[0]
@@ -600,10 +601,10 @@ def _score_job(
     normals: np.ndarray | None,
     graded: GradedParams | None,
 ) -> tuple[_Job, np.ndarray | None]:
-    """What :func:`score` computes once per call from its (checked) inputs: the job every chunk reads, and the
-    spatial order of the map (None when the map is already ordered)."""
+    """What :func:`score` computes once per call from its (checked) inputs, the normals already checked and in
+    the map's spatial order (:func:`_ordered_normals`): the job every chunk reads, and the spatial order of the
+    map (None when the map is already ordered)."""
     world_lights = tuple(light for light in lights if light.frame == "world")
-    normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
     mounted = tuple(light for light in lights if light.frame == "camera")
     lamps = tuple(light for light in mounted if _is_headlamp(light))
     # The work runs over the landmarks in spatial order (coherent rays: Embree answers them faster); masks
@@ -611,8 +612,6 @@ def _score_job(
     ordered = landmarks.spatially_ordered
     order = None if ordered is landmarks else landmarks.spatial_order
     world_masks = _world_masks(landmarks, scene, world_lights, light_masks, ordered=True)
-    if order is not None and normals is not None:
-        normals = normals[order]
     lit_world = np.zeros(len(landmarks), dtype=bool)
     for mask in world_masks:
         lit_world |= mask
@@ -649,6 +648,18 @@ def _score_job(
         view_curve=view_coefficients(graded) if normals is not None else _NO_CURVE,
     )
     return job, order
+
+
+def _ordered_normals(
+    landmarks: LandmarkMap, scene: Scene | None, normals: np.ndarray | None, graded: GradedParams | None
+) -> tuple[np.ndarray | None, GradedParams | None]:
+    """The graded model's inputs checked (:func:`~lidia_core.photometry.graded_inputs`), the normals permuted into
+    the map's spatial order, in which the work runs."""
+    normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
+    ordered = landmarks.spatially_ordered
+    if normals is not None and ordered is not landmarks:
+        normals = normals[landmarks.spatial_order]
+    return normals, graded
 
 
 def _score_result(
@@ -691,6 +702,66 @@ def _score_result(
     )
 
 
+@dataclass(frozen=True, eq=False)
+class PreparedLightSets:
+    """What :func:`score_light_sets` derives from a map and its light sets, whatever the poses: each set's lit
+    union, irradiance and detectability tables (:func:`prepare_light_sets`). Built once, it scores any number
+    of batches of poses (:func:`score_prepared`): a sweep prepares a block of light sets once for all its poses.
+
+    nbytes : the memory its tables hold (about 17 bytes per landmark and light set of world-fixed lights)
+    """
+
+    landmarks: LandmarkMap
+    scene: Scene | None
+    camera: Camera
+    n_sets: int
+    jobs: tuple
+    order: np.ndarray | None
+    shared: _SharedSets | None
+    fused: tuple[int, ...]
+    other: tuple[int, ...]
+    nbytes: int
+
+    def __len__(self) -> int:
+        return self.n_sets
+
+
+def prepare_light_sets(
+    landmarks: LandmarkMap,
+    scene: Scene | None,
+    camera: Camera,
+    light_sets: Sequence[Sequence[Light]],
+    *,
+    metric: str = "trace",
+    perturbation: str = "world",
+    light_masks: MaskProvider | None = None,
+    normals: np.ndarray | None = None,
+    graded: GradedParams | None = None,
+) -> PreparedLightSets:
+    """The pose-independent part of :func:`score_light_sets` (arguments as there)."""
+    if not isinstance(landmarks, LandmarkMap):
+        raise InvalidInput("landmarks", "expected a LandmarkMap")
+    if scene is not None and not isinstance(scene, Scene):
+        raise InvalidInput("scene", "expected a Scene or None")
+    if not isinstance(camera, Camera):
+        raise InvalidInput("camera", "expected a Camera")
+    sets = check_light_sets(light_sets)
+    metric = check_metric(metric)
+    perturbation = check_perturbation(perturbation)
+    normals, graded = _ordered_normals(landmarks, scene, normals, graded)
+    made = [_score_job(landmarks, scene, camera, lights, metric, perturbation, False, light_masks, normals, graded)
+            for lights in sets]  # fmt: skip
+    jobs = tuple(job for job, _ in made)
+    fused = tuple(k for k, job in enumerate(jobs) if job.fused)
+    other = tuple(k for k, job in enumerate(jobs) if not job.fused)
+    shared = _SharedSets([jobs[k] for k in fused]) if fused else None
+    nbytes = sum(job.lit_world.nbytes for job in jobs) + (shared.nbytes if shared is not None else 0)
+    nbytes += sum(0 if job.world_irradiance is None else job.world_irradiance.nbytes + job.world_detectability.nbytes
+                  for job in (jobs[k] for k in other))  # fmt: skip
+    order = made[0][1] if made else None
+    return PreparedLightSets(landmarks, scene, camera, len(jobs), jobs, order, shared, fused, other, nbytes)
+
+
 def score_light_sets(
     landmarks: LandmarkMap,
     scene: Scene | None,
@@ -708,50 +779,45 @@ def score_light_sets(
     """:func:`score` of the same poses under each of several light sets, sharing the camera's visibility.
 
     P_FoV and P_geo do not depend on the light: each chunk's field-of-view pairs are found and their occlusion
-    rays cast once, and every light set's P_LIDIA, graded weights and sums are evaluated on them. Each result
-    equals ``score(landmarks, scene, camera, T_cw, light_sets[k], ...)`` bit for bit: the same chunks, the same
-    kernels, the same order of sums (sets whose camera-mounted lights take the NumPy path share their rays
-    among themselves, on that path's chunks). ``n_rays`` of each result counts the rays :func:`score` would
-    cast for that set; the occlusion rays among them were cast once for all sets.
+    rays cast once, and every light set's P_LIDIA, graded weights and sums are evaluated on them (the sets of
+    world-fixed lights in one compiled pass, :func:`lidia_core.kernels.accumulate_sets`). Each result equals
+    ``score(landmarks, scene, camera, T_cw, light_sets[k], ...)`` bit for bit: the same chunks, the same
+    additions in the same order (sets whose camera-mounted lights take the NumPy path share their rays among
+    themselves, on that path's chunks). ``n_rays`` of each result counts the rays :func:`score` would cast for
+    that set; the occlusion rays among them were cast once for all sets.
 
     T_cw       : (B, 4, 4) or (4, 4) float64 world-to-camera poses
     light_sets : K sequences of Suns and Spotlights; other arguments as for :func:`score` (no landmark ids)
     returns    : K :class:`ScoreResult`, in the order of ``light_sets``
     """
-    if not isinstance(landmarks, LandmarkMap):
-        raise InvalidInput("landmarks", "expected a LandmarkMap")
-    if scene is not None and not isinstance(scene, Scene):
-        raise InvalidInput("scene", "expected a Scene or None")
-    if not isinstance(camera, Camera):
-        raise InvalidInput("camera", "expected a Camera")
+    prepared = prepare_light_sets(landmarks, scene, camera, light_sets, metric=metric, perturbation=perturbation,
+                                  light_masks=light_masks, normals=normals, graded=graded)  # fmt: skip
+    return score_prepared(prepared, T_cw, chunk_pairs=chunk_pairs)
+
+
+def score_prepared(prepared: PreparedLightSets, T_cw, *, chunk_pairs: int = CHUNK_PAIRS) -> list[ScoreResult]:
+    """:func:`score_light_sets` of poses ``T_cw`` (B, 4, 4) under light sets prepared by :func:`prepare_light_sets`."""
+    if not isinstance(prepared, PreparedLightSets):
+        raise InvalidInput("prepared", "expected the result of prepare_light_sets()")
     T = validate_poses_T_cw(T_cw)
-    sets = check_light_sets(light_sets)
-    metric = check_metric(metric)
-    perturbation = check_perturbation(perturbation)
     if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
         raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
-    made = [_score_job(landmarks, scene, camera, lights, metric, perturbation, False, light_masks, normals, graded)
-            for lights in sets]  # fmt: skip
-    jobs = [job for job, _ in made]
-    order = made[0][1] if made else None
+    landmarks, jobs, fused, other = prepared.landmarks, prepared.jobs, prepared.fused, prepared.other
     B, n_landmarks = T.shape[0], len(landmarks)
     parts: list[list] = [[] for _ in jobs]
-    fused = [k for k, job in enumerate(jobs) if job.fused]
-    other = [k for k, job in enumerate(jobs) if not job.fused]
     if fused:
         workers = worker_count()
         plan = _chunk_plan(B, n_landmarks, chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
-        shared = _SharedSets([jobs[k] for k in fused])
-        results = _run_chunks(shared, T, plan, workers, task=_shared_fused_task)
+        results = _run_chunks(prepared.shared, T, plan, workers, task=_shared_fused_task)
         for (a, b, *_), per_set in zip(plan, results):
             for k, part in zip(fused, per_set):
                 parts[k].append((a, b, part))
     if other:
         in_flight = deque()
 
-        def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
+        def finish(a: int, b: int, T_chunk: np.ndarray, ready) -> None:
             for k in other:
-                parts[k].append((a, b, _score_chunk(jobs[k], T_chunk, prepared)))
+                parts[k].append((a, b, _score_chunk(jobs[k], T_chunk, ready)))
 
         for a, b, l0, l1 in _chunk_plan(B, n_landmarks, chunk_pairs):
             in_flight.append((a, b, T[a:b], _prepare_chunk(jobs[other[0]], T[a:b], l0, l1)))
@@ -759,7 +825,7 @@ def score_light_sets(
                 finish(*in_flight.popleft())
         while in_flight:
             finish(*in_flight.popleft())
-    return [_score_result(landmarks, T, job, order, part) for job, part in zip(jobs, parts)]
+    return [_score_result(landmarks, T, job, prepared.order, part) for job, part in zip(jobs, parts)]
 
 
 def check_light_sets(light_sets) -> list[tuple[Light, ...]]:
@@ -784,9 +850,15 @@ class _SharedSets:
         self.world_only = [i for i, job in enumerate(jobs) if not job.lamps]
         self.with_lamps = [i for i, job in enumerate(jobs) if job.lamps]
         group = [jobs[i] for i in self.world_only]
-        self.lit_sets = np.stack([job.lit_world for job in group]) if group else None
+        # landmark-major (L, K) and (2L, K): a pair reads every set's values from one row
+        self.lit_sets = np.stack([job.lit_world for job in group], axis=1) if group else None
         graded = bool(group) and group[0].graded is not None
-        self.detect_sets = np.stack([job.world_detectability for job in group]) if graded else np.zeros((0, 0))
+        self.detect_sets = np.stack([job.world_detectability for job in group], axis=1) if graded else np.zeros((0, 0))
+        for job in group:  # read from the stacks only: their own copies would double the memory
+            job.world_irradiance = job.world_detectability = None
+        self.nbytes = self.detect_sets.nbytes + (self.lit_sets.nbytes if group else 0)
+        self.nbytes += sum(jobs[i].world_irradiance.nbytes + jobs[i].world_detectability.nbytes
+                           for i in self.with_lamps if jobs[i].world_irradiance is not None)  # fmt: skip
 
 
 def _shared_fused_task(shared: _SharedSets, T_cw: np.ndarray, l0: int, l1: int) -> list[dict]:

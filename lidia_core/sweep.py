@@ -28,7 +28,7 @@ from lidia_core.geometry import Camera, validate_poses_T_cw
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import Light, illumination_cache_key, illumination_mask
 from lidia_core.photometry import GradedParams
-from lidia_core.quality import check_light_sets, score_light_sets
+from lidia_core.quality import PreparedLightSets, check_light_sets, prepare_light_sets, score_prepared
 from lidia_core.raycast import Scene
 
 #: Wall time one block aims at, seconds (long enough that a cluster's per-task overhead is small beside it).
@@ -130,6 +130,39 @@ class MaskCache:
         return len(self._masks)
 
 
+def light_sets_key(light_sets: Sequence[Sequence[Light]], metric: str, perturbation: str) -> tuple:
+    """A key of light sets and options: equal keys prepare equal :class:`~lidia_core.quality.PreparedLightSets`
+    (on one map)."""
+    return (metric, perturbation, *(tuple(f"{light.key}|{light.intensity!r}" for light in lights)
+                                   for lights in light_sets))  # fmt: skip
+
+
+class PreparedCache:
+    """Light sets prepared once (:func:`~lidia_core.quality.prepare_light_sets`) and kept for the blocks that
+    follow, up to ``max_bytes`` (least recently used dropped first; one is always kept)."""
+
+    def __init__(self, max_bytes: int = 1 << 30):
+        self.max_bytes = int(max_bytes)
+        self._items: OrderedDict[tuple, PreparedLightSets] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple, make: Callable[[], PreparedLightSets]) -> PreparedLightSets:
+        with self._lock:
+            item = self._items.get(key)
+            if item is not None:
+                self._items.move_to_end(key)
+                return item
+        item = make()
+        with self._lock:
+            self._items[key] = item
+            while len(self._items) > 1 and sum(i.nbytes for i in self._items.values()) > self.max_bytes:
+                self._items.popitem(last=False)
+        return item
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
 def block_rows(
     landmarks: LandmarkMap,
     scene: Scene | None,
@@ -143,20 +176,28 @@ def block_rows(
     normals: np.ndarray | None = None,
     graded: GradedParams | None = None,
     light_masks: Callable[[Light], np.ndarray] | None = None,
+    prepared: PreparedCache | None = None,
 ) -> dict[str, np.ndarray | None]:
     """The rows of one block, pose-major within it.
 
     T_cw       : (B, 4, 4) float64, every pose of the sweep (the block's are taken from it); or exactly the
                  block's poses, (pose_stop − pose_start, 4, 4)
     light_sets : every light set of the sweep, or exactly the block's
+    prepared   : where the block's light sets, once prepared, are kept for the next blocks with the same sets
+                 (on this map, with these normals and graded parameters)
     returns    : the :data:`COLUMNS`, each (n_rows,) (``graded`` None without normals); ``pose`` and
                  ``light_set`` index the whole sweep
     """
     n_poses, n_sets = block.pose_stop - block.pose_start, block.set_stop - block.set_start
     T = T_cw if len(T_cw) == n_poses else T_cw[block.pose_start : block.pose_stop]
     sets = light_sets if len(light_sets) == n_sets else light_sets[block.set_start : block.set_stop]
-    results = score_light_sets(landmarks, scene, camera, T, sets, metric=metric, perturbation=perturbation,
-                               light_masks=light_masks, normals=normals, graded=graded)  # fmt: skip
+
+    def make() -> PreparedLightSets:
+        return prepare_light_sets(landmarks, scene, camera, sets, metric=metric, perturbation=perturbation,
+                                  light_masks=light_masks, normals=normals, graded=graded)  # fmt: skip
+
+    ready = make() if prepared is None else prepared.get(light_sets_key(sets, metric, perturbation), make)
+    results = score_prepared(ready, T)
     rows: dict[str, np.ndarray | None] = {
         "pose": np.repeat(np.arange(block.pose_start, block.pose_stop, dtype=np.int64), n_sets),
         "light_set": np.tile(np.arange(block.set_start, block.set_stop, dtype=np.int64), n_poses),
@@ -223,13 +264,14 @@ def sweep_blocks(
     light_sets = check_light_sets(light_sets)
     blocks = plan_blocks(T.shape[0], len(light_sets), len(landmarks), block_poses=block_poses)
     masks = light_masks if light_masks is not None else MaskCache(landmarks, scene)
+    prepared = PreparedCache()
     done = 0
     for run in pose_runs(blocks):
         parts = []
         for i in run:
             parts.append(block_rows(landmarks, scene, camera, T, light_sets, blocks[i], metric=metric,
                                     perturbation=perturbation, normals=normals, graded=graded,
-                                    light_masks=masks))  # fmt: skip
+                                    light_masks=masks, prepared=prepared))  # fmt: skip
             done += 1
             if on_block is not None:
                 on_block(done, len(blocks))
