@@ -221,7 +221,7 @@ def sweep_on_cluster(
         runs = pose_runs(blocks)
         finished: dict[int, dict] = {}
         next_run = n_done = 0
-        for future in distributed.as_completed(futures):
+        for future in distributed.as_completed(futures, loop=client.loop):
             i = index[future.key]
             try:
                 finished[i] = future.result()

@@ -27,7 +27,7 @@ distributed = pytest.importorskip(
 def client():
     cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                        dashboard_address=None, silence_logs=logging.ERROR)  # fmt: skip
-    with cluster, distributed.Client(cluster) as c:
+    with cluster, distributed.Client(cluster, set_as_default=False) as c:  # nothing may lean on a default client
         c.wait_for_workers(2, timeout=60)
         yield c
 

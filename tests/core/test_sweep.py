@@ -161,3 +161,18 @@ def test_sweep_blocks_stream_runs_in_order_and_report_progress(world):
     assert [r["pose"][0] for r in runs] == [0, 64, 128]
     assert seen == [(1, 3), (2, 3), (3, 3)]
     assert runs[0]["graded"] is None  # no normals given
+
+
+def test_prepared_light_sets_are_reused_across_blocks_with_the_same_bits(world):
+    from lidia_core.sweep import PreparedCache, block_rows, plan_blocks
+
+    T = sweep_poses(40)
+    sets = sweep_suns(4)
+    cache = PreparedCache()
+    blocks = plan_blocks(40, 4, len(world.landmarks), block_poses=16)
+    args = (world.landmarks, world.scene, world.camera, T, sets)
+    with_cache = [block_rows(*args, b, normals=world.normals, prepared=cache) for b in blocks]
+    assert len(cache) == 1  # three blocks of poses, one preparation of their light sets
+    for b, got in zip(blocks, with_cache):
+        want = block_rows(*args, b, normals=world.normals)
+        assert all(same_bits(got[c], want[c]) for c in COLUMNS)
