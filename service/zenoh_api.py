@@ -9,6 +9,10 @@ Key expressions
 - ``lidia/v1/maps/{map_id}/plan``: the body of ``POST /v1/maps/{map_id}/plan``;
 - ``lidia/v1/alive/{instance}``: a liveliness token, so robots can discover the service.
 
+Replicas: the queryables are declared complete, so with several services on one zenoh network a query with the
+default target (``QueryTarget.BEST_MATCHING``) is answered by one of them, once; ``ALL`` or ``ALL_COMPLETE``
+would ask every replica.
+
 Errors are ``reply_err`` with the same RFC 9457 problem body as REST (``application/problem+json``). Every query
 is finished, with a reply or an error, so no querier waits out its timeout. Callbacks only hand the query to a
 pool of worker threads: no CPU work runs on zenoh's own threads.
@@ -81,11 +85,13 @@ class ZenohService:
         if self.session is None:
             self.session = zenoh.open(zenoh_config(self.settings))
         s = self.session
+        # complete=True: each replica answers the whole key space, so a query with the default target
+        # (BEST_MATCHING) goes to one replica, not to all of them.
         self._declared = [
-            s.declare_queryable(f"{PREFIX}/maps", self._dispatch(self._list)),
-            s.declare_queryable(f"{PREFIX}/maps/*/quality", self._dispatch(self._quality)),
-            s.declare_queryable(f"{PREFIX}/maps/*/best-view", self._dispatch(self._best_view)),
-            s.declare_queryable(f"{PREFIX}/maps/*/plan", self._dispatch(self._plan)),
+            s.declare_queryable(f"{PREFIX}/maps", self._dispatch(self._list), complete=True),
+            s.declare_queryable(f"{PREFIX}/maps/*/quality", self._dispatch(self._quality), complete=True),
+            s.declare_queryable(f"{PREFIX}/maps/*/best-view", self._dispatch(self._best_view), complete=True),
+            s.declare_queryable(f"{PREFIX}/maps/*/plan", self._dispatch(self._plan), complete=True),
             s.liveliness().declare_token(f"{PREFIX}/alive/{self.settings.instance}"),
         ]
 
