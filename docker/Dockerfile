@@ -20,6 +20,7 @@ COPY pyproject.toml README.md ./
 COPY lidia_core/ lidia_core/
 COPY service/ service/
 COPY cli/ cli/
+COPY lidia_cluster/ lidia_cluster/
 RUN pip install --no-cache-dir . && rm -rf build lidia.egg-info
 
 # An unprivileged user owns the map store; the store directory is created (and chowned) before VOLUME so that a

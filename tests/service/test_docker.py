@@ -164,8 +164,20 @@ def container_env(image_env, lidia) -> dict[str, str]:
 # compose.yaml
 # ----------------------------------------------------------------------------------------------------------------
 def test_compose_has_the_router_and_the_service(compose):
-    assert set(compose["services"]) == {"zenohd", "lidia"}
+    assert set(compose["services"]) == {"zenohd", "lidia", "lidia-replica"}
     assert "zenohd" in (compose["services"]["lidia"].get("depends_on") or [])
+
+
+def test_compose_replica_is_the_service_again_on_the_same_store(compose, lidia):
+    replica = compose["services"]["lidia-replica"]
+    same = {k: v for k, v in replica.items() if k not in ("ports", "environment")}
+    assert same == {k: v for k, v in lidia.items() if k not in ("ports", "environment")}  # image, store volume, ...
+    env, env_replica = compose_environment(lidia), compose_environment(replica)
+    assert {k: v for k, v in env_replica.items() if k != "LIDIA_INSTANCE"} == {
+        k: v for k, v in env.items() if k != "LIDIA_INSTANCE"
+    }
+    assert env["LIDIA_INSTANCE"] != env_replica["LIDIA_INSTANCE"]  # each names itself in its liveliness token
+    assert {pub for pub, _ in port_pairs(replica)}.isdisjoint({pub for pub, _ in port_pairs(lidia)})
 
 
 def test_router_image_matches_the_python_zenoh_pin(zenohd):
