@@ -7,6 +7,7 @@ Usage::
                                            # 100k-landmark map (tens of minutes on two cores)
     python bench/bench_sweep.py --quick    # reduced sizes (about two minutes on two cores)
     python bench/bench_sweep.py --poses 2000 --large-poses 100 --suns 100 --separate-sets 10
+    python bench/bench_sweep.py --maps demo --separate-sets 10     # the demo map at full size only
 
 What is measured
 ----------------
@@ -135,6 +136,7 @@ def main() -> None:
     parser.add_argument("--separate-sets", type=int, default=None, help="light sets scored one by one (full: all)")
     parser.add_argument("--large-landmarks", type=int, default=100_000)
     parser.add_argument("--workers", default="1,2", help="cluster sizes, comma-separated")
+    parser.add_argument("--maps", default="demo,large", help="maps to run, comma-separated (demo, large)")
     opts = parser.parse_args()
     poses = opts.poses or (3000 if opts.quick else 10_000)
     large_poses = opts.large_poses or (96 if opts.quick else 10_000)
@@ -142,8 +144,10 @@ def main() -> None:
     workers = [int(w) for w in opts.workers.split(",") if w]
 
     compile_kernels()
-    rows = bench_map(make_map(3000, "demo"), poses, opts.suns, separate, workers)
-    rows += bench_map(make_map(opts.large_landmarks, "large"), large_poses, opts.suns, min(separate, 10), workers)
+    maps = opts.maps.split(",")
+    rows = bench_map(make_map(3000, "demo"), poses, opts.suns, separate, workers) if "demo" in maps else []
+    if "large" in maps:
+        rows += bench_map(make_map(opts.large_landmarks, "large"), large_poses, opts.suns, min(separate, 10), workers)
 
     cpu = platform.processor() or platform.machine()
     print(f"Sweeps on {worker_count()} cores ({os.cpu_count()} CPUs, {cpu}), Python {platform.python_version()}; "

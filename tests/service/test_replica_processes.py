@@ -95,16 +95,15 @@ def zenoh_requests(url: str) -> int:
     return sum(int(float(v)) for v in re.findall(pattern, text))
 
 
-def ask(session, payload: bytes, attempts: int = 5, timeout: float = 2.0):
-    """The README's retrying query: the default target (one complete replica), again on no reply or a 503."""
+def ask(session, payload: bytes, attempts: int = 5, timeout: float = 2.0) -> list:
+    """The README's retrying query (the default target: one complete replica), asked again when no reply came;
+    returns every reply of the answered attempt (replies not consolidated, so a second answer would show)."""
     import zenoh
 
     for _ in range(attempts):
         replies = list(session.get(KEY, payload=payload, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE))
-        ok = [r for r in replies if r.ok is not None]
-        if ok:
-            return ok, replies
-        time.sleep(0.05)
+        if replies:
+            return replies
     raise AssertionError("no replica answered")
 
 
@@ -119,10 +118,11 @@ def test_map_uploaded_over_rest_to_one_replica_is_answered_over_zenoh_by_the_oth
     before_a, before_b = zenoh_requests(url_a), zenoh_requests(url_b)
     only_b = zenoh.open(zenoh_peer_config(connect=[replicas["endpoints"][1]]))
     try:
-        ok, _ = ask(only_b, REQUEST)
+        replies = ask(only_b, REQUEST)
     finally:
         only_b.close()
-    assert json.loads(ok[0].ok.payload.to_bytes())["map_checksum"] == uploaded["map_checksum"]
+    assert len(replies) == 1 and replies[0].ok is not None, replies[0].err.payload.to_bytes()
+    assert json.loads(replies[0].ok.payload.to_bytes())["map_checksum"] == uploaded["map_checksum"]
     assert (zenoh_requests(url_a), zenoh_requests(url_b)) == (before_a, before_b + 1)
 
 
@@ -145,9 +145,9 @@ def test_queries_are_answered_once_and_none_is_lost_when_a_replica_is_killed(rep
                 survivor_url = replicas["urls"][1 - victim]
                 survivor_before = counts[1 - victim]
                 os.kill(replicas["procs"][victim].pid, signal.SIGKILL)
-            ok, replies = ask(client, REQUEST)
-            assert len(ok) == 1 and len(replies) == 1  # one answer, from one replica
-            assert json.loads(ok[0].ok.payload.to_bytes()) == reference
+            replies = ask(client, REQUEST)
+            assert len(replies) == 1 and replies[0].ok is not None  # one answer, from one replica
+            assert json.loads(replies[0].ok.payload.to_bytes()) == reference
             answered += 1
     finally:
         client.close()
