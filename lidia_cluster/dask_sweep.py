@@ -186,7 +186,7 @@ def sweep_on_cluster(
 
     cluster    : a ``distributed.Client``, or a scheduler address (a client is opened and closed here)
     stored     : the map; with ``store_root`` (the store's root as the workers see it) the workers load it from
-                 there, else it is scattered to every worker once. The built-in ``demo`` map is built on each worker.
+                 there (the built-in ``demo`` map is then built on each worker), else it is scattered to every worker once
     on_block   : called with (blocks done, blocks in all) as tasks finish (in any order)
     yields     : the rows of each run of poses, in pose order (the :data:`lidia_core.sweep.COLUMNS`)
     """
@@ -200,7 +200,7 @@ def sweep_on_cluster(
     client = connect(cluster, connect_timeout) if isinstance(cluster, str) else cluster
     futures: list = []
     try:
-        if store_root is not None or stored.manifest.get("builtin"):
+        if store_root is not None:
             source = StoreMapRef(str(store_root or ""), stored.name, stored.checksum)
         else:
             source = client.scatter(ScatteredMap.of(stored), broadcast=True, hash=False)
