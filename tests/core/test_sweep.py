@@ -48,16 +48,14 @@ MIXED_SETS = [
 
 @pytest.mark.parametrize("metric", ["trace", "logdet", "min_eig"])
 @pytest.mark.parametrize("with_normals", [True, False])
-def test_light_sets_equal_score_of_each_set_bit_for_bit(world, metric, with_normals):
+@pytest.mark.parametrize("perturbation", ["world", "camera"])
+def test_light_sets_equal_score_of_each_set_bit_for_bit(world, metric, with_normals, perturbation):
     T = sweep_poses(40)
-    normals = world.normals if with_normals else None
-    shared = score_light_sets(world.landmarks, world.scene, world.camera, T, MIXED_SETS, metric=metric,
-                              normals=normals)  # fmt: skip
+    options = {"metric": metric, "perturbation": perturbation, "normals": world.normals if with_normals else None}
+    shared = score_light_sets(world.landmarks, world.scene, world.camera, T, MIXED_SETS, **options)
     assert len(shared) == len(MIXED_SETS)
     for lights, got in zip(MIXED_SETS, shared):
-        assert_same_bits(
-            got, score(world.landmarks, world.scene, world.camera, T, lights, metric=metric, normals=normals)
-        )
+        assert_same_bits(got, score(world.landmarks, world.scene, world.camera, T, lights, **options))
     assert shared[2].n_lidia.sum() == 0 and shared[0].n_lidia.sum() > 0
 
 
@@ -176,3 +174,26 @@ def test_prepared_light_sets_are_reused_across_blocks_with_the_same_bits(world):
     for b, got in zip(blocks, with_cache):
         want = block_rows(*args, b, normals=world.normals)
         assert all(same_bits(got[c], want[c]) for c in COLUMNS)
+
+
+def test_light_sets_cast_each_occlusion_ray_once_for_all_sets(world, monkeypatch):
+    from lidia_core.raycast import Scene
+
+    T = sweep_poses(30)
+    sets = sweep_suns(5)
+    masks = MaskCache(world.landmarks, world.scene)
+    for lights in sets:
+        masks(lights[0])  # the suns' own rays, cast before counting
+    cast = []
+    real = Scene.run_normalized
+
+    def counting(self, origins, *args, **kwargs):
+        cast.append(len(origins))
+        return real(self, origins, *args, **kwargs)
+
+    monkeypatch.setattr(Scene, "run_normalized", counting)
+    shared = score_light_sets(world.landmarks, world.scene, world.camera, T, sets, light_masks=masks)
+    assert sum(cast) == shared[0].n_rays == int(shared[0].n_fov.sum()) > 0  # one ray per FoV pair, not one per set
+    cast.clear()
+    score(world.landmarks, world.scene, world.camera, T, sets[0], light_masks=masks)
+    assert sum(cast) == shared[0].n_rays  # what score() casts for one set alone
