@@ -5,7 +5,6 @@ is killed by its pid mid-run (the client retries as the README shows)."""
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import re
@@ -24,8 +23,12 @@ from tests.sweep_world import sweep_map, sweep_poses
 KEY = "lidia/v1/maps/boxes/quality"
 
 
-def _die_with_parent() -> None:  # in the child: SIGTERM when the test process goes away
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="the replicas are tied to the test process by prctl")
+
+#: Runs the rest of argv with PR_SET_PDEATHSIG set (kept across exec, same pid): the replica gets SIGTERM when
+#: the test process goes away, so it stops by itself even if the test is killed.
+_TIED = ("import ctypes, os, signal, sys; ctypes.CDLL('libc.so.6').prctl(1, signal.SIGTERM); "
+         "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])")  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -42,11 +45,10 @@ def replicas(tmp_path_factory):
             (root / f"{name}.json5").write_text(json.dumps(config))
             port = free_port()
             env = {**os.environ, "LIDIA_INSTANCE": name, "LIDIA_ZENOH_WORKERS": "2"}
-            cmd = [sys.executable, "-m", "lidia_cli.main", "serve", "--port", str(port), "--store", str(store),
-                   "--zenoh-config", str(root / f"{name}.json5")]  # fmt: skip
+            cmd = [sys.executable, "-c", _TIED, "-m", "lidia_cli.main", "serve", "--port", str(port), "--store",
+                   str(store), "--zenoh-config", str(root / f"{name}.json5")]  # fmt: skip
             log = open(root / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
-            procs.append(subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                          preexec_fn=_die_with_parent))  # fmt: skip
+            procs.append(subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT))
             urls.append(f"http://127.0.0.1:{port}")
         deadline = time.monotonic() + 90
         for url, proc in zip(urls, procs):
@@ -96,12 +98,14 @@ def zenoh_requests(url: str) -> int:
 
 
 def ask(session, payload: bytes, attempts: int = 5, timeout: float = 2.0) -> list:
-    """The README's retrying query (the default target: one complete replica), asked again when no reply came;
-    returns every reply of the answered attempt (replies not consolidated, so a second answer would show)."""
+    """The README's retrying query (the default target: one complete replica), asked again when no replica
+    answered (a lost replica leaves only zenoh's own timeout error, which has no replier); returns the replicas'
+    replies of the answered attempt (not consolidated, so a second answer would show)."""
     import zenoh
 
     for _ in range(attempts):
-        replies = list(session.get(KEY, payload=payload, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE))
+        replies = session.get(KEY, payload=payload, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE)
+        replies = [r for r in replies if r.replier_id is not None]
         if replies:
             return replies
     raise AssertionError("no replica answered")
