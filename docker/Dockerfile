@@ -20,6 +20,7 @@ COPY pyproject.toml README.md constraints.txt ./
 COPY lidia_core/ lidia_core/
 COPY service/ service/
 COPY cli/ cli/
+COPY lidia_cluster/ lidia_cluster/
 # The exact versions CI tests (constraints.txt); no extras: the service needs neither OpenCV nor matplotlib.
 RUN pip install --no-cache-dir -c constraints.txt . && rm -rf build lidia.egg-info
 

@@ -502,11 +502,12 @@ _NO_CURVE = frozen(np.zeros(4))
 _NO_FIMS = np.zeros((3, 0, 6, 6))
 
 
-def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int) -> list[dict]:
-    """:func:`_fused_task` for every chunk of ``plan``, on the calling thread and ``workers − 1`` pool threads,
-    each taking the next chunk not yet taken; results in plan order."""
+def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int, task: Callable | None = None) -> list[dict]:
+    """:func:`_fused_task` (or ``task``, called alike) for every chunk of ``plan``, on the calling thread and
+    ``workers − 1`` pool threads, each taking the next chunk not yet taken; results in plan order."""
+    run = task or _fused_task
     if len(plan) == 1 or workers == 1:
-        return [_fused_task(job, T[a:b], l0, l1) for a, b, l0, l1 in plan]
+        return [run(job, T[a:b], l0, l1) for a, b, l0, l1 in plan]
     results: list[dict | None] = [None] * len(plan)
     taken = itertools.count()  # next() on it is atomic under the GIL
     failed = []  # set by the first chunk that raises: the others stop taking work
@@ -517,7 +518,7 @@ def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int) -> list[dict
                 return
             a, b, l0, l1 = plan[i]
             try:
-                results[i] = _fused_task(job, T[a:b], l0, l1)
+                results[i] = run(job, T[a:b], l0, l1)
             except BaseException:
                 failed.append(i)
                 raise
@@ -748,17 +749,50 @@ def score(
     if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
         raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
     culled = culling.applies(culling.check_visibility(visibility), landmarks)
+    normals, graded = _ordered_normals(landmarks, scene, normals, graded)
+    job, order = _score_job(landmarks, scene, camera, lights, metric, perturbation, include_landmark_ids,
+                            light_masks, normals, graded, lighting, culled)  # fmt: skip
+    B = T.shape[0]
+    if culled and scene is not None and B > culling.PROBE_POSES:
+        # The first poses tell whether culling pays on this map and view (it does not where the whole object is in
+        # view): if it left most of the field of view to rays, the rest are scored exactly.
+        probe = T[: culling.PROBE_POSES]
+        parts = _run_poses(job, probe, chunk_pairs, True)
+        rays = sum(part["n_rays"] for _, _, part in parts)
+        pays = rays <= culling.CULLING_PAYS * culling.fov_counts(landmarks.spatially_ordered, probe, camera).sum()
+        job.tree = job.tree if pays else None
+        rest = _run_poses(job, T[culling.PROBE_POSES :], chunk_pairs, pays)
+        parts += [(a + culling.PROBE_POSES, b + culling.PROBE_POSES, part) for a, b, part in rest]
+    else:
+        parts = _run_poses(job, T, chunk_pairs, culled)
+    return _score_result(landmarks, T, job, order, parts)
+
+
+def _score_job(
+    landmarks: LandmarkMap,
+    scene: Scene | None,
+    camera: Camera,
+    lights: tuple[Light, ...],
+    metric: str,
+    perturbation: str,
+    include_landmark_ids: bool,
+    light_masks: MaskProvider | None,
+    normals: np.ndarray | None,
+    graded: GradedParams | None,
+    lighting: str = "side",
+    culled: bool = False,
+) -> tuple[_Job, np.ndarray | None]:
+    """What :func:`score` computes once per call from its (checked) inputs, the normals already checked and in
+    the map's spatial order (:func:`_ordered_normals`): the job every chunk reads, and the spatial order of the
+    map (None when the map is already ordered). ``culled``: the fast visibility mode's tree goes with the job."""
     world_lights = tuple(light for light in lights if light.frame == "world")
-    normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
     mounted = tuple(light for light in lights if light.frame == "camera")
     lamps = tuple(light for light in mounted if _is_headlamp(light))
     # The work runs over the landmarks in spatial order (coherent rays: Embree answers them faster); masks
-    # from a cache and the normals are in map order, and are permuted alike.
+    # from a cache are in map order, and are permuted alike.
     ordered = landmarks.spatially_ordered
     order = None if ordered is landmarks else landmarks.spatial_order
     world_masks, lit_both_sides = _ordered_world_masks(landmarks, scene, world_lights, light_masks)
-    if order is not None and normals is not None:
-        normals = normals[order]
     applied = lighting if normals is not None else "paper"
     if applied == "paper":  # both sides read the union (kept with the map for the last light sets)
         lit_world = lit_both_sides
@@ -799,18 +833,27 @@ def score(
         tree=culling.landmark_tree(ordered) if culled else None,
         depth_margin=culling.DEPTH_MARGIN_EPSILONS * scene.surface_epsilon if scene is not None else 0.0,
     )
-    B = T.shape[0]
-    if culled and scene is not None and B > culling.PROBE_POSES:
-        # The first poses tell whether culling pays on this map and view (it does not where the whole object is in
-        # view): if it left most of the field of view to rays, the rest are scored exactly.
-        parts = _run_poses(job, T[:culling.PROBE_POSES], chunk_pairs, True)
-        rays = sum(part["n_rays"] for _, _, part in parts)
-        pays = rays <= culling.CULLING_PAYS * culling.fov_counts(ordered, T[:culling.PROBE_POSES], camera).sum()
-        job.tree = job.tree if pays else None
-        rest = _run_poses(job, T[culling.PROBE_POSES:], chunk_pairs, pays)
-        parts += [(a + culling.PROBE_POSES, b + culling.PROBE_POSES, part) for a, b, part in rest]
-    else:
-        parts = _run_poses(job, T, chunk_pairs, culled)
+    return job, order
+
+
+def _ordered_normals(
+    landmarks: LandmarkMap, scene: Scene | None, normals: np.ndarray | None, graded: GradedParams | None
+) -> tuple[np.ndarray | None, GradedParams | None]:
+    """The graded model's inputs checked (:func:`~lidia_core.photometry.graded_inputs`), the normals permuted into
+    the map's spatial order, in which the work runs."""
+    normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
+    ordered = landmarks.spatially_ordered
+    if normals is not None and ordered is not landmarks:
+        normals = normals[landmarks.spatial_order]
+    return normals, graded
+
+
+def _score_result(
+    landmarks: LandmarkMap, T: np.ndarray, job: _Job, order: np.ndarray | None, parts: list
+) -> ScoreResult:
+    """The :class:`ScoreResult` of :func:`score` from its chunks' results ``(pose a, pose b, sums)``, in chunk order."""
+    B, metric, perturbation, scene = T.shape[0], job.metric, job.perturbation, job.scene
+    include_landmark_ids = job.include_ids
     keys = ("fif", "lidia", "graded", "n_fov", "n_geo", "n_lidia")
     if len(parts) == 1:  # one chunk holds every pose and landmark: its sums are the results
         sums = parts[0][2]
@@ -842,9 +885,219 @@ def score(
         perturbation=perturbation,
         occlusion_modelled=scene is not None,
         n_rays=int(n_rays),
-        lighting=applied,
+        lighting=job.lighting,
         inside_mesh=scene.inside_closed(camera_centers(T)) if scene is not None else np.zeros(B, dtype=bool),
     )
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedLightSets:
+    """What :func:`score_light_sets` derives from a map and its light sets, whatever the poses: each set's lit
+    union, irradiance and detectability tables (:func:`prepare_light_sets`). Built once, it scores any number
+    of batches of poses (:func:`score_prepared`): a sweep prepares a block of light sets once for all its poses.
+
+    nbytes : the memory its tables hold (about 17 bytes per landmark and light set of world-fixed lights)
+    """
+
+    landmarks: LandmarkMap
+    scene: Scene | None
+    camera: Camera
+    n_sets: int
+    jobs: tuple
+    order: np.ndarray | None
+    shared: _SharedSets | None
+    fused: tuple[int, ...]
+    other: tuple[int, ...]
+    nbytes: int
+
+    def __len__(self) -> int:
+        return self.n_sets
+
+
+def prepare_light_sets(
+    landmarks: LandmarkMap,
+    scene: Scene | None,
+    camera: Camera,
+    light_sets: Sequence[Sequence[Light]],
+    *,
+    metric: str = "trace",
+    perturbation: str = "camera",
+    light_masks: MaskProvider | None = None,
+    normals: np.ndarray | None = None,
+    graded: GradedParams | None = None,
+    lighting: str = "side",
+) -> PreparedLightSets:
+    """The pose-independent part of :func:`score_light_sets` (arguments as there)."""
+    if not isinstance(landmarks, LandmarkMap):
+        raise InvalidInput("landmarks", "expected a LandmarkMap")
+    if scene is not None and not isinstance(scene, Scene):
+        raise InvalidInput("scene", "expected a Scene or None")
+    if not isinstance(camera, Camera):
+        raise InvalidInput("camera", "expected a Camera")
+    sets = check_light_sets(light_sets)
+    metric = check_metric(metric)
+    perturbation = check_perturbation(perturbation)
+    lighting = check_lighting(lighting)
+    normals, graded = _ordered_normals(landmarks, scene, normals, graded)
+    made = [_score_job(landmarks, scene, camera, lights, metric, perturbation, False, light_masks, normals, graded,
+                       lighting) for lights in sets]  # fmt: skip
+    jobs = tuple(job for job, _ in made)
+    fused = tuple(k for k, job in enumerate(jobs) if job.fused)
+    other = tuple(k for k, job in enumerate(jobs) if not job.fused)
+    shared = _SharedSets([jobs[k] for k in fused]) if fused else None
+    nbytes = sum(job.lit_world.nbytes for job in jobs) + (shared.nbytes if shared is not None else 0)
+    nbytes += sum(0 if job.world_irradiance is None else job.world_irradiance.nbytes + job.world_detectability.nbytes
+                  for job in (jobs[k] for k in other))  # fmt: skip
+    order = made[0][1] if made else None
+    return PreparedLightSets(landmarks, scene, camera, len(jobs), jobs, order, shared, fused, other, nbytes)
+
+
+def score_light_sets(
+    landmarks: LandmarkMap,
+    scene: Scene | None,
+    camera: Camera,
+    T_cw,
+    light_sets: Sequence[Sequence[Light]],
+    *,
+    metric: str = "trace",
+    perturbation: str = "camera",
+    light_masks: MaskProvider | None = None,
+    chunk_pairs: int = CHUNK_PAIRS,
+    normals: np.ndarray | None = None,
+    graded: GradedParams | None = None,
+    lighting: str = "side",
+) -> list[ScoreResult]:
+    """:func:`score` of the same poses under each of several light sets, sharing the camera's visibility.
+
+    P_FoV and P_geo do not depend on the light: each chunk's field-of-view pairs are found and their occlusion
+    rays cast once, and every light set's P_LIDIA, graded weights and sums are evaluated on them (the sets of
+    world-fixed lights in one compiled pass, :func:`lidia_core.kernels.accumulate_sets`). Each result equals
+    ``score(landmarks, scene, camera, T_cw, light_sets[k], ...)`` bit for bit: the same chunks, the same
+    additions in the same order (sets whose camera-mounted lights take the NumPy path share their rays among
+    themselves, on that path's chunks). ``n_rays`` of each result counts the rays :func:`score` would cast for
+    that set; the occlusion rays among them were cast once for all sets.
+
+    T_cw       : (B, 4, 4) or (4, 4) float64 world-to-camera poses
+    light_sets : K sequences of Suns and Spotlights; other arguments as for :func:`score` (no landmark ids)
+    returns    : K :class:`ScoreResult`, in the order of ``light_sets``
+    """
+    prepared = prepare_light_sets(landmarks, scene, camera, light_sets, metric=metric, perturbation=perturbation,
+                                  light_masks=light_masks, normals=normals, graded=graded, lighting=lighting)  # fmt: skip
+    return score_prepared(prepared, T_cw, chunk_pairs=chunk_pairs)
+
+
+def score_prepared(prepared: PreparedLightSets, T_cw, *, chunk_pairs: int = CHUNK_PAIRS) -> list[ScoreResult]:
+    """:func:`score_light_sets` of poses ``T_cw`` (B, 4, 4) under light sets prepared by :func:`prepare_light_sets`."""
+    if not isinstance(prepared, PreparedLightSets):
+        raise InvalidInput("prepared", "expected the result of prepare_light_sets()")
+    T = validate_poses_T_cw(T_cw)
+    if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
+        raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
+    landmarks, jobs, fused, other = prepared.landmarks, prepared.jobs, prepared.fused, prepared.other
+    B, n_landmarks = T.shape[0], len(landmarks)
+    parts: list[list] = [[] for _ in jobs]
+    if fused:
+        workers = worker_count()
+        plan = _chunk_plan(B, n_landmarks, chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
+        results = _run_chunks(prepared.shared, T, plan, workers, task=_shared_fused_task)
+        for (a, b, *_), per_set in zip(plan, results):
+            for k, part in zip(fused, per_set):
+                parts[k].append((a, b, part))
+    if other:
+        in_flight = deque()
+
+        def finish(a: int, b: int, T_chunk: np.ndarray, ready) -> None:
+            for k in other:
+                parts[k].append((a, b, _score_chunk(jobs[k], T_chunk, ready)))
+
+        for a, b, l0, l1 in _chunk_plan(B, n_landmarks, chunk_pairs):
+            in_flight.append((a, b, T[a:b], _prepare_chunk(jobs[other[0]], T[a:b], l0, l1)))
+            if len(in_flight) > PIPELINE_DEPTH:
+                finish(*in_flight.popleft())
+        while in_flight:
+            finish(*in_flight.popleft())
+    return [_score_result(landmarks, T, job, prepared.order, part) for job, part in zip(jobs, parts)]
+
+
+def check_light_sets(light_sets) -> list[tuple[Light, ...]]:
+    """Validate a sequence of light sets (each a sequence of Suns and Spotlights); returns a list of tuples."""
+    if isinstance(light_sets, (Sun, Spotlight, str, bytes)) or not isinstance(light_sets, Sequence):
+        raise InvalidInput("light_sets", "expected a sequence of light sets (sequences of Sun / Spotlight)")
+    out = []
+    for k, lights in enumerate(light_sets):
+        try:
+            out.append(check_lights(lights))
+        except InvalidInput as exc:
+            raise InvalidInput(f"light_sets[{k}].{exc.field}", str(exc).split(": ", 1)[1]) from None
+    return out
+
+
+class _SharedSets:
+    """The fused-path jobs of :func:`score_light_sets`; those with world-fixed lights only are summed together by
+    :func:`lidia_core.kernels.accumulate_sets` (their lit masks and detectability tables stacked)."""
+
+    def __init__(self, jobs: list[_Job]):
+        self.jobs = jobs
+        self.world_only = [i for i, job in enumerate(jobs) if not job.lamps]
+        self.with_lamps = [i for i, job in enumerate(jobs) if job.lamps]
+        group = [jobs[i] for i in self.world_only]
+        # landmark-major (2L, K), both sides of each landmark: a pair reads every set's values from one row
+        self.lit_sets = np.stack([job.lit_world for job in group], axis=1) if group else None
+        graded = bool(group) and group[0].graded is not None
+        self.detect_sets = np.stack([job.world_detectability for job in group], axis=1) if graded else np.zeros((0, 0))
+        for job in group:  # read from the stacks only: their own copies would double the memory
+            job.world_irradiance = job.world_detectability = None
+        self.nbytes = self.detect_sets.nbytes + (self.lit_sets.nbytes if group else 0)
+        self.nbytes += sum(jobs[i].world_irradiance.nbytes + jobs[i].world_detectability.nbytes
+                           for i in self.with_lamps if jobs[i].world_irradiance is not None)  # fmt: skip
+
+
+def _shared_fused_task(shared: _SharedSets, T_cw: np.ndarray, l0: int, l1: int) -> list[dict]:
+    """One chunk of the fused path for several light sets: its pairs and occlusion rays once (the rays do not
+    depend on the light), then every set's sums on them: the world-lit sets in one pass, the others one by one."""
+    jobs = shared.jobs
+    prepared = _prepare_chunk(jobs[0], T_cw, l0, l1, here=True)
+    out: list[dict | None] = [None] * len(jobs)
+    for i in shared.with_lamps:
+        out[i] = _score_chunk_fused(jobs[i], T_cw, prepared)
+    if shared.world_only:
+        for i, part in zip(shared.world_only, _world_sets_chunk(shared, T_cw, prepared)):
+            out[i] = part
+    return out
+
+
+def _world_sets_chunk(shared: _SharedSets, T_cw: np.ndarray, prepared) -> list[dict]:
+    """:func:`_score_chunk_fused` of each world-lit set of ``shared``, in one compiled pass over the pairs."""
+    job = shared.jobs[shared.world_only[0]]
+    n, n_sets = T_cw.shape[0], len(shared.world_only)
+    pose_idx, lm_idx, n_fov, centers, occluded, _ = prepared  # no depth grids: the exact visibility
+    hit = _EMPTY_BOOL if occluded is None else occluded()
+    k = int(lm_idx.size)
+    full = job.metric != "trace"
+    graded = job.graded is not None
+    sums = np.zeros((n_sets, 3, n)) if not full else np.zeros((0, 3, 0))
+    fims = np.zeros((n_sets, 3, n, 6, 6)) if full else np.zeros((0, 3, 0, 6, 6))
+    n_geo, n_lidia = np.zeros(n, np.int64), np.zeros((n_sets, n), np.int64)
+    kernels.accumulate_sets(
+        k, hit, occluded is not None, pose_idx, lm_idx, job.points, centers, job.sq_norms,
+        job.perturbation == "world", job.inv_sigma2, shared.lit_sets, graded,
+        job.normals if graded else _EMPTY_VECTORS, shared.detect_sets, job.view_curve, full, sums, fims, n_geo,
+        n_lidia,
+    )  # fmt: skip
+    totals = fims if full else sums
+    return [
+        {
+            "fif": totals[0, 0].copy(),  # summed once, the same for every set
+            "lidia": totals[s, 1],
+            "graded": totals[s, 2] if graded else None,
+            "n_fov": n_fov.copy(),
+            "n_geo": n_geo.copy(),
+            "n_lidia": n_lidia[s],
+            "index": None,
+            "n_rays": k if occluded is not None else 0,
+        }
+        for s in range(n_sets)
+    ]
 
 
 def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
