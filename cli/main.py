@@ -9,7 +9,7 @@ Exit codes
 field, flag or value that is refused; the message names it) · 4 unknown map · 5 map name taken (use
 ``--replace``), or the built-in ``demo`` · 6 a stored map is corrupted · 7 an input is over its size limit ·
 8 ``serve``: the HTTP address cannot be listened on · 9 ``serve``: the zenoh session cannot open · 10 ``plan``:
-no path was found. ``lidia --help`` shows the same table (:data:`EXIT_CODES_HELP`).
+no path was found · 11 ``sweep``: the Dask scheduler cannot be reached. ``lidia --help`` shows the same table (:data:`EXIT_CODES_HELP`).
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ EXIT_MAP_EXISTS = 5
 EXIT_MAP_CORRUPT = 6
 EXIT_TOO_LARGE = 7
 EXIT_NO_PATH = 10  # plan: no path was found (the message says why)
+EXIT_CLUSTER_UNAVAILABLE = 11  # sweep: the Dask scheduler cannot be reached
 
 _EXIT_CODES = ((MapNotFound, EXIT_MAP_NOT_FOUND), (MapExists, EXIT_MAP_EXISTS), (BuiltinMap, EXIT_MAP_EXISTS), (MapCorrupt, EXIT_MAP_CORRUPT),
                (TooLarge, EXIT_TOO_LARGE), (InvalidInput, EXIT_INVALID_INPUT), (LidiaError, EXIT_FAILURE))  # fmt: skip
@@ -60,7 +61,7 @@ EXIT_CODES_HELP = (
     "Exit codes: 0 success · 1 any other failure · 2 usage error · 3 invalid input (the message names the file, "
     "field or flag) · 4 unknown map · 5 map name taken, or the built-in demo · 6 a stored map is corrupted · "
     "7 over a size limit · 8 serve: the address cannot be listened on · 9 serve: zenoh cannot start · "
-    "10 plan: no path found."
+    "10 plan: no path found · 11 sweep: the Dask scheduler cannot be reached."
 )
 
 
@@ -1174,7 +1175,7 @@ def sweep_cmd(
     Rows are pose-major (pose, t, light_set, lidia, fif, graded, n_fov, n_geo, n_lidia); a pose's occlusion rays
     are cast once for all light sets. Exit code 8: the scheduler cannot be reached.
     """
-    from lidia_cli.sweep import EXIT_CLUSTER_UNAVAILABLE, sweep_command
+    from lidia_cli.sweep import sweep_command
     from lidia_cluster import ClusterUnavailable
 
     try:

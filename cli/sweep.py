@@ -31,7 +31,6 @@ from lidia_core.sweep import COLUMNS
 from lidia_service.schemas import LightSpec, Strict
 
 #: Exit code of ``lidia sweep`` when the Dask scheduler cannot be reached.
-EXIT_CLUSTER_UNAVAILABLE = 11
 
 OUT_SUFFIXES = (".npz", ".csv", ".parquet")
 

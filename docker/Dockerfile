@@ -21,6 +21,7 @@ COPY lidia_core/ lidia_core/
 COPY service/ service/
 COPY cli/ cli/
 COPY lidia_cluster/ lidia_cluster/
+COPY lidia_view/ lidia_view/
 # The exact versions CI tests (constraints.txt); no extras: the service needs neither OpenCV nor matplotlib.
 RUN pip install --no-cache-dir -c constraints.txt . && rm -rf build lidia.egg-info
 

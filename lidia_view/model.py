@@ -78,8 +78,9 @@ def landmark_sets(stored, T_cw, lights, light_masks=None, graded: GradedParams |
     fov = fov_mask(points, T, stored.camera)[0] & (np.einsum("ij,ij->i", offsets, offsets) >= MIN_SQ_DISTANCE)
     geo_ids = score(stored.landmarks, stored.scene, stored.camera, T, [_ALL_ROUND_LAMP],
                     include_landmark_ids=True).lidia_ids[0]  # fmt: skip
+    normals = stored.normals if stored.scene is not None else None  # the side-aware rule, as the service scores
     lit_ids = score(stored.landmarks, stored.scene, stored.camera, T, lights, include_landmark_ids=True,
-                    light_masks=light_masks).lidia_ids[0]  # fmt: skip
+                    light_masks=light_masks, normals=normals).lidia_ids[0]  # fmt: skip
     geo = _ids_to_mask(ids, geo_ids)
     lit = _ids_to_mask(ids, lit_ids)
     classes = np.full(len(points), OUTSIDE, dtype=np.int8)

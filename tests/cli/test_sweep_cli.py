@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from lidia_cli.main import EXIT_INVALID_INPUT, app
-from lidia_cli.sweep import EXIT_CLUSTER_UNAVAILABLE
+from lidia_cli.main import EXIT_CLUSTER_UNAVAILABLE, EXIT_INVALID_INPUT, app
 from lidia_core import score
 from lidia_core.store import MapStore
 from tests.sweep_world import sweep_bundle, sweep_map, sweep_poses, sweep_suns

@@ -25,9 +25,19 @@ def blas_threads() -> list[int]:
 
 @pytest.fixture
 def two_blas_threads():
+    import time
+
+    from lidia_core import raycast
+
     controller = ThreadpoolController()
     if not blas_threads():
         pytest.skip("NumPy reports no BLAS library to limit")
+    # The limit is process-wide: wait (bounded) for work that an earlier test left running in a thread of its own
+    # (a server's or a view's) to leave its body, so that this test owns the limit.
+    deadline = time.monotonic() + 60.0
+    while raycast._BLAS_USERS and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert raycast._BLAS_USERS == 0, "another thread keeps BLAS limited"
     with controller.limit(limits=2, user_api="blas"):
         yield
 

@@ -54,7 +54,7 @@ LIGHTS = {
 def test_view_sets_and_weights_sum_to_the_scores_of_each_pose(demo, case):
     lights = LIGHTS[case]
     T = demo_ring()[[0, 5, 13]]
-    result = score(demo.landmarks, demo.scene, demo.camera, T, lights, normals=demo.normals)
+    result = score(demo.landmarks, demo.scene, demo.camera, T, lights, normals=demo.normals, perturbation="world")
     for k in range(len(T)):
         sets = landmark_sets(demo, T[k], lights)
         c = sets.classes
