@@ -177,7 +177,7 @@ def test_version_and_the_exit_code_table_in_help():
     assert r.exit_code == 0 and r.stdout.strip() == f"lidia {__version__}"
     text = " ".join(lidia("--help").stdout.split())
     codes = {v for k, v in vars(cli).items() if k.startswith("EXIT_") and isinstance(v, int)}
-    assert codes == set(range(1, 11)) - {2}
+    assert codes == set(range(1, 12)) - {2}
     for code in sorted(codes | {0, 2}):
         assert re.search(rf"(?<![\d.]){code} [a-z]", text.split("Exit codes:", 1)[1]), code
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -42,7 +45,23 @@ def two_blas_threads():
         yield
 
 
+def _in_a_process_of_its_own(name: str) -> bool:
+    """Run test ``name`` of this module in a fresh interpreter (True: done there) unless this is that interpreter.
+
+    The BLAS limit is process-wide state of OpenBLAS, and in the whole suite other modules (the schemathesis
+    ones build an app at import) leave it in states these tests cannot own; alone, they see only their own."""
+    if os.environ.get("LIDIA_TEST_ISOLATED") == "1":
+        return False
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"{__file__}::{name}"],
+                            env={**os.environ, "LIDIA_TEST_ISOLATED": "1"}, capture_output=True, text=True,
+                            timeout=240)  # fmt: skip
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-2000:]
+    return True
+
+
 def test_limit_inside_and_restored_after_nested_and_concurrent_bodies(two_blas_threads):
+    if _in_a_process_of_its_own("test_limit_inside_and_restored_after_nested_and_concurrent_bodies"):
+        return
     inside, started, release = [], threading.Event(), threading.Event()
 
     def worker():
@@ -66,6 +85,8 @@ def test_limit_inside_and_restored_after_nested_and_concurrent_bodies(two_blas_t
 
 
 def test_best_view_runs_with_one_blas_thread_and_restores(two_blas_threads, monkeypatch):
+    if _in_a_process_of_its_own("test_best_view_runs_with_one_blas_thread_and_restores"):
+        return
     seen = []
     import lidia_core.viewpoint as viewpoint
 
