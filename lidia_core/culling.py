@@ -162,16 +162,13 @@ def depth_grids(scene: Scene, T_cw: np.ndarray, camera: Camera, threads: int | N
     texel_ref = np.empty((B, hs - 1, ws - 1), np.int64)
     n_fine = kernels.bent_texels(depth, ws, hs, BEND_TOLERANCE, texel_ref)
     r = FINE_STEPS
-    m = n_fine * ((r + 1) * (r + 1) - 4)
-    origins, directions = np.empty((m, 3), np.float32), np.empty((m, 3), np.float32)
-    kernels.fine_rays(T_cw, camera.intrinsics, scene.frame, ws, hs, texel_ref, r, origins, directions)
+    slot = np.empty((B, (hs - 1) * r + 1, (ws - 1) * r + 1), np.int64)
+    capacity = n_fine * ((r + 1) * (r + 1) - 4)
+    origins, directions = np.empty((capacity, 3), np.float32), np.empty((capacity, 3), np.float32)
+    m = kernels.fine_rays(T_cw, camera.intrinsics, scene.frame, ws, hs, texel_ref, r, slot, origins, directions)
+    distances = scene.distances_normalized(origins[:m], directions[:m], threads=threads)
     fine = np.empty((n_fine, r + 1, r + 1), np.float32)
-    inner = np.ones((r + 1, r + 1), dtype=bool)
-    inner[::r, ::r] = False  # the corners come from the depth grid
-    fine[:, inner] = scene.distances_normalized(origins, directions, threads=threads).reshape(n_fine, inner.sum())
-    b, j, i = np.nonzero(texel_ref >= 0)  # in the texels' numbering order
-    fine[:, 0, 0], fine[:, 0, r], fine[:, r, 0], fine[:, r, r] = (depth[b, j, i], depth[b, j, i + 1],
-                                                                  depth[b, j + 1, i], depth[b, j + 1, i + 1])  # fmt: skip
+    kernels.gather_fine(depth, texel_ref, r, slot, distances, fine)
     return DepthGrids(depth, texel_ref, fine, n + m)
 
 

@@ -384,6 +384,25 @@ def first_bad_pose(T, tolerance):
 # the landmark tree that drops whole boxes of landmarks outside the field of view or behind that image.
 
 
+@_compiled(inline="always")
+def _centre32(T_cw, b, frame):
+    """Pose b's camera centre ``C = −R_cwᵀ t_cw`` in the normalised frame, as three float32."""
+    c = np.empty(3)
+    for i in range(3):
+        c[i] = -(T_cw[b, 0, i] * T_cw[b, 0, 3] + T_cw[b, 1, i] * T_cw[b, 1, 3] + T_cw[b, 2, i] * T_cw[b, 2, 3])
+    return (np.float32((c[0] - frame[0]) / frame[3]), np.float32((c[1] - frame[1]) / frame[3]),
+            np.float32((c[2] - frame[2]) / frame[3]))  # fmt: skip
+
+
+@_compiled(inline="always")
+def _grid_ray(T_cw, b, x, y, frame, origin, origins, directions, k):
+    """Ray k from pose b's centre ``origin`` along ``R_cwᵀ (x, y, 1)`` (normalised image coordinates), divided by
+    the scene's diameter: Embree's distance along it is the z-depth in metres."""
+    origins[k, 0], origins[k, 1], origins[k, 2] = origin
+    for a in range(3):
+        directions[k, a] = np.float32((T_cw[b, 0, a] * x + T_cw[b, 1, a] * y + T_cw[b, 2, a]) / frame[3])
+
+
 @_compiled()
 def depth_rays(T_cw, intrinsics, frame, ws, hs, origins, directions):
     """Rays from each camera centre through a ``hs × ws`` grid of image points, in the normalised frame.
@@ -398,19 +417,11 @@ def depth_rays(T_cw, intrinsics, frame, ws, hs, origins, directions):
     fx, fy, px, py, width, height = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3], intrinsics[4], intrinsics[5]
     k = 0
     for b in range(T_cw.shape[0]):
-        c = np.empty(3)
-        for i in range(3):
-            c[i] = -(T_cw[b, 0, i] * T_cw[b, 0, 3] + T_cw[b, 1, i] * T_cw[b, 1, 3] + T_cw[b, 2, i] * T_cw[b, 2, 3])
-        ox = np.float32((c[0] - frame[0]) / frame[3])
-        oy = np.float32((c[1] - frame[1]) / frame[3])
-        oz = np.float32((c[2] - frame[2]) / frame[3])
+        origin = _centre32(T_cw, b, frame)
         for j in range(hs):
             y = (j * height / (hs - 1) - py) / fy
             for i in range(ws):
-                x = (i * width / (ws - 1) - px) / fx
-                origins[k, 0], origins[k, 1], origins[k, 2] = ox, oy, oz
-                for a in range(3):
-                    directions[k, a] = np.float32((T_cw[b, 0, a] * x + T_cw[b, 1, a] * y + T_cw[b, 2, a]) / frame[3])
+                _grid_ray(T_cw, b, (i * width / (ws - 1) - px) / fx, y, frame, origin, origins, directions, k)
                 k += 1
 
 
@@ -457,51 +468,54 @@ def bent_texels(depth, ws, hs, tolerance, texel_ref):
 
 
 @_compiled()
-def fine_rays(T_cw, intrinsics, frame, ws, hs, texel_ref, r, origins, directions):
-    """:func:`depth_rays` through an (r + 1) × (r + 1) grid over each numbered texel of :func:`bent_texels`, but
-    for its four corners (points of the depth grid), texel after texel in their numbering, rows first."""
+def fine_rays(T_cw, intrinsics, frame, ws, hs, texel_ref, r, slot, origins, directions):
+    """:func:`depth_rays` through the points of an r times finer grid that lie on the numbered texels of
+    :func:`bent_texels` but not on the depth grid, each point once (neighbouring texels share their edges' points).
+
+    slot    : (B, (hs − 1)·r + 1, (ws − 1)·r + 1) int64, out: each fine point's ray, or −1 (not cast)
+    returns : the rays written
+    """
     fx, fy, px, py, width, height = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3], intrinsics[4], intrinsics[5]
-    du, dv = width / (ws - 1), height / (hs - 1)
+    du, dv = width / ((ws - 1) * r), height / ((hs - 1) * r)
+    k = 0
     for b in range(T_cw.shape[0]):
-        c = np.empty(3)
-        for a in range(3):
-            c[a] = -(T_cw[b, 0, a] * T_cw[b, 0, 3] + T_cw[b, 1, a] * T_cw[b, 1, 3] + T_cw[b, 2, a] * T_cw[b, 2, 3])
-        ox = np.float32((c[0] - frame[0]) / frame[3])
-        oy = np.float32((c[1] - frame[1]) / frame[3])
-        oz = np.float32((c[2] - frame[2]) / frame[3])
+        origin = _centre32(T_cw, b, frame)
+        slot[b] = -1
         for j in range(hs - 1):
             for i in range(ws - 1):
+                if texel_ref[b, j, i] < 0:
+                    continue
+                for fj in range(j * r, j * r + r + 1):
+                    for fi in range(i * r, i * r + r + 1):
+                        if (fj % r == 0 and fi % r == 0) or slot[b, fj, fi] >= 0:
+                            continue  # a point of the depth grid, or one cast for a neighbour
+                        slot[b, fj, fi] = k
+                        _grid_ray(T_cw, b, (fi * du - px) / fx, (fj * dv - py) / fy, frame, origin, origins,
+                                  directions, k)  # fmt: skip
+                        k += 1
+    return k
+
+
+@_compiled()
+def gather_fine(depth, texel_ref, r, slot, distances, fine):
+    """Each numbered texel's (r + 1) × (r + 1) finer grid: the depth grid's values at its corners, the rays of
+    :func:`fine_rays` elsewhere.
+
+    fine : (n, r + 1, r + 1) float32, out
+    """
+    for b in range(texel_ref.shape[0]):
+        for j in range(texel_ref.shape[1]):
+            for i in range(texel_ref.shape[2]):
                 q = texel_ref[b, j, i]
                 if q < 0:
                     continue
-                k = q * ((r + 1) * (r + 1) - 4)
                 for sj in range(r + 1):
-                    y = ((j + sj / r) * dv - py) / fy
                     for si in range(r + 1):
-                        if (sj == 0 or sj == r) and (si == 0 or si == r):
-                            continue  # a corner: a point of the depth grid
-                        x = ((i + si / r) * du - px) / fx
-                        origins[k, 0], origins[k, 1], origins[k, 2] = ox, oy, oz
-                        for a in range(3):
-                            directions[k, a] = np.float32((T_cw[b, 0, a] * x + T_cw[b, 1, a] * y + T_cw[b, 2, a]) / frame[3])
-                        k += 1
-
-
-@_compiled(inline="always")
-def _bends(depth, b, j, i, ws, hs, tolerance):
-    """Whether the surface seen at grid point (j, i) of pose b is not one plane with its four neighbours: the
-    inverse depth of a plane is affine in the image, so its second differences vanish; at an edge (a depth step,
-    a crease, a gap) they do not. Points on the grid's border compare along the border only."""
-    w = 1.0 / depth[b, j, i]
-    if 0 < i < ws - 1:
-        a, c = 1.0 / depth[b, j, i - 1], 1.0 / depth[b, j, i + 1]
-        if abs(a - 2.0 * w + c) > tolerance * (abs(a) + 2.0 * abs(w) + abs(c)):
-            return True
-    if 0 < j < hs - 1:
-        a, c = 1.0 / depth[b, j - 1, i], 1.0 / depth[b, j + 1, i]
-        if abs(a - 2.0 * w + c) > tolerance * (abs(a) + 2.0 * abs(w) + abs(c)):
-            return True
-    return False
+                        fj, fi = j * r + sj, i * r + si
+                        if fj % r == 0 and fi % r == 0:
+                            fine[q, sj, si] = depth[b, fj // r, fi // r]
+                        else:
+                            fine[q, sj, si] = distances[slot[b, fj, fi]]
 
 
 @_compiled(inline="always")
@@ -587,6 +601,25 @@ def _max_depth(pyramid, offsets, widths, heights, n_levels, t0, t1, s0, s1):
     return m
 
 
+@_compiled(inline="always")
+def _box_in_view(p, lo, hi, node):
+    """(wholly inside, wholly outside) the field of view's four half-spaces p (4, 4) of :func:`_pose_planes`, for
+    the box ``lo[node]…hi[node]``: outside when one half-space has all of it outside, inside when all have it in."""
+    inside = True
+    for j in range(4):
+        vmax = p[j, 3]
+        vmin = p[j, 3]
+        for a in range(3):
+            s, t = p[j, a] * lo[node, a], p[j, a] * hi[node, a]
+            vmax += max(s, t)
+            vmin += min(s, t)
+        if vmax < 0.0:
+            return False, True
+        if vmin < 0.0:
+            inside = False
+    return inside, False
+
+
 @_compiled()
 def culled_pairs(points, lo, hi, leaf_size, n_tree_levels, T_cw, b0, intrinsics, frame, points32, eps, with_rays,
                  write_rays, depth, ws, hs, texel_ref, fine, bend_tolerance, margin_rel, margin_abs, centers, pose_out, lm_out,
@@ -648,21 +681,7 @@ def culled_pairs(points, lo, hi, leaf_size, n_tree_levels, T_cw, b0, intrinsics,
             node, d = stack[top], stack[top + 1]
             if lo[node, 0] > hi[node, 0]:
                 continue  # no landmarks
-            # The field of view: out when a half-space has the whole box outside, in when every one has it inside.
-            inside = True
-            outside = False
-            for j in range(4):
-                vmax = p[j, 3]
-                vmin = p[j, 3]
-                for a in range(3):
-                    s, t = p[j, a] * lo[node, a], p[j, a] * hi[node, a]
-                    vmax += max(s, t)
-                    vmin += min(s, t)
-                if vmax < 0.0:
-                    outside = True
-                    break
-                if vmin < 0.0:
-                    inside = False
+            inside, outside = _box_in_view(p, lo, hi, node)
             if outside:
                 continue
             first = (node - ((1 << d) - 1)) << (leaf_depth - d)
@@ -764,20 +783,7 @@ def fov_count(points, lo, hi, leaf_size, n_tree_levels, T_cw, intrinsics, n_fov)
             node, d = stack[top], stack[top + 1]
             if lo[node, 0] > hi[node, 0]:
                 continue
-            inside = True
-            outside = False
-            for j in range(4):
-                vmax = p[j, 3]
-                vmin = p[j, 3]
-                for a in range(3):
-                    s, t = p[j, a] * lo[node, a], p[j, a] * hi[node, a]
-                    vmax += max(s, t)
-                    vmin += min(s, t)
-                if vmax < 0.0:
-                    outside = True
-                    break
-                if vmin < 0.0:
-                    inside = False
+            inside, outside = _box_in_view(p, lo, hi, node)
             if outside:
                 continue
             first = (node - ((1 << d) - 1)) << (leaf_depth - d)

@@ -735,12 +735,7 @@ def score(
                  ``n_rays`` counts the depth grid's rays too.
     returns   : :class:`ScoreResult`, poses in input order
     """
-    if not isinstance(landmarks, LandmarkMap):
-        raise InvalidInput("landmarks", "expected a LandmarkMap")
-    if scene is not None and not isinstance(scene, Scene):
-        raise InvalidInput("scene", "expected a Scene or None")
-    if not isinstance(camera, Camera):
-        raise InvalidInput("camera", "expected a Camera")
+    _check_map_arguments(landmarks, scene, camera)
     T = validate_poses_T_cw(T_cw)
     lights = check_lights(lights)
     metric = check_metric(metric)
@@ -766,6 +761,16 @@ def score(
     else:
         parts = _run_poses(job, T, chunk_pairs, culled)
     return _score_result(landmarks, T, job, order, parts)
+
+
+def _check_map_arguments(landmarks, scene, camera) -> None:
+    """InvalidInput unless ``landmarks`` is a LandmarkMap, ``scene`` a Scene or None and ``camera`` a Camera."""
+    if not isinstance(landmarks, LandmarkMap):
+        raise InvalidInput("landmarks", "expected a LandmarkMap")
+    if scene is not None and not isinstance(scene, Scene):
+        raise InvalidInput("scene", "expected a Scene or None")
+    if not isinstance(camera, Camera):
+        raise InvalidInput("camera", "expected a Camera")
 
 
 def _score_job(
@@ -928,12 +933,7 @@ def prepare_light_sets(
     lighting: str = "side",
 ) -> PreparedLightSets:
     """The pose-independent part of :func:`score_light_sets` (arguments as there)."""
-    if not isinstance(landmarks, LandmarkMap):
-        raise InvalidInput("landmarks", "expected a LandmarkMap")
-    if scene is not None and not isinstance(scene, Scene):
-        raise InvalidInput("scene", "expected a Scene or None")
-    if not isinstance(camera, Camera):
-        raise InvalidInput("camera", "expected a Camera")
+    _check_map_arguments(landmarks, scene, camera)
     sets = check_light_sets(light_sets)
     metric = check_metric(metric)
     perturbation = check_perturbation(perturbation)

@@ -68,7 +68,11 @@ def test_depth_grid_refines_the_texels_at_an_edge_and_misses_read_far():
     assert np.any(grids.depth > 1e30) and np.any(np.abs(grids.depth - 10.0) < 1e-3)
     refined = grids.texel_ref[0] >= 0
     assert refined.any() and refined.sum() < refined.size // 4  # only along the edge
-    assert grids.n_rays == grids.depth.size + grids.fine.size - 4 * grids.fine.shape[0]  # corners not recast
+    # The finer grids' corners are the depth grid's, and neighbouring texels share their edges' points: cast once.
+    assert grids.depth.size < grids.n_rays < grids.depth.size + grids.fine.size - 4 * grids.fine.shape[0]
+    # Their values are the plane's (z-depth 10 m) or a miss, by the side of the edge each ray passes.
+    assert np.all((np.abs(grids.fine - 10.0) < 1e-3) | (grids.fine > 1e30))
+    assert np.any(np.abs(grids.fine - 10.0) < 1e-3) and np.any(grids.fine > 1e30)
 
 
 def test_fov_counts_equal_the_exact_count(city):
