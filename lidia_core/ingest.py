@@ -363,6 +363,36 @@ def _all_numbers(line: str) -> bool:
 
 
 def _read_csv(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """``x,y,z[,id]`` rows, an optional header line, ``#`` comments. NumPy's reader parses a well-formed file in
+    chunks (peak memory near the array's own); a file it refuses is read again line by line for a message that
+    names the line."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            first = fh.readline()
+        header = bool(first) and not _all_numbers(first.rstrip("\r\n"))
+        table = np.loadtxt(path, delimiter=",", comments="#", skiprows=1 if header else 0, ndmin=2,
+                           dtype=np.float64, encoding="utf-8")  # fmt: skip
+    except UnicodeDecodeError:
+        raise InvalidInput(str(path), "not a text file") from None
+    except ValueError:
+        table = None
+    if table is not None and table.shape[0] and table.shape[1] in (3, 4) and np.all(np.isfinite(table)):
+        return _csv_columns(path, table)
+    return _read_csv_lines(path)
+
+
+def _csv_columns(path: Path, table: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """The points (and ids, from a fourth column of integers) of a CSV table ``(L, 3 or 4) float64``."""
+    ids = None
+    if table.shape[1] == 4:
+        if np.any(table[:, 3] != np.round(table[:, 3])):
+            raise InvalidInput(str(path), "the id column must hold integers")
+        ids = table[:, 3].astype(np.int64)
+    return np.ascontiguousarray(table[:, :3]), ids
+
+
+def _read_csv_lines(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`_read_csv` line by line: the message of a refused file names its line."""
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
     except UnicodeDecodeError:
@@ -389,13 +419,7 @@ def _read_csv(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         rows.append(values)
     if not rows:
         raise InvalidInput(str(path), "no points")
-    table = np.array(rows)
-    ids = None
-    if table.shape[1] == 4:
-        if np.any(table[:, 3] != np.round(table[:, 3])):
-            raise InvalidInput(str(path), "the id column must hold integers")
-        ids = table[:, 3].astype(np.int64)
-    return table[:, :3], ids
+    return _csv_columns(path, np.array(rows))
 
 
 def _load_trimesh(path: Path, what: str):
