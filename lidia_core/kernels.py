@@ -197,6 +197,25 @@ def _pair_fim(F, px, py, pz, vx, vy, vz, d2, scale):
             F[i, j] = (F[i, j] - q[i] * q[j]) * w
 
 
+@_compiled(inline="always")
+def _pair_information(F, points, centers, sq_norms, b, m, world_perturbation, full, inv_sigma2):
+    """Landmark m seen from pose b: the offset X − C (three floats), its squared length, and the information of
+    the pair: its 6 × 6 FIM into F when ``full`` (then the trace returned is 0), else the FIM's trace under the
+    world perturbation (lever arm X) or the camera one (lever arm X − C)."""
+    x, y, z = points[m, 0], points[m, 1], points[m, 2]
+    vx, vy, vz = x - centers[b, 0], y - centers[b, 1], z - centers[b, 2]
+    d2 = vx * vx + vy * vy + vz * vz
+    info = 0.0
+    if full:
+        _pair_fim(F, vx, vy, vz, vx, vy, vz, d2, inv_sigma2)
+    elif world_perturbation:
+        pu = x * vx + y * vy + z * vz
+        info = ((pu * pu / d2 + sq_norms[m] + 2.0) / d2) * inv_sigma2
+    else:
+        info = (2.0 / d2 + 2.0) * inv_sigma2
+    return vx, vy, vz, d2, info
+
+
 @_compiled()
 def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq_norms, world_perturbation,
                inv_sigma2, lit_world, lamp_axes, lamp_cos, lamp_intensity, graded, normals, irradiance,
@@ -231,17 +250,8 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
             continue
         b = pose_idx[k]
         m = lm_idx[k]
-        x, y, z = points[m, 0], points[m, 1], points[m, 2]
-        vx, vy, vz = x - centers[b, 0], y - centers[b, 1], z - centers[b, 2]
-        d2 = vx * vx + vy * vy + vz * vz
-        info = 0.0
-        if full:
-            _pair_fim(F, vx, vy, vz, vx, vy, vz, d2, inv_sigma2)
-        elif world_perturbation:
-            pu = x * vx + y * vy + z * vz
-            info = ((pu * pu / d2 + sq_norms[m] + 2.0) / d2) * inv_sigma2
-        else:
-            info = (2.0 / d2 + 2.0) * inv_sigma2
+        vx, vy, vz, d2, info = _pair_information(F, points, centers, sq_norms, b, m, world_perturbation, full,
+                                                 inv_sigma2)  # fmt: skip
         cos_view = 0.0
         side = 0
         if graded:
@@ -305,17 +315,8 @@ def accumulate_sets(n, occluded, use_occlusion, pose_idx, lm_idx, points, center
             continue
         b = pose_idx[k]
         m = lm_idx[k]
-        x, y, z = points[m, 0], points[m, 1], points[m, 2]
-        vx, vy, vz = x - centers[b, 0], y - centers[b, 1], z - centers[b, 2]
-        d2 = vx * vx + vy * vy + vz * vz
-        info = 0.0
-        if full:
-            _pair_fim(F, vx, vy, vz, vx, vy, vz, d2, inv_sigma2)
-        elif world_perturbation:
-            pu = x * vx + y * vy + z * vz
-            info = ((pu * pu / d2 + sq_norms[m] + 2.0) / d2) * inv_sigma2
-        else:
-            info = (2.0 / d2 + 2.0) * inv_sigma2
+        vx, vy, vz, d2, info = _pair_information(F, points, centers, sq_norms, b, m, world_perturbation, full,
+                                                 inv_sigma2)  # fmt: skip
         side = 0
         view = 0.0
         if graded:

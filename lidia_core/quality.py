@@ -283,14 +283,19 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, here: bool = F
         tfar, points32 = _NO_RAYS[:, 0], _NO_POINTS32
     k = kernels.fov_pairs(job.points, l0, l1, T_cw, job.intrinsics, job.frame, points32, job.eps32,
                           scene is not None, centers, pose_idx, lm_idx, origins, directions, tfar, n_fov)  # fmt: skip
-    if scene is None:
-        occluded = None
-    elif here:
-        hit = scene.run_normalized(origins[:k], directions[:k], tfar[:k], threads=1)
-        occluded = lambda: hit  # noqa: E731
-    else:
-        occluded = scene.submit_normalized(origins[:k], directions[:k], tfar[:k])
+    occluded = _occlusion_query(scene, origins, directions, tfar, k, here)
     return pose_idx[:k], lm_idx[:k], n_fov, centers, occluded, 0
+
+
+def _occlusion_query(scene: Scene | None, origins, directions, tfar, k: int, here: bool):
+    """A function giving Embree's answers for the first ``k`` rays (None without a mesh): cast now on this thread
+    (``here``), or started on the pool."""
+    if scene is None:
+        return None
+    if here:
+        hit = scene.run_normalized(origins[:k], directions[:k], tfar[:k], threads=1)
+        return lambda: hit
+    return scene.submit_normalized(origins[:k], directions[:k], tfar[:k])
 
 
 _NO_DEPTH = np.zeros((1, 2, 2), dtype=np.float32)
@@ -333,13 +338,7 @@ def _prepare_culled_chunk(job: _Job, T_cw: np.ndarray, here: bool):
         pose_idx, lm_idx = _grown(pose_idx, k, capacity), _grown(lm_idx, k, capacity)
         if with_rays:
             origins, directions, tfar = (_grown(a, k, capacity) for a in (origins, directions, tfar))
-    if not with_rays:
-        occluded = None
-    elif here:
-        hit = scene.run_normalized(origins[:k], directions[:k], tfar[:k], threads=1)
-        occluded = lambda: hit  # noqa: E731
-    else:
-        occluded = scene.submit_normalized(origins[:k], directions[:k], tfar[:k])
+    occluded = _occlusion_query(scene if with_rays else None, origins, directions, tfar, k, here)
     return pose_idx[:k], lm_idx[:k], n_fov, centers, occluded, n_depth_rays
 
 
