@@ -93,6 +93,24 @@ def fov_mask(points, T_cw, intrinsics, out):
             out[b, m] = _in_view(p, points[m, 0], points[m, 1], points[m, 2])
 
 
+@_compiled(inline="always")
+def _segment_ray(points32, m, ex, ey, ez, eps, origins, directions, tfar, k):
+    """Ray k: landmark m → the camera centre (ex, ey, ez), in the normalised float32 frame, the first ``eps``
+    skipped at the landmark end (as :meth:`lidia_core.raycast.Scene.segment_rays`)."""
+    one, zero, tiny = np.float32(1.0), np.float32(0.0), np.float32(1e-30)
+    ox, oy, oz = points32[m, 0], points32[m, 1], points32[m, 2]
+    dx, dy, dz = ex - ox, ey - oy, ez - oz
+    length = np.float32(math.sqrt(dx * dx + dy * dy + dz * dz))
+    skip = eps / max(length, tiny)
+    origins[k, 0] = ox + dx * skip
+    origins[k, 1] = oy + dy * skip
+    origins[k, 2] = oz + dz * skip
+    directions[k, 0] = dx
+    directions[k, 1] = dy
+    directions[k, 2] = dz
+    tfar[k] = max(one - skip, zero)
+
+
 @_compiled()
 def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays, centers, pose_out, lm_out,
               origins, directions, tfar, n_fov):  # fmt: skip
@@ -114,9 +132,6 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays,
     returns     : the number of pairs written
     """
     k = 0
-    one = np.float32(1.0)
-    zero = np.float32(0.0)
-    tiny = np.float32(1e-30)
     p = np.empty((4, 4))
     for b in range(T_cw.shape[0]):
         _pose_planes(T_cw, b, intrinsics, p, centers)
@@ -136,17 +151,7 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays,
             pose_out[k] = b
             lm_out[k] = m
             if with_rays:
-                ox, oy, oz = points32[m, 0], points32[m, 1], points32[m, 2]
-                dx, dy, dz = ex - ox, ey - oy, ez - oz
-                length = np.float32(math.sqrt(dx * dx + dy * dy + dz * dz))
-                skip = eps / max(length, tiny)
-                origins[k, 0] = ox + dx * skip
-                origins[k, 1] = oy + dy * skip
-                origins[k, 2] = oz + dz * skip
-                directions[k, 0] = dx
-                directions[k, 1] = dy
-                directions[k, 2] = dz
-                tfar[k] = max(one - skip, zero)
+                _segment_ray(points32, m, ex, ey, ez, eps, origins, directions, tfar, k)
             k += 1
         n_fov[b] = count
     return k
@@ -648,9 +653,6 @@ def culled_pairs(points, lo, hi, leaf_size, n_tree_levels, T_cw, b0, intrinsics,
     width, height = intrinsics[4], intrinsics[5]
     n_points = points.shape[0]
     capacity = pose_out.shape[0]
-    one = np.float32(1.0)
-    zero = np.float32(0.0)
-    tiny = np.float32(1e-30)
     p = np.empty((4, 4))
     r = fine.shape[1] - 1
     nw0, nh0 = (ws - 1) * r, (hs - 1) * r  # level-0 cells of the pyramid
@@ -741,17 +743,7 @@ def culled_pairs(points, lo, hi, leaf_size, n_tree_levels, T_cw, b0, intrinsics,
                 pose_out[k] = b
                 lm_out[k] = m
                 if write_rays:
-                    ox, oy, oz = points32[m, 0], points32[m, 1], points32[m, 2]
-                    dx, dy, dz = ex - ox, ey - oy, ez - oz
-                    length = np.float32(math.sqrt(dx * dx + dy * dy + dz * dz))
-                    skip = eps / max(length, tiny)
-                    origins[k, 0] = ox + dx * skip
-                    origins[k, 1] = oy + dy * skip
-                    origins[k, 2] = oz + dz * skip
-                    directions[k, 0] = dx
-                    directions[k, 1] = dy
-                    directions[k, 2] = dz
-                    tfar[k] = max(one - skip, zero)
+                    _segment_ray(points32, m, ex, ey, ez, eps, origins, directions, tfar, k)
                 k += 1
             if full:
                 break
