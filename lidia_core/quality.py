@@ -653,16 +653,6 @@ def _union(masks, n: int) -> np.ndarray:
     return both
 
 
-def world_light_union(
-    landmarks: LandmarkMap, scene: Scene | None, lights: Sequence[Light], masks: MaskProvider | None = None
-) -> np.ndarray:
-    """⋃ P_illum over the world-fixed lights, ``(L,) bool``; ``masks`` supplies (cached) per-light masks."""
-    lit = np.zeros(len(landmarks), dtype=bool)
-    for mask in _world_masks(landmarks, scene, lights, masks):
-        lit |= mask
-    return lit
-
-
 def _run_poses(job: _Job, T: np.ndarray, chunk_pairs: int, culled: bool) -> list[tuple[int, int, dict]]:
     """Score poses ``T (B, 4, 4)`` chunk by chunk: ``(pose a, pose b, the chunk's results)`` in chunk order."""
     B, n_landmarks = T.shape[0], job.points.shape[0]
