@@ -45,9 +45,10 @@ from lidia_core.geometry import look_at_T_cw
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import Sun, illumination_cache_key, illumination_mask
 from lidia_core.planning import plan_in_box
-from lidia_core.quality import compile_kernels, prepare_map, score
+from lidia_core.quality import score
 from lidia_core.raycast import Scene, worker_count
 from lidia_core.viewpoint import best_view
+from lidia_core.warmup import compile_kernels, prepare_map
 
 #: The cities of the issue: side (m) and landmarks.
 CITIES = [(250.0, 100_000), (500.0, 400_000), (1000.0, 1_600_000)]

@@ -54,10 +54,11 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from lidia_core import LandmarkMap, Scene, Spotlight, Sun, best_view, score
 from lidia_core.demo import demo_camera, spacecraft_mesh
+from lidia_core.fov import fov_mask
 from lidia_core.geometry import Camera, camera_centers, look_at_T_cw
 from lidia_core.information import pair_trace
 from lidia_core.lights import illumination_mask
-from lidia_core.quality import CHUNK_PAIRS, fov_mask
+from lidia_core.quality import CHUNK_PAIRS
 from lidia_core.raycast import thread_pool, worker_count
 from lidia_core.viewpoint import default_rolls
 

@@ -137,7 +137,7 @@ def prepare_core(n: int):
     from lidia_core import Sun, score
     from lidia_core.demo import demo_map, demo_ring
     from lidia_core.lights import illumination_cache_key, illumination_mask
-    from lidia_core.quality import compile_kernels, prepare_map
+    from lidia_core.warmup import compile_kernels, prepare_map
 
     compile_kernels()
     stored = demo_map()

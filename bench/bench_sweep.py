@@ -39,10 +39,10 @@ from lidia_core import Sun, score
 from lidia_core.demo import demo_camera, spacecraft_mesh
 from lidia_core.geometry import look_at_T_cw
 from lidia_core.landmarks import LandmarkMap
-from lidia_core.quality import compile_kernels, prepare_map
 from lidia_core.raycast import Scene, worker_count
 from lidia_core.store import StoredMap
 from lidia_core.sweep import COLUMNS, MaskCache, concatenate_rows, plan_blocks, sweep
+from lidia_core.warmup import compile_kernels, prepare_map
 
 
 def make_map(n_landmarks: int, name: str) -> StoredMap:

@@ -37,7 +37,7 @@ RUN groupadd --gid 10001 lidia \
 # cache is specific to the CPU it was compiled on; on another CPU model the server compiles at its first start.
 ENV NUMBA_CACHE_DIR=/opt/lidia/numba-cache
 RUN mkdir -p "$NUMBA_CACHE_DIR" \
-    && python -c "from lidia_core.quality import compile_kernels; compile_kernels()" \
+    && python -c "from lidia_core.warmup import compile_kernels; compile_kernels()" \
     && chown -R 10001:10001 "$NUMBA_CACHE_DIR"
 
 # Every setting is a LIDIA_* variable (service/settings.py). Inside a container the server listens on all interfaces,

@@ -3,7 +3,7 @@
 - The map is loaded once per worker process: from a store every worker can read (:class:`StoreMapRef`: the
   store's root as the workers see it, the map's name and checksum, so a worker refuses a different map of that
   name), or scattered to every worker once before the tasks start (the tasks then refer to the worker's copy).
-  The worker keeps it, prepared (:func:`lidia_core.quality.prepare_map`), with a cache of its illumination masks,
+  The worker keeps it, prepared (:func:`lidia_core.warmup.prepare_map`), with a cache of its illumination masks,
   for the tasks that follow.
 - A worker lost mid-run costs only its tasks: the scheduler runs them again elsewhere (up to
   ``distributed.scheduler.allowed-failures`` times per task, Dask's default 3). Blocks are pure functions of
@@ -29,10 +29,11 @@ from lidia_core.errors import LidiaError, MapCorrupt
 from lidia_core.geometry import Camera, validate_poses_T_cw
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.lights import Light
-from lidia_core.quality import check_light_sets, prepare_map
+from lidia_core.quality import check_light_sets
 from lidia_core.raycast import Scene
 from lidia_core.store import StoredMap
 from lidia_core.sweep import Block, MaskCache, PreparedCache, block_rows, merge_blocks, plan_blocks, pose_runs
+from lidia_core.warmup import prepare_map
 
 #: Seconds to wait for the scheduler before giving up.
 CONNECT_TIMEOUT_S = 10.0

@@ -13,7 +13,7 @@ a third to a half of Embree's own time per ray; fused into one loop they cost a 
   the other metrics) over P_geo (FIF), over P_LIDIA, and weighted by the graded model, with the counts.
 
 Both release the GIL, so chunks run on every core at once. Each is a literal transcription of the NumPy
-expressions it replaces (:func:`lidia_core.quality.fov_mask`, :meth:`lidia_core.raycast.Scene.segment_rays`,
+expressions it replaces (:func:`lidia_core.fov.fov_mask`, :meth:`lidia_core.raycast.Scene.segment_rays`,
 :func:`lidia_core.information.trace_from_offsets`, :func:`lidia_core.photometry.detectability` and
 :func:`~lidia_core.photometry.view_weight`); ``tests/core/test_kernels.py`` holds them to it. They are compiled
 on first use (about a second) and cached on disk by numba, beside this file or in the user's cache directory
@@ -48,7 +48,7 @@ def _compiled(**options):
 @_compiled(inline="always")
 def _pose_planes(T_cw, b, intrinsics, p, centers):
     """Pose b's camera centre ``C = −R_cwᵀ t_cw`` into ``centers[b]`` and its four field-of-view half-spaces
-    ``n_k·X + c_k ≥ 0`` into p (4, 4): the rows of :func:`lidia_core.quality.fov_normals` with ``c_k = −n_k·C``."""
+    ``n_k·X + c_k ≥ 0`` into p (4, 4): the rows of :func:`lidia_core.fov.fov_normals` with ``c_k = −n_k·C``."""
     fx, fy, px, py, width, height = (
         intrinsics[0],
         intrinsics[1],
@@ -116,7 +116,7 @@ def fov_pairs(points, l0, l1, T_cw, intrinsics, frame, points32, eps, with_rays,
               origins, directions, tfar, n_fov):  # fmt: skip
     """P_FoV pairs of poses × landmarks ``l0:l1``, in pose-major order, and their occlusion rays.
 
-    The field of view is the four half-spaces ``n_k·(X − C) ≥ 0`` of :func:`lidia_core.quality.fov_normals`
+    The field of view is the four half-spaces ``n_k·(X − C) ≥ 0`` of :func:`lidia_core.fov.fov_normals`
     (u ≥ 0, u ≤ W, v ≥ 0, v ≤ H multiplied through by the depth).
 
     points      : (L, 3) float64, world
@@ -221,10 +221,136 @@ def _pair_information(F, points, centers, sq_norms, b, m, world_perturbation, fu
     return vx, vy, vz, d2, info
 
 
+@_compiled(inline="always")
+def _seen_side(graded, normals, m, vx, vy, vz, d2):
+    """The side of landmark m's surface that a camera at offset ``v = X − C`` sees: 1 when it sees the back
+    (``n·(X − C) > 0``), else 0, and the cosine of the view angle (0 and 0 without ``graded``: no normals)."""
+    if not graded:
+        return 0, 0.0
+    nv = normals[m, 0] * vx + normals[m, 1] * vy + normals[m, 2] * vz  # > 0: seen from behind
+    return (1 if nv > 0.0 else 0), abs(nv) / math.sqrt(d2)
+
+
+@_compiled(inline="always")
+def _lit_by_world_and_lamps(b, m, side, vx, vy, vz, d2, cos_view, lit_world, lamp_axes, lamp_cos, lamp_intensity,
+                            irradiance, with_energy):  # fmt: skip
+    """Whether the world-fixed lights or a headlamp light landmark m for pose b on its seen ``side``, and (with
+    ``with_energy``) the irradiance they give it: the world lights' from the table, plus each headlamp's
+    ``I · cos θ_view / d²`` (the lamp is at the optical centre: its incidence is the view angle, r = d)."""
+    lit = lit_world[2 * m + side]  # the world lights that reach the side this camera sees
+    energy = irradiance[2 * m + side] if with_energy else 0.0
+    n_lamps = lamp_cos.shape[0]
+    if n_lamps:
+        d = math.sqrt(d2)
+        for h in range(n_lamps):
+            along = vx * lamp_axes[b, h, 0] + vy * lamp_axes[b, h, 1] + vz * lamp_axes[b, h, 2]
+            if lamp_cos[h] <= -1.0 or along >= lamp_cos[h] * d:  # θ = π: every direction
+                lit = True
+                energy += lamp_intensity[h] * cos_view / d2
+    return lit, energy
+
+
+@_compiled()
+def mounted_light_rays(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, lit_world, lamp_axes,
+                       lamp_cos, lamp_intensity, graded, side_rule, normals, grazing, light_dirs, light_pos, is_sun,
+                       cos_half, intensity, length, frame, surface_eps, with_rays, extra_lit, pair_out, gain_out,
+                       origins, directions, tfar):  # fmt: skip
+    """The pairs a camera-mounted light away from the optical centre may light, and their shadow rays: the first
+    pass of such a light (Embree casts the rays, then the caller marks the pairs whose ray is free).
+
+    Of the first ``n`` pairs of :func:`fov_pairs` that are in P_geo, those the light may still change:
+
+    - binary model (no ``graded``): the pairs no light lights yet (the world lights, the headlamps, the mounted
+      lights before this one: ``extra_lit``);
+    - graded model: every pair whose seen side the light faces (``side_rule``: ``facing ≥ −grazing · reach``, the
+      rule of :func:`lidia_core.lights.reaches_seen_side`), or under the paper's rule the pairs not lit yet and
+      those facing it (``facing > 0``), for its irradiance;
+
+    and of those, the ones in its cone (a spotlight, eq. 23; a sun has none). Their segment landmark → light (a
+    spotlight's position, or ``length`` towards a sun) is written as :meth:`lidia_core.raycast.Scene.segment_rays`
+    writes it, in float64 then float32.
+
+    light_dirs  : (B, 3) float64 unit, the light's axis (a sun: the way its light travels) at each pose
+    light_pos   : (B, 3) float64, its position at each pose (unused for a sun)
+    frame       : (4,) float64, the scene's centre and diameter; surface_eps : the scene's epsilon, metres
+    with_rays   : whether there is a mesh (else the candidates are lit as they are, and no ray is written)
+    extra_lit   : (N,) bool, the pairs the mounted lights before this one lit
+    pair_out    : (N,) int64, out: the candidates' pair indices; gain_out : (N,) float64, out: the irradiance each
+                  would receive, ``I · max(0, facing)`` (a sun) or ``I · max(0, facing) / r³`` (a spotlight)
+    origins, directions : (N, 3) float32, out; tfar : (N,) float32, out
+    other arguments as for :func:`accumulate`
+    returns     : the number of candidates written
+    """
+    c = 0
+    inv = 1.0 / frame[3]
+    for k in range(n):
+        if use_occlusion and occluded[k]:
+            continue
+        b = pose_idx[k]
+        m = lm_idx[k]
+        x, y, z = points[m, 0], points[m, 1], points[m, 2]
+        vx, vy, vz = x - centers[b, 0], y - centers[b, 1], z - centers[b, 2]
+        d2 = vx * vx + vy * vy + vz * vz
+        side, cos_view = _seen_side(graded, normals, m, vx, vy, vz, d2)
+        if is_sun:
+            tx, ty, tz = -light_dirs[b, 0], -light_dirs[b, 1], -light_dirs[b, 2]
+            reach = 1.0
+        else:
+            tx, ty, tz = light_pos[b, 0] - x, light_pos[b, 1] - y, light_pos[b, 2] - z
+            reach = math.sqrt(tx * tx + ty * ty + tz * tz)
+        facing = 0.0
+        if graded:
+            facing = normals[m, 0] * tx + normals[m, 1] * ty + normals[m, 2] * tz
+            if side == 1:  # the normal turned towards the camera
+                facing = -facing
+            if side_rule:
+                pending = facing >= -grazing * reach
+            else:
+                lit, _ = _lit_by_world_and_lamps(b, m, side, vx, vy, vz, d2, cos_view, lit_world, lamp_axes,
+                                                 lamp_cos, lamp_intensity, lit_world, False)  # fmt: skip
+                pending = not (lit or extra_lit[k]) or facing > 0.0
+        else:
+            lit, _ = _lit_by_world_and_lamps(b, m, side, vx, vy, vz, d2, cos_view, lit_world, lamp_axes, lamp_cos,
+                                             lamp_intensity, lit_world, False)  # fmt: skip
+            pending = not (lit or extra_lit[k])
+        if not pending:
+            continue
+        if not is_sun:  # eq. (23): within the cone (the lamp → landmark direction against the axis)
+            if reach <= 0.0:
+                continue
+            if cos_half > -1.0:
+                along = -(tx * light_dirs[b, 0] + ty * light_dirs[b, 1] + tz * light_dirs[b, 2])
+                if not along >= cos_half * reach:
+                    continue
+        gain = max(facing, 0.0) * intensity
+        if not is_sun:  # facing = r·cos θ_inc, so E = I · facing / r³
+            gain /= max(reach * reach, 1e-300) ** 1.5
+        pair_out[c] = k
+        gain_out[c] = gain
+        if with_rays:
+            if is_sun:
+                ex, ey, ez = x + tx * length, y + ty * length, z + tz * length
+            else:
+                ex, ey, ez = light_pos[b, 0], light_pos[b, 1], light_pos[b, 2]
+            sx, sy, sz = ex - x, ey - y, ez - z
+            span = math.sqrt(sx * sx + sy * sy + sz * sz)
+            skip = surface_eps / span if span > 0.0 else 1.0
+            origins[c, 0] = np.float32(((x - frame[0]) + sx * skip) * inv)
+            origins[c, 1] = np.float32(((y - frame[1]) + sy * skip) * inv)
+            origins[c, 2] = np.float32(((z - frame[2]) + sz * skip) * inv)
+            directions[c, 0] = np.float32(sx * inv)
+            directions[c, 1] = np.float32(sy * inv)
+            directions[c, 2] = np.float32(sz * inv)
+            tfar[c] = np.float32(max(1.0 - skip, 0.0))
+        c += 1
+    return c
+
+
 @_compiled()
 def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq_norms, world_perturbation,
                inv_sigma2, lit_world, lamp_axes, lamp_cos, lamp_intensity, graded, normals, irradiance,
-               detect_table, detect_curve, view_curve, full, sums, fims, n_geo, n_lidia, selected):  # fmt: skip
+               detect_table, detect_curve, view_curve, with_extra, extra_lit, extra_energy, select_weighted, full,
+               sums, fims, n_geo, n_lidia, selected):  # fmt: skip
     """Per-pose sums over the first ``n`` pairs of :func:`fov_pairs`, after Embree.
 
     occluded    : (N,) bool, Embree's answer per pair (read only when ``use_occlusion``)
@@ -239,7 +365,10 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
     graded      : whether to weight by the graded model; then normals : (L, 3) float64 unit;
                   irradiance : (2L,) float64, the world lights' irradiance per landmark and side (``2l`` as
                   stored, ``2l + 1`` flipped); detect_table : (2L,) float64, its detectability (used when
-                  no headlamp adds to it); detect_curve, view_curve : (4,) float64, see :func:`_curve`
+                  no camera-mounted light adds to it); detect_curve, view_curve : (4,) float64, see :func:`_curve`
+    with_extra  : the other camera-mounted lights' results per pair (:func:`mounted_light_rays`): extra_lit (N,)
+                  bool, lit by one of them; extra_energy (N,) float64, their irradiance (read when ``graded``)
+    select_weighted : ``selected`` marks the pairs of positive graded weight instead of P_LIDIA
     full        : sum the 6 × 6 FIMs into ``fims`` (3, B, 6, 6), else their traces into ``sums`` (3, B); the
                   three rows are FIF (P_geo), LIDIA (P_LIDIA) and graded; both are added to. The FIMs are
                   summed about each pose's camera centre (lever arm X − C) under either perturbation:
@@ -247,7 +376,7 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
     n_geo, n_lidia : (B,) int64, added to
     selected    : (N,) bool, out: whether each pair is in P_LIDIA (for the landmark ids)
     """
-    n_lamps = lamp_cos.shape[0]
+    per_pair_energy = lamp_cos.shape[0] > 0 or with_extra  # else the table's detectability holds
     F = np.empty((6, 6))
     for k in range(n):
         if use_occlusion and occluded[k]:
@@ -257,27 +386,19 @@ def accumulate(n, occluded, use_occlusion, pose_idx, lm_idx, points, centers, sq
         m = lm_idx[k]
         vx, vy, vz, d2, info = _pair_information(F, points, centers, sq_norms, b, m, world_perturbation, full,
                                                  inv_sigma2)  # fmt: skip
-        cos_view = 0.0
-        side = 0
-        if graded:
-            nv = normals[m, 0] * vx + normals[m, 1] * vy + normals[m, 2] * vz  # > 0: seen from behind
-            side = 1 if nv > 0.0 else 0
-            cos_view = abs(nv) / math.sqrt(d2)
-        lit = lit_world[2 * m + side]  # the world lights that reach the side this camera sees
-        energy = irradiance[2 * m + side] if graded and n_lamps else 0.0
-        if n_lamps:
-            d = math.sqrt(d2)
-            for h in range(n_lamps):
-                along = vx * lamp_axes[b, h, 0] + vy * lamp_axes[b, h, 1] + vz * lamp_axes[b, h, 2]
-                if lamp_cos[h] <= -1.0 or along >= lamp_cos[h] * d:  # θ = π: every direction
-                    lit = True
-                    energy += lamp_intensity[h] * cos_view / d2
+        side, cos_view = _seen_side(graded, normals, m, vx, vy, vz, d2)
+        lit, energy = _lit_by_world_and_lamps(b, m, side, vx, vy, vz, d2, cos_view, lit_world, lamp_axes, lamp_cos,
+                                              lamp_intensity, irradiance, graded and per_pair_energy)  # fmt: skip
+        if with_extra:
+            lit = lit or extra_lit[k]
+            if graded:
+                energy += extra_energy[k]
         weight = 0.0
         if graded:
-            detect = _curve(energy, detect_curve) if n_lamps else detect_table[2 * m + side]
+            detect = _curve(energy, detect_curve) if per_pair_energy else detect_table[2 * m + side]
             weight = detect * _curve(min(max(cos_view, 0.0), 1.0), view_curve)
         n_geo[b] += 1
-        selected[k] = lit
+        selected[k] = weight > 0.0 if select_weighted else lit
         if lit:
             n_lidia[b] += 1
         if full:
@@ -322,13 +443,8 @@ def accumulate_sets(n, occluded, use_occlusion, pose_idx, lm_idx, points, center
         m = lm_idx[k]
         vx, vy, vz, d2, info = _pair_information(F, points, centers, sq_norms, b, m, world_perturbation, full,
                                                  inv_sigma2)  # fmt: skip
-        side = 0
-        view = 0.0
-        if graded:
-            nv = normals[m, 0] * vx + normals[m, 1] * vy + normals[m, 2] * vz  # > 0: seen from behind
-            side = 1 if nv > 0.0 else 0
-            cos_view = abs(nv) / math.sqrt(d2)
-            view = _curve(min(max(cos_view, 0.0), 1.0), view_curve)
+        side, cos_view = _seen_side(graded, normals, m, vx, vy, vz, d2)
+        view = _curve(min(max(cos_view, 0.0), 1.0), view_curve) if graded else 0.0
         n_geo[b] += 1
         for s in range(n_sets):
             lit = lit_sets[2 * m + side, s]  # the set's world lights that reach the side this camera sees

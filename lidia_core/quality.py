@@ -19,49 +19,41 @@ irradiance and its detectability are tabulated once per call for both sides of e
 pair only looks up the side its camera sees.
 
 Work is done in chunks of pose–landmark pairs (bounded memory; a chunk spans whole poses, or part of one pose's
-landmarks for a large map). No Python loop runs over landmarks or poses. Two paths compute the same:
-
-- the compiled one (:mod:`lidia_core.kernels`), for world-fixed lights and headlamps under every metric: one
-  kernel finds a chunk's field-of-view pairs and writes their rays, Embree casts them, a second kernel sums the
-  information. None of it holds the interpreter, so each chunk is a task on the pool, one per core at a time;
-- the NumPy one, for camera-mounted lights away from the optical centre (they cast rays of their own per pair):
-  a pipeline in which Embree answers two chunks' rays on every core while the calling thread finishes the oldest
-  chunk in NumPy.
+landmarks for a large map). No Python loop runs over landmarks or poses: one path, compiled
+(:mod:`lidia_core.kernels`), for every light and metric. One kernel finds a chunk's field-of-view pairs and writes
+their rays, Embree casts them, each camera-mounted light away from the optical centre then has its pending rays
+written by a kernel and cast, and a last kernel sums the information. None of it holds the interpreter, so each
+chunk is a task on the pool, one per core at a time. ``tests/reference.py`` computes the same in plain NumPy, the
+reference the tests hold this path to.
 """
 
 from __future__ import annotations
 
-import itertools
-import threading
-from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from lidia_core import culling, kernels
+from lidia_core.chunks import MIN_TASK_PAIRS, chunk_plan, culled_plan, run_chunks
 from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, camera_centers, frozen, validate_poses_T_cw
 from lidia_core.information import (
     check_metric,
     check_perturbation,
     fim_metric,
-    summed_fim_by_pose,
-    trace_from_offsets,
 )
 from lidia_core.landmarks import LandmarkMap
+from lidia_core.lightmasks import MaskProvider, ordered_world_masks
 from lidia_core.lights import (
+    GRAZING_COS,
     Light,
     Spotlight,
     Sun,
     check_lighting,
     check_lights,
-    illumination_mask,
-    lit_by_mounted_light,
     mounted_light_in_world,
     normalized_points,
-    ordered_illumination_mask,
-    reaches_seen_side,
     shadow_length,
     world_lit_sides,
 )
@@ -69,36 +61,17 @@ from lidia_core.photometry import (
     GradedParams,
     detect_coefficients,
     detectability,
-    facing_light,
     graded_inputs,
-    irradiance_from_facing,
     view_coefficients,
-    view_weight,
     world_irradiance_table,
 )
-from lidia_core.raycast import Scene, thread_pool, worker_count
-
-#: A function returning the (L,) bool illumination mask of a world-fixed light; the service passes a cached one.
-MaskProvider = Callable[[Light], np.ndarray]
+from lidia_core.raycast import Scene, worker_count
 
 #: Default bound on (pose, landmark) pairs held at once per chunk.
 CHUNK_PAIRS = 1 << 18
 
-#: Chunks whose rays are queued for Embree while the calling thread finishes an older one.
-PIPELINE_DEPTH = 2
-
-#: Smallest chunk the planner cuts work into (pairs) when it splits a batch for the pipeline.
-MIN_CHUNK_PAIRS = 1 << 15
-
-#: Whether scoring takes the compiled path (:mod:`lidia_core.kernels`) where it applies; the NumPy path computes
-#: the same and covers every case (tests compare the two).
-USE_KERNELS = True
-
 #: Cells of the bool block :func:`_ids_by_pose` marks each pose's landmarks in (about 4 MiB).
 _ID_BLOCK = 1 << 22
-
-#: Smallest chunk of the compiled path, which runs whole chunks as tasks on the pool (two per core).
-MIN_TASK_PAIRS = 1 << 12
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,63 +111,6 @@ class ScoreResult:
         return int(self.lidia.shape[0])
 
 
-def fov_normals(T_cw: np.ndarray, camera: Camera) -> np.ndarray:
-    """Normals of the four half-spaces bounding each pose's field of view, in world axes.
-
-    A world point X is in P_FoV exactly when ``n_k · (X − C) >= 0`` for k = 0…3 and X ≠ C: the rows are
-    u >= 0, u <= W, v >= 0, v <= H (multiplied through by the depth z), and the first two imply z > 0 (W > 0).
-
-    T_cw    : (B, 4, 4) float64
-    returns : (B, 4, 3) float64
-    """
-    R = T_cw[:, :3, :3]
-    r1, r2, r3 = R[:, 0], R[:, 1], R[:, 2]
-    return np.stack(
-        [
-            camera.fx * r1 + camera.cx * r3,
-            (camera.width - camera.cx) * r3 - camera.fx * r1,
-            camera.fy * r2 + camera.cy * r3,
-            (camera.height - camera.cy) * r3 - camera.fy * r2,
-        ],
-        axis=1,
-    )
-
-
-def _min_over_planes(S: np.ndarray) -> np.ndarray:
-    """Element-wise minimum of ``S[0..3]``; S : (4, B, L) → (B, L)."""
-    m = np.minimum(S[0], S[1])
-    np.minimum(m, S[2], out=m)
-    np.minimum(m, S[3], out=m)
-    return m
-
-
-def fov_mask(points: np.ndarray, T_cw: np.ndarray, camera: Camera) -> np.ndarray:
-    """P_FoV of eq. (20) for each pose, in float64, with the very arithmetic :func:`score` uses
-    (:func:`lidia_core.kernels.fov_mask`), so the two agree on points on the image border.
-
-    points  : (L, 3) float64, world
-    T_cw    : (B, 4, 4) float64
-    returns : (B, L) bool; a landmark at the camera centre itself counts as inside (callers drop those with
-              d² < ``kernels.MIN_SQ_DISTANCE``)
-    """
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    T_cw = np.ascontiguousarray(T_cw, dtype=np.float64)
-    out = np.empty((T_cw.shape[0], points.shape[0]), dtype=bool)
-    kernels.fov_mask(points, T_cw, camera.intrinsics, out)
-    return out
-
-
-def fov_mask_relative32(offsets32: np.ndarray, T_cw: np.ndarray, camera: Camera) -> np.ndarray:
-    """P_FoV for poses sharing one camera centre, in float32: the fast path of orientation sweeps.
-
-    offsets32 : (L, 3) float32, X − C for the common centre C
-    returns   : (B, L) bool; may differ from :func:`fov_mask` only within ~1e-6 rad of the image border
-    """
-    normals = np.ascontiguousarray(fov_normals(T_cw, camera).transpose(1, 0, 2), dtype=np.float32).reshape(-1, 3)
-    S = (normals @ offsets32.T).reshape(4, T_cw.shape[0], offsets32.shape[0])
-    return _min_over_planes(S) >= 0
-
-
 @dataclass(eq=False, slots=True)
 class _Job:
     points: np.ndarray
@@ -227,10 +143,14 @@ class _Job:
     frame: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
     #: the surface epsilon in the scene's normalised frame
     eps32: np.float32 = np.float32(0.0)
-    #: whether :func:`_score_chunk_fused` applies (the camera-mounted lights are all headlamps)
-    fused: bool = False
     #: the headlamps among the mounted lights, with their half-angles' cosines and intensities
     lamps: tuple[Light, ...] = ()
+    #: the other camera-mounted lights (each casts rays of its own, :func:`_mounted_lights`)
+    spots: tuple[Light, ...] = ()
+    #: the scene's surface epsilon, metres (0 without a mesh)
+    surface_eps: float = 0.0
+    #: the chunks' selected pairs are those of positive graded weight, not P_LIDIA (view selection's tie-break)
+    select_weighted: bool = False
     lamp_cos: np.ndarray = field(default_factory=lambda: np.zeros(0))
     lamp_intensity: np.ndarray = field(default_factory=lambda: np.zeros(0))
     #: the lighting rule applied ("side" needs the normals)
@@ -349,150 +269,6 @@ def _grown(array: np.ndarray, keep: int, rows: int) -> np.ndarray:
     return out
 
 
-def _culled_plan(n_poses: int, n_landmarks: int, workers: int) -> list[tuple[int, int, int, int]]:
-    """Chunks of whole poses for the fast mode (each pose's pairs are few): at least two per core, at most 32
-    poses each."""
-    per = max(1, min(32, -(-n_poses // (2 * workers))))
-    return [(a, min(a + per, n_poses), 0, n_landmarks) for a in range(0, n_poses, per)]
-
-
-def _chunk_plan(
-    n_poses: int, n_landmarks: int, chunk_pairs: int, min_pairs: int = MIN_CHUNK_PAIRS, parts: int = 4
-) -> list[tuple[int, int, int, int]]:
-    """Chunks ``(pose a, pose b, landmark l0, landmark l1)`` of at most ``chunk_pairs`` pairs each.
-
-    Work of ``k · min_pairs`` pairs or more is cut into at least ``min(k, parts)`` chunks, so that the pipeline
-    (or the pool) has something to overlap even for one pose against a large map; chunks span whole poses when
-    a pose fits. A pose split over several chunks gives each a contiguous range of the spatially ordered map: a
-    region of the object. The ranges may differ in how much of them is in view, but each core then walks only
-    its region's part of Embree's tree, and that is faster (measured) than balanced, interleaved ranges.
-    """
-    total = n_poses * n_landmarks
-    if n_poses and total < 2 * min_pairs and total <= chunk_pairs:  # one chunk (the general rule's answer too)
-        return [(0, n_poses, 0, n_landmarks)]
-    n_chunks = max(1, -(-total // max(1, int(chunk_pairs))), min(parts, total // min_pairs))
-    size = max(1, -(-total // n_chunks))  # chunks of equal size, so that the pool's threads finish together
-    if size >= n_landmarks:
-        per = size // n_landmarks
-        return [(a, min(a + per, n_poses), 0, n_landmarks) for a in range(0, n_poses, per)]
-    return [(b, b + 1, l0, min(l0 + size, n_landmarks)) for b in range(n_poses) for l0 in range(0, n_landmarks, size)]
-
-
-def _in_cone(along: np.ndarray, d: np.ndarray, cos_half_angle: float) -> np.ndarray:
-    """Eq. (23) from ``along = (X − P)·a`` and ``d = ‖X − P‖``: ``along ≥ cos θ · d``; every point when θ = π."""
-    if cos_half_angle <= -1.0:
-        return np.ones(along.shape, dtype=bool)
-    return along >= cos_half_angle * d
-
-
-def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
-    if job.fused:
-        return _score_chunk_fused(job, T_cw, prepared)
-    n = T_cw.shape[0]
-    pose_idx, lm_idx, n_fov, centers, occluded, n_depth_rays = prepared
-    n_rays = n_depth_rays
-    if occluded is not None:
-        n_rays += int(lm_idx.size)
-        visible = np.flatnonzero(~occluded())
-        geo_lm, geo_pose = np.take(lm_idx, visible), np.take(pose_idx, visible)
-    else:
-        geo_lm, geo_pose = lm_idx, pose_idx
-    X = np.take(job.points, geo_lm, axis=0)
-    v = X - np.take(centers, geo_pose, axis=0)  # X − C, pair by pair
-    d2 = np.einsum("ij,ij->i", v, v)  # >= MIN_SQ_DISTANCE: _prepare_chunk dropped those at a camera centre
-    graded_weights = None
-    side = 2 * geo_lm
-    if job.graded is not None:
-        nv = np.einsum("ij,ij->i", np.take(job.normals, geo_lm, axis=0), v)  # n·(X − C) > 0: seen from behind
-        back = nv > 0
-        cos_view = np.abs(nv)
-        cos_view /= np.sqrt(d2)
-        side += back
-    lit = np.take(job.lit_world, side)
-    if job.graded is not None:
-        if not job.mounted:
-            detect = np.take(job.world_detectability, side)
-        else:
-            irradiance = np.take(job.world_irradiance, side)
-    for light in job.mounted:
-        directions, positions = mounted_light_in_world(light, T_cw)
-        if _is_headlamp(light):
-            # A lamp at the optical centre: light → landmark is the viewing segment (free on P_geo), r = d, and
-            # the face turned to the camera is turned to the lamp (cos θ_inc = cos θ_view). No ray, no temporaries.
-            if job.graded is None:  # binary LIDIA needs only the pairs no light reaches yet
-                pending = np.flatnonzero(~lit)
-                along = np.einsum("ij,ij->i", v[pending], np.take(directions, geo_pose[pending], axis=0))
-                lit[pending[_in_cone(along, np.sqrt(d2[pending]), light.cos_half_angle)]] = True
-            else:
-                along = np.einsum("ij,ij->i", v, np.take(directions, geo_pose, axis=0))
-                inside = _in_cone(along, np.sqrt(d2), light.cos_half_angle)
-                lit |= inside
-                irradiance += np.where(inside, light.intensity * cos_view / d2, 0.0)
-            continue
-        directions = np.take(directions, geo_pose, axis=0)
-        positions = None if positions is None else np.take(positions, geo_pose, axis=0)
-        if job.graded is None:
-            # Binary LIDIA needs only the pairs no light reaches yet.
-            pending = np.flatnonzero(~lit)
-        else:
-            # The graded model also needs this light's irradiance wherever it falls on the visible face (the
-            # stored normal turned towards the camera).
-            sign = np.where(back, -1.0, 1.0)
-            normal_facing = sign * facing_light(np.take(job.normals, geo_lm, axis=0), X, directions, positions)
-            if job.lighting == "side":  # it lights nothing unless it reaches the side the camera sees
-                reach = 1.0 if positions is None else np.linalg.norm(positions - X, axis=1)
-                pending = np.flatnonzero(reaches_seen_side(normal_facing, reach))
-            else:
-                pending = np.flatnonzero(~lit | (normal_facing > 0))
-        if pending.size == 0:
-            continue
-        got, cast = lit_by_mounted_light(
-            X[pending], light, directions[pending], None if positions is None else positions[pending],
-            job.scene, job.shadow_len, viewing_segment_free=True,
-        )  # fmt: skip
-        hit = pending[got]
-        lit[hit] = True
-        n_rays += cast
-        if job.graded is not None:
-            irradiance[hit] += irradiance_from_facing(
-                light, normal_facing[hit], X[hit], None if positions is None else positions[hit]
-            )
-    if job.graded is not None:
-        if job.mounted:
-            detect = detectability(irradiance, job.graded)
-        graded_weights = detect * view_weight(cos_view, job.graded)
-    lidia_sel = np.flatnonzero(lit)
-
-    n_geo = np.bincount(geo_pose, minlength=n)
-    n_lidia = np.bincount(geo_pose[lidia_sel], minlength=n)
-    # Sums per pose: of the FIM's trace under "trace" (additive), else of the 6 × 6 FIMs (the metric comes last).
-    graded = None
-    if job.metric == "trace":
-        info = trace_from_offsets(X, v, d2, job.sigma, job.perturbation, np.take(job.sq_norms, geo_lm), positive=True)
-        fif = np.bincount(geo_pose, weights=info, minlength=n)
-        lidia = np.bincount(geo_pose[lidia_sel], weights=info[lidia_sel], minlength=n)
-        if graded_weights is not None:
-            graded = np.bincount(geo_pose, weights=info * graded_weights, minlength=n)
-    else:
-        # Summed about each camera centre (lever arms X − C; see lidia_core.information), both perturbations.
-        C = X - v
-        fif = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, "camera")
-        lidia = summed_fim_by_pose(X[lidia_sel], C[lidia_sel], geo_pose[lidia_sel], n, job.sigma, "camera")
-        if graded_weights is not None:
-            graded = summed_fim_by_pose(X, C, geo_pose, n, job.sigma, "camera", graded_weights)
-    index = geo_lm[lidia_sel] if job.include_ids else None  # P_LIDIA, pose-major, indices into job.points
-    return {
-        "lidia": lidia,
-        "fif": fif,
-        "graded": graded,
-        "n_fov": n_fov,
-        "n_geo": n_geo,
-        "n_lidia": n_lidia,
-        "index": index,
-        "n_rays": n_rays,
-    }
-
-
 _EMPTY_BOOL = np.zeros(0, dtype=bool)
 _EMPTY_VECTORS = np.zeros((0, 3))
 _EMPTY = np.zeros(0)
@@ -501,65 +277,34 @@ _NO_CURVE = frozen(np.zeros(4))
 _NO_FIMS = np.zeros((3, 0, 6, 6))
 
 
-def _run_chunks(job: _Job, T: np.ndarray, plan: list, workers: int, task: Callable | None = None) -> list[dict]:
-    """:func:`_fused_task` (or ``task``, called alike) for every chunk of ``plan``, on the calling thread and
-    ``workers − 1`` pool threads, each taking the next chunk not yet taken; results in plan order."""
-    run = task or _fused_task
-    if len(plan) == 1 or workers == 1:
-        return [run(job, T[a:b], l0, l1) for a, b, l0, l1 in plan]
-    results: list[dict | None] = [None] * len(plan)
-    taken = itertools.count()  # next() on it is atomic under the GIL
-    failed = []  # set by the first chunk that raises: the others stop taking work
-
-    def work() -> None:
-        for i in iter(taken.__next__, None):
-            if i >= len(plan) or failed:
-                return
-            a, b, l0, l1 = plan[i]
-            try:
-                results[i] = run(job, T[a:b], l0, l1)
-            except BaseException:
-                failed.append(i)
-                raise
-
-    helpers = [thread_pool().submit(work) for _ in range(min(workers, len(plan)) - 1)]
-    try:
-        work()
-    finally:
-        for helper in helpers:
-            if not helper.cancel():  # one that has not started has nothing left to take
-                helper.result()
-    return results
+def _chunk_task(job: _Job, T_cw: np.ndarray, l0: int, l1: int) -> dict:
+    """One chunk, start to end, on the thread that runs it."""
+    return _score_chunk(job, T_cw, _prepare_chunk(job, T_cw, l0, l1, here=True))
 
 
-def _fused_task(job: _Job, T_cw: np.ndarray, l0: int, l1: int) -> dict:
-    """One chunk of the fused path, start to end, on the thread that runs it."""
-    return _score_chunk_fused(job, T_cw, _prepare_chunk(job, T_cw, l0, l1, here=True))
-
-
-def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
-    """:func:`_score_chunk` in one compiled pass (:func:`lidia_core.kernels.accumulate`): every metric, with
-    world-fixed lights and headlamps (other camera-mounted lights take the NumPy path)."""
+def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
+    """A chunk's sums (:func:`lidia_core.kernels.accumulate`) from its prepared pairs (:func:`_prepare_chunk`):
+    every metric and light; camera-mounted lights away from the optical centre first cast their own rays
+    (:func:`_mounted_lights`)."""
     n = T_cw.shape[0]
     pose_idx, lm_idx, n_fov, centers, occluded, n_depth_rays = prepared
     hit = _EMPTY_BOOL if occluded is None else occluded()
     k = int(lm_idx.size)
-    if job.lamps:
-        lamp_axes = np.ascontiguousarray(np.stack([mounted_light_in_world(lamp, T_cw)[0] for lamp in job.lamps], 1))
-    else:
-        lamp_axes = np.zeros((n, 0, 3))
+    lamp_axes = _lamp_axes(job, T_cw)
+    graded = job.graded is not None
+    extra_lit, extra_energy, n_light_rays = _mounted_lights(job, T_cw, prepared, hit, lamp_axes)
     full = job.metric != "trace"
     sums = np.zeros((3, n))
     fims = np.zeros((3, n, 6, 6)) if full else _NO_FIMS
     n_geo, n_lidia = np.zeros(n, np.int64), np.zeros(n, np.int64)
     selected = np.empty(k, dtype=bool)
-    graded = job.graded is not None
     kernels.accumulate(
         k, hit, occluded is not None, pose_idx, lm_idx, job.points, centers, job.sq_norms,
         job.perturbation == "world", job.inv_sigma2, job.lit_world, lamp_axes, job.lamp_cos,
         job.lamp_intensity, graded, job.normals if graded else _EMPTY_VECTORS,
         job.world_irradiance if graded else _EMPTY, job.world_detectability if graded else _EMPTY,
-        job.detect_curve, job.view_curve, full, sums, fims, n_geo, n_lidia, selected,
+        job.detect_curve, job.view_curve, bool(job.spots), extra_lit, extra_energy, job.select_weighted, full, sums,
+        fims, n_geo, n_lidia, selected,
     )  # fmt: skip
     if full:
         sums = fims
@@ -572,118 +317,70 @@ def _score_chunk_fused(job: _Job, T_cw: np.ndarray, prepared) -> dict:
         "n_geo": n_geo,
         "n_lidia": n_lidia,
         "index": index,
-        "n_rays": (k if occluded is not None else 0) + n_depth_rays,
+        "n_rays": (k if occluded is not None else 0) + n_depth_rays + n_light_rays,
     }
 
 
-def _world_masks(
-    landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None, ordered: bool = False
-) -> tuple:
-    """P_illum of each world-fixed light as an ``(L,) bool`` mask; ``masks`` supplies cached ones (in map order).
+def _lamp_axes(job: _Job, T_cw: np.ndarray) -> np.ndarray:
+    """The headlamps' axes at each pose, (B, H, 3) float64."""
+    if not job.lamps:
+        return np.zeros((T_cw.shape[0], 0, 3))
+    return np.ascontiguousarray(np.stack([mounted_light_in_world(lamp, T_cw)[0] for lamp in job.lamps], 1))
 
-    ordered : give the masks over ``landmarks.spatially_ordered`` instead of in map order
+
+def _mounted_lights(job: _Job, T_cw: np.ndarray, prepared, hit: np.ndarray, lamp_axes: np.ndarray) -> tuple:
+    """What the camera-mounted lights away from the optical centre add to a chunk's P_geo pairs, one light after
+    the other: a kernel writes the rays of the pairs it may light (:func:`lidia_core.kernels.mounted_light_rays`),
+    Embree casts them on this thread, and the pairs whose ray is free are lit and receive its irradiance.
+
+    returns : extra_lit (N,) bool, extra_energy (N,) float64 per pair (empty without such a light), rays cast
     """
-    out = []
-    permute = ordered and landmarks.spatially_ordered is not landmarks
-    for light in lights:
-        if light.frame == "world":
-            if masks is None:
-                make = ordered_illumination_mask if ordered else illumination_mask
-                out.append(make(landmarks, scene, light))
-                continue
-            mask = masks(light)
-            if not isinstance(mask, np.ndarray) or mask.dtype != bool:
-                kind = f"dtype {mask.dtype}" if isinstance(mask, np.ndarray) else type(mask).__name__
-                raise InvalidInput("light_masks", f"a mask must be a numpy bool array, got {kind}")
-            if mask.shape != (len(landmarks),):
-                raise InvalidInput("light_masks", f"mask of shape {mask.shape} for a map of {len(landmarks)} landmarks")
-            out.append(mask[landmarks.spatial_order] if permute else mask)
-    return tuple(out)
-
-
-#: Light sets whose ordered masks and union a map keeps (:func:`_ordered_world_masks`).
-_LIGHT_SETS_KEPT = 4
-_LIGHT_SETS_LOCK = threading.Lock()
-
-
-def _ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None):
-    """The world lights' masks over ``landmarks.spatially_ordered``, ``(L,) bool`` each, and their union for both
-    sides of each surface, ``(2L,) bool`` (:func:`_union`).
-
-    Masks from a provider come in map order and are permuted: O(L) work that a caller scoring one pose at a time
-    (a planner) would pay on every call. The result is kept with the map for the last few light sets, keyed by
-    the lights and the very mask arrays the provider returned (a provider that returns new arrays is recomputed).
-    """
-    if masks is None or not lights:
-        ordered_masks = _world_masks(landmarks, scene, lights, masks, ordered=True)
-        return ordered_masks, _union(ordered_masks, len(landmarks))
-    given = tuple(masks(light) for light in lights)
-    key = tuple((light.key, id(mask)) for light, mask in zip(lights, given))
-    kept = landmarks.cached("ordered light sets", dict)
-    with _LIGHT_SETS_LOCK:
-        hit = kept.get(key)
-    if hit is not None and all(a is b for a, b in zip(hit[0], given)):
-        return hit[1], hit[2]
-    served = iter(given)
-    ordered_masks = _world_masks(landmarks, scene, lights, lambda light: next(served), ordered=True)
-    union = _union(ordered_masks, len(landmarks))
-    with _LIGHT_SETS_LOCK:
-        while len(kept) >= _LIGHT_SETS_KEPT:
-            kept.pop(next(iter(kept)))
-        kept[key] = (given, ordered_masks, union)  # the given arrays are kept alive with their key
-    return ordered_masks, union
-
-
-def kept_nbytes(landmarks: LandmarkMap) -> int:
-    """Memory that scoring may keep with a map beyond :attr:`LandmarkMap.nbytes`: the fast visibility mode's
-    landmark tree (up to 12 bytes a landmark, on maps it applies to) and the ordered masks and union of the last
-    ``_LIGHT_SETS_KEPT`` light sets (3 bytes a landmark each, for sets of one light)."""
-    tree = 12 * len(landmarks) if len(landmarks) >= culling.FAST_MIN_LANDMARKS else 0
-    return tree + 3 * _LIGHT_SETS_KEPT * len(landmarks)
-
-
-def _union(masks, n: int) -> np.ndarray:
-    """⋃ of the masks for both sides of each landmark's surface (the paper's rule): ``(2L,) bool``, entry ``2l``
-    and ``2l + 1`` for landmark l, the layout of :func:`lidia_core.lights.world_lit_sides`."""
-    union = np.zeros(n, dtype=bool)
-    for mask in masks:
-        union |= mask
-    both = np.repeat(union, 2)
-    both.setflags(write=False)
-    return both
+    if not job.spots:
+        return _EMPTY_BOOL, _EMPTY, 0
+    pose_idx, lm_idx, _, centers, occluded, _ = prepared
+    k = int(lm_idx.size)
+    graded = job.graded is not None
+    with_rays = job.scene is not None
+    extra_lit, extra_energy = np.zeros(k, dtype=bool), np.zeros(k)
+    pairs, gains = np.empty(k, np.int64), np.empty(k)
+    rows = k if with_rays else 0
+    origins, directions, tfar = np.empty((rows, 3), np.float32), np.empty((rows, 3), np.float32), np.empty(rows, np.float32)
+    cast = 0
+    for light in job.spots:
+        axes, positions = mounted_light_in_world(light, T_cw)
+        is_sun = positions is None
+        c = kernels.mounted_light_rays(
+            k, hit, occluded is not None, pose_idx, lm_idx, job.points, centers, job.lit_world, lamp_axes,
+            job.lamp_cos, job.lamp_intensity, graded, job.lighting == "side",
+            job.normals if graded else _EMPTY_VECTORS, GRAZING_COS, axes, axes if is_sun else positions, is_sun,
+            -2.0 if is_sun else light.cos_half_angle, light.intensity, job.shadow_len, job.frame, job.surface_eps,
+            with_rays, extra_lit, pairs, gains, origins, directions, tfar,
+        )  # fmt: skip
+        lit_pairs, gain = pairs[:c], gains[:c]
+        if with_rays and c:
+            free = ~job.scene.run_normalized(origins[:c], directions[:c], tfar[:c], threads=1)
+            lit_pairs, gain = lit_pairs[free], gain[free]
+            cast += c
+        extra_lit[lit_pairs] = True
+        if graded:
+            extra_energy[lit_pairs] += gain  # each pair once per light
+    return extra_lit, extra_energy, cast
 
 
 def _run_poses(job: _Job, T: np.ndarray, chunk_pairs: int, culled: bool) -> list[tuple[int, int, dict]]:
-    """Score poses ``T (B, 4, 4)`` chunk by chunk: ``(pose a, pose b, the chunk's results)`` in chunk order."""
+    """Score poses ``T (B, 4, 4)`` chunk by chunk: ``(pose a, pose b, the chunk's results)`` in chunk order.
+
+    Every stage of a chunk is compiled code or Embree, none holds the interpreter: this thread and the pool's other
+    threads take chunks in turn, start to end. Results are added in chunk order, so they do not depend on timing.
+    """
     B, n_landmarks = T.shape[0], job.points.shape[0]
-    parts = []
-    if job.fused:
-        # Every stage of a chunk is compiled code or Embree, none holds the interpreter: this thread and the pool's
-        # other threads take chunks in turn, start to end. Results are added in chunk order, so they do not depend
-        # on timing.
-        workers = worker_count()
-        if culled:
-            plan = _culled_plan(B, n_landmarks, workers)
-        else:
-            plan = _chunk_plan(B, n_landmarks, chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
-        results = _run_chunks(job, T, plan, workers)
-        return [(a, b, part) for (a, b, *_), part in zip(plan, results)]
-    # A pipeline: Embree answers the rays of the chunks in flight on every core while this thread prepares the
-    # next chunk and then finishes the oldest one. With PIPELINE_DEPTH chunks queued, the pool still has rays to
-    # cast while this thread works. NumPy work stays on one thread (no contention for the interpreter).
-    in_flight = deque()
-
-    def finish(a: int, b: int, T_chunk: np.ndarray, prepared) -> None:
-        parts.append((a, b, _score_chunk(job, T_chunk, prepared)))
-
-    plan = _culled_plan(B, n_landmarks, 1) if culled else _chunk_plan(B, n_landmarks, chunk_pairs)
-    for a, b, l0, l1 in plan:
-        in_flight.append((a, b, T[a:b], _prepare_chunk(job, T[a:b], l0, l1)))
-        if len(in_flight) > PIPELINE_DEPTH:
-            finish(*in_flight.popleft())
-    while in_flight:
-        finish(*in_flight.popleft())
-    return parts
+    workers = worker_count()
+    if culled:
+        plan = culled_plan(B, n_landmarks, workers)
+    else:
+        plan = chunk_plan(B, n_landmarks, chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
+    results = run_chunks(_chunk_task, job, T, plan, workers)
+    return [(a, b, part) for (a, b, *_), part in zip(plan, results)]
 
 
 def score(
@@ -786,14 +483,14 @@ def _score_job(
     # from a cache are in map order, and are permuted alike.
     ordered = landmarks.spatially_ordered
     order = None if ordered is landmarks else landmarks.spatial_order
-    world_masks, lit_both_sides = _ordered_world_masks(landmarks, scene, world_lights, light_masks)
+    world_masks, lit_both_sides = ordered_world_masks(landmarks, scene, world_lights, light_masks)
     applied = lighting if normals is not None else "paper"
     if applied == "paper":  # both sides read the union (kept with the map for the last light sets)
         lit_world = lit_both_sides
     else:
         lit_world = world_lit_sides(world_lights, world_masks, ordered.points, normals, applied).ravel()
     table = world_irradiance_table(world_lights, world_masks, ordered.points, normals) if normals is not None else None
-    points32, shadow_len, frame, eps32 = _scene_constants(ordered, scene)
+    points32, shadow_len, frame, eps32 = scene_constants(ordered, scene)
     job = _Job(
         points=ordered.points,
         ids=ordered.ids,
@@ -817,8 +514,9 @@ def _score_job(
         intrinsics=camera.intrinsics,
         frame=frame,
         eps32=eps32,
-        fused=USE_KERNELS and len(lamps) == len(mounted),
         lamps=lamps,
+        spots=tuple(light for light in mounted if not _is_headlamp(light)),
+        surface_eps=scene.surface_epsilon if scene is not None else 0.0,
         lamp_cos=np.array([light.cos_half_angle for light in lamps], dtype=np.float64) if lamps else _EMPTY,
         lamp_intensity=np.array([light.intensity for light in lamps], dtype=np.float64) if lamps else _EMPTY,
         detect_curve=detect_coefficients(graded) if normals is not None else _NO_CURVE,
@@ -900,8 +598,6 @@ class PreparedLightSets:
     jobs: tuple
     order: np.ndarray | None
     shared: _SharedSets | None
-    fused: tuple[int, ...]
-    other: tuple[int, ...]
     nbytes: int
 
     def __len__(self) -> int:
@@ -931,14 +627,10 @@ def prepare_light_sets(
     made = [_score_job(landmarks, scene, camera, lights, metric, perturbation, False, light_masks, normals, graded,
                        lighting) for lights in sets]  # fmt: skip
     jobs = tuple(job for job, _ in made)
-    fused = tuple(k for k, job in enumerate(jobs) if job.fused)
-    other = tuple(k for k, job in enumerate(jobs) if not job.fused)
-    shared = _SharedSets([jobs[k] for k in fused]) if fused else None
+    shared = _SharedSets(list(jobs)) if jobs else None
     nbytes = sum(job.lit_world.nbytes for job in jobs) + (shared.nbytes if shared is not None else 0)
-    nbytes += sum(0 if job.world_irradiance is None else job.world_irradiance.nbytes + job.world_detectability.nbytes
-                  for job in (jobs[k] for k in other))  # fmt: skip
     order = made[0][1] if made else None
-    return PreparedLightSets(landmarks, scene, camera, len(jobs), jobs, order, shared, fused, other, nbytes)
+    return PreparedLightSets(landmarks, scene, camera, len(jobs), jobs, order, shared, nbytes)
 
 
 def score_light_sets(
@@ -982,29 +674,16 @@ def score_prepared(prepared: PreparedLightSets, T_cw, *, chunk_pairs: int = CHUN
     T = validate_poses_T_cw(T_cw)
     if isinstance(chunk_pairs, bool) or not isinstance(chunk_pairs, (int, np.integer)) or chunk_pairs < 1:
         raise InvalidInput("chunk_pairs", f"must be a positive integer, got {chunk_pairs!r}")
-    landmarks, jobs, fused, other = prepared.landmarks, prepared.jobs, prepared.fused, prepared.other
+    landmarks, jobs = prepared.landmarks, prepared.jobs
     B, n_landmarks = T.shape[0], len(landmarks)
     parts: list[list] = [[] for _ in jobs]
-    if fused:
+    if jobs:
         workers = worker_count()
-        plan = _chunk_plan(B, n_landmarks, chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
-        results = _run_chunks(prepared.shared, T, plan, workers, task=_shared_fused_task)
+        plan = chunk_plan(B, n_landmarks, chunk_pairs, MIN_TASK_PAIRS, 2 * workers)
+        results = run_chunks(_shared_chunk_task, prepared.shared, T, plan, workers)
         for (a, b, *_), per_set in zip(plan, results):
-            for k, part in zip(fused, per_set):
+            for k, part in enumerate(per_set):
                 parts[k].append((a, b, part))
-    if other:
-        in_flight = deque()
-
-        def finish(a: int, b: int, T_chunk: np.ndarray, ready) -> None:
-            for k in other:
-                parts[k].append((a, b, _score_chunk(jobs[k], T_chunk, ready)))
-
-        for a, b, l0, l1 in _chunk_plan(B, n_landmarks, chunk_pairs):
-            in_flight.append((a, b, T[a:b], _prepare_chunk(jobs[other[0]], T[a:b], l0, l1)))
-            if len(in_flight) > PIPELINE_DEPTH:
-                finish(*in_flight.popleft())
-        while in_flight:
-            finish(*in_flight.popleft())
     return [_score_result(landmarks, T, job, prepared.order, part) for job, part in zip(jobs, parts)]
 
 
@@ -1022,13 +701,14 @@ def check_light_sets(light_sets) -> list[tuple[Light, ...]]:
 
 
 class _SharedSets:
-    """The fused-path jobs of :func:`score_light_sets`; those with world-fixed lights only are summed together by
-    :func:`lidia_core.kernels.accumulate_sets` (their lit masks and detectability tables stacked)."""
+    """The jobs of :func:`score_light_sets`; those with world-fixed lights only are summed together by
+    :func:`lidia_core.kernels.accumulate_sets` (their lit masks and detectability tables stacked), the others
+    (with camera-mounted lights) one by one on the same pairs."""
 
     def __init__(self, jobs: list[_Job]):
         self.jobs = jobs
-        self.world_only = [i for i, job in enumerate(jobs) if not job.lamps]
-        self.with_lamps = [i for i, job in enumerate(jobs) if job.lamps]
+        self.world_only = [i for i, job in enumerate(jobs) if not job.mounted]
+        self.with_mounted = [i for i, job in enumerate(jobs) if job.mounted]
         group = [jobs[i] for i in self.world_only]
         # landmark-major (2L, K), both sides of each landmark: a pair reads every set's values from one row
         self.lit_sets = np.stack([job.lit_world for job in group], axis=1) if group else None
@@ -1038,17 +718,17 @@ class _SharedSets:
             job.world_irradiance = job.world_detectability = None
         self.nbytes = self.detect_sets.nbytes + (self.lit_sets.nbytes if group else 0)
         self.nbytes += sum(jobs[i].world_irradiance.nbytes + jobs[i].world_detectability.nbytes
-                           for i in self.with_lamps if jobs[i].world_irradiance is not None)  # fmt: skip
+                           for i in self.with_mounted if jobs[i].world_irradiance is not None)  # fmt: skip
 
 
-def _shared_fused_task(shared: _SharedSets, T_cw: np.ndarray, l0: int, l1: int) -> list[dict]:
-    """One chunk of the fused path for several light sets: its pairs and occlusion rays once (the rays do not
+def _shared_chunk_task(shared: _SharedSets, T_cw: np.ndarray, l0: int, l1: int) -> list[dict]:
+    """One chunk for several light sets: its pairs and occlusion rays once (the rays do not
     depend on the light), then every set's sums on them: the world-lit sets in one pass, the others one by one."""
     jobs = shared.jobs
     prepared = _prepare_chunk(jobs[0], T_cw, l0, l1, here=True)
     out: list[dict | None] = [None] * len(jobs)
-    for i in shared.with_lamps:
-        out[i] = _score_chunk_fused(jobs[i], T_cw, prepared)
+    for i in shared.with_mounted:
+        out[i] = _score_chunk(jobs[i], T_cw, prepared)
     if shared.world_only:
         for i, part in zip(shared.world_only, _world_sets_chunk(shared, T_cw, prepared)):
             out[i] = part
@@ -1056,7 +736,7 @@ def _shared_fused_task(shared: _SharedSets, T_cw: np.ndarray, l0: int, l1: int) 
 
 
 def _world_sets_chunk(shared: _SharedSets, T_cw: np.ndarray, prepared) -> list[dict]:
-    """:func:`_score_chunk_fused` of each world-lit set of ``shared``, in one compiled pass over the pairs."""
+    """:func:`_score_chunk` of each world-lit set of ``shared``, in one compiled pass over the pairs."""
     job = shared.jobs[shared.world_only[0]]
     n, n_sets = T_cw.shape[0], len(shared.world_only)
     pose_idx, lm_idx, n_fov, centers, occluded, _ = prepared  # no depth grids: the exact visibility
@@ -1089,22 +769,7 @@ def _world_sets_chunk(shared: _SharedSets, T_cw: np.ndarray, prepared) -> list[d
     ]
 
 
-def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
-    """Compute now what :func:`score` derives from a map and its mesh on first use (the map's spatial order and
-    ordered copy, its points in the mesh's float32 frame, the shadow length), and build the mesh's Embree scene
-    and its closed parts' ray tests (:meth:`Scene.inside_closed`):
-    a server calls this when it loads a map, so no request pays for it."""
-    if scene is not None:
-        scene.warm()
-        scene.inside_closed(scene.center[None])  # the closed parts and their ray tests, for ScoreResult.inside_mesh
-    ordered = landmarks.spatially_ordered
-    _scene_constants(ordered, scene)
-    _ = ordered.sq_norms, landmarks.points_checksum  # the trace's ‖X‖²; the masks' cache key
-    if len(landmarks) >= culling.FAST_MIN_LANDMARKS:
-        culling.landmark_tree(ordered)  # the fast visibility mode's
-
-
-def _scene_constants(ordered: LandmarkMap, scene: Scene | None) -> tuple:
+def scene_constants(ordered: LandmarkMap, scene: Scene | None) -> tuple:
     """What :func:`score` needs of a (spatially ordered) map and its mesh, computed once and kept with the map:
     the points in the mesh's float32 frame, the shadow length D_X, the frame and the epsilon in it."""
     if scene is None:
@@ -1143,28 +808,3 @@ def _ids_by_pose(landmarks: LandmarkMap, order: np.ndarray | None, parts: list, 
     return np.split(landmarks.ids[index], np.cumsum(n_lidia)[:-1])
 
 
-def compile_kernels() -> None:
-    """Compile :mod:`lidia_core.kernels` for the argument types :func:`score` passes them (or load them from
-    numba's disk cache), on a four-landmark scene: a server calls this at start so that its first request does
-    not wait a few seconds for the compiler."""
-    from lidia_core.geometry import look_at_T_cw
-
-    scene = Scene(np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]]),
-                  np.array([[0, 1, 2], [0, 2, 3]]))  # fmt: skip
-    landmarks = LandmarkMap(np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.2, 0.0], [0.0, 0.0, -1.0]]))
-    normals = np.tile([0.0, 0.0, 1.0], (4, 1))
-    camera = Camera(100.0, 100.0, 50.0, 50.0, 100, 100)
-    T = look_at_T_cw([[0.3, 0.2, 4.0]], [0.0, 0.0, 0.0])
-    lights = [Sun((0.0, 0.2, -1.0)), Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 40.0, frame="camera")]
-    for metric in ("trace", "logdet"):
-        score(landmarks, scene, camera, T, lights, metric=metric, include_landmark_ids=True)
-        score(landmarks, scene, camera, T, lights, metric=metric, normals=normals)
-        score(landmarks, None, camera, T, lights[:1], metric=metric)
-    # The fast visibility mode's kernels, on a map large enough for it to apply.
-    grid = np.random.default_rng(0).uniform(-1.0, 1.0, (culling.FAST_MIN_LANDMARKS, 3)) * [1.0, 1.0, 0.0]
-    large = LandmarkMap(grid)
-    score(large, scene, camera, T, lights[:1], visibility="fast")
-    score(large, None, camera, T, lights[:1], visibility="fast")
-    from lidia_core.viewpoint import best_view
-
-    best_view(large, scene, camera, [0.3, 0.2, 4.0], lights[:1], n_directions=4, visibility="fast")

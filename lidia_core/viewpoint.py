@@ -19,10 +19,12 @@ import numpy as np
 
 from lidia_core import culling
 from lidia_core.errors import InvalidInput
+from lidia_core.fov import fov_mask_relative32
 from lidia_core.geometry import Camera, as_finite_array, fibonacci_sphere, look_poses_T_cw
 from lidia_core.information import check_metric, check_perturbation, fim_metric, pair_fim, pair_trace
 from lidia_core.kernels import MIN_SQ_DISTANCE
 from lidia_core.landmarks import LandmarkMap
+from lidia_core.lightmasks import MaskProvider, world_masks
 from lidia_core.lights import (
     Light,
     check_lighting,
@@ -42,7 +44,7 @@ from lidia_core.photometry import (
     view_weight,
     world_irradiance_table,
 )
-from lidia_core.quality import MaskProvider, _world_masks, fov_mask_relative32, score
+from lidia_core.quality import score
 from lidia_core.raycast import Scene, blas_single_threaded, thread_pool, worker_count
 
 PREDICTORS = ("lidia", "fif")
@@ -234,7 +236,7 @@ def best_view(
     g = np.flatnonzero(candidate)
     Xg = points[g]
     world = [li for li in lights if li.frame == "world"]
-    masks_g = [mask[g] for mask in _world_masks(landmarks, scene, world, light_masks)]
+    masks_g = [mask[g] for mask in world_masks(landmarks, scene, world, light_masks)]
     # At one position each landmark shows the camera one side of its surface: the lights that reach that side.
     lit_sides = world_lit_sides(world, masks_g, Xg, None if normals is None else normals[g], applied)
     seen_back = np.zeros(g.size, dtype=np.intp)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from lidia_core import InvalidInput, Spotlight, Sun, score
+from lidia_core.fov import fov_mask
 from lidia_core.geometry import camera_centers
 from lidia_core.kernels import MIN_SQ_DISTANCE
 from lidia_core.lights import lit_by_mounted_light, mounted_light_in_world, shadow_length
@@ -30,7 +31,6 @@ from lidia_core.photometry import (
     unit_normals,
     view_weight,
 )
-from lidia_core.quality import fov_mask
 
 #: Landmark classes for one pose, in the order of :data:`CLASS_NAMES`.
 OUTSIDE, HIDDEN, DARK, LIT = 0, 1, 2, 3

@@ -17,7 +17,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from lidia_core import __version__
 from lidia_core.errors import LidiaError, TooLarge
 from lidia_core.geometry import quat_wxyz_to_matrix
-from lidia_core.quality import compile_kernels
+from lidia_core.warmup import compile_kernels
 from lidia_service.auth import token_matches
 from lidia_service.engine import Engine
 from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for, problem_headers

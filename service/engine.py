@@ -23,9 +23,10 @@ from lidia_core import illumination_cache_key, illumination_mask
 from lidia_core.budget import Budget
 from lidia_core.demo import demo_map
 from lidia_core.errors import MapNotFound, TooLarge
+from lidia_core.lightmasks import kept_nbytes
 from lidia_core.lights import Light
-from lidia_core.quality import kept_nbytes, prepare_map
 from lidia_core.store import MapStore, StoredMap, check_name
+from lidia_core.warmup import prepare_map
 from lidia_service import handlers
 from lidia_service.errors import Busy
 from lidia_service.schemas import BestViewRequest, BestViewResponse, QualityRequest, QualityResponse

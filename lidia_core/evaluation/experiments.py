@@ -29,9 +29,10 @@ from lidia_core.evaluation.localize import (
 )
 from lidia_core.evaluation.mapping import FeatureMap, MapBuildParams, build_feature_map
 from lidia_core.evaluation.render import RenderParams, render
+from lidia_core.fov import fov_mask
 from lidia_core.geometry import Camera, look_at_T_cw
 from lidia_core.lights import Sun
-from lidia_core.quality import fov_mask, score
+from lidia_core.quality import score
 from lidia_core.raycast import Scene
 from lidia_core.viewpoint import best_view
 

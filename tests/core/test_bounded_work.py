@@ -13,8 +13,8 @@ from lidia_core import best_view
 from lidia_core.budget import Budget
 from lidia_core.demo import demo_scene
 from lidia_core.errors import Cancelled, DeadlineExceeded
+from lidia_core.fov import fov_mask_relative32
 from lidia_core.planning import plan_in_box, plan_on_sphere
-from lidia_core.quality import fov_mask_relative32
 
 
 @pytest.fixture(scope="module")

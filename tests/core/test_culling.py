@@ -9,9 +9,9 @@ from scipy.stats import spearmanr
 from lidia_core import InvalidInput, LandmarkMap, Scene, Sun, best_view, culling, look_at_T_cw, score
 from lidia_core.city import city_camera, generate_city, street_poses
 from lidia_core.demo import demo_scene
+from lidia_core.fov import fov_mask
 from lidia_core.kernels import MIN_SQ_DISTANCE
 from lidia_core.planning import plan_in_box
-from lidia_core.quality import fov_mask
 
 SUN = Sun((-0.5, -0.3, -0.8))
 

@@ -1,18 +1,19 @@
-"""The compiled kernels against the NumPy expressions they transcribe, and score() through them against score()
-on its NumPy path (``quality.USE_KERNELS = False``), case by case."""
+"""The compiled kernels against the NumPy expressions they transcribe, and score() against the plain NumPy
+reference of ``tests/reference.py``, case by case."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from lidia_core import Camera, LandmarkMap, Spotlight, Sun, quality, score
+from lidia_core import Camera, LandmarkMap, Spotlight, Sun, chunks, quality, score
 from lidia_core.demo import demo_map, demo_ring
+from lidia_core.fov import fov_mask
 from lidia_core.geometry import camera_centers, frozen, look_at_T_cw
 from lidia_core.information import pair_fim
 from lidia_core.kernels import _curve, _pair_fim, _tanh, first_bad_pose, fov_pairs
 from lidia_core.photometry import GradedParams, detect_coefficients, detectability, view_coefficients, view_weight
-from lidia_core.quality import fov_mask
+from tests.reference import reference_score
 
 CAMERA = Camera(500.0, 500.0, 320.0, 240.0, 640, 480)
 
@@ -113,6 +114,8 @@ def test_first_bad_pose_finds_the_defects_validate_poses_reports():
 
 HEADLAMP = Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 25.0, frame="camera", intensity=40.0)
 SUN = Sun((-1.0, 0.2, -0.3))
+OFF_CENTRE = Spotlight.from_degrees((0.4, -0.2, 0.1), (0.1, 0.0, 1.0), 35.0, frame="camera", intensity=30.0)
+MOUNTED_SUN = Sun((0.3, -0.5, 1.0), frame="camera", intensity=0.8)
 CASES = {
     "no light": dict(lights=[]),
     "sun": dict(lights=[SUN]),
@@ -129,34 +132,66 @@ CASES = {
     "logdet, graded, sun + headlamp": dict(lights=[SUN, HEADLAMP], graded=True, metric="logdet"),
     "min_eig, camera perturbation": dict(lights=[SUN], metric="min_eig", perturbation="camera"),
     "logdet, split within a pose": dict(lights=[HEADLAMP], metric="logdet", chunk_pairs=300),
+    "mounted spotlight off the optical centre": dict(lights=[SUN, OFF_CENTRE]),
+    "mounted sun": dict(lights=[MOUNTED_SUN]),
+    "graded, lamp, mounted sun, spotlight": dict(lights=[OFF_CENTRE, HEADLAMP, SUN, MOUNTED_SUN], graded=True),
+    "graded, paper rule, mounted lights": dict(lights=[OFF_CENTRE, MOUNTED_SUN], graded=True, lighting="paper"),
+    "mounted lights, no mesh": dict(lights=[OFF_CENTRE, MOUNTED_SUN], scene=None),
+    "logdet, world perturbation, graded, spotlight": dict(lights=[OFF_CENTRE], graded=True, metric="logdet",
+                                                           perturbation="world", chunk_pairs=500),
 }
 
 
 @pytest.mark.parametrize("case", CASES, ids=list(CASES))
-def test_score_through_the_kernels_equals_its_numpy_path(demo, case, monkeypatch):
+def test_score_equals_the_numpy_reference(demo, case):
     spec = dict(CASES[case])
     landmarks = demo.landmarks
     if "sigma" in spec:
         landmarks = LandmarkMap(landmarks.points, landmarks.ids, sigma=spec.pop("sigma"))
     scene = spec.pop("scene", demo.scene)
     graded = spec.pop("graded", None)
-    kwargs = dict(include_landmark_ids=True, **spec)
+    chunk_pairs = spec.pop("chunk_pairs", quality.CHUNK_PAIRS)
+    kwargs = dict(spec)
     if graded is not None:
         kwargs["normals"] = demo.normals
         kwargs["graded"] = graded if isinstance(graded, GradedParams) else None
     T = np.concatenate([demo_ring(12), random_poses(12, seed=5)])
-    fast = score(landmarks, scene, demo.camera, T, **kwargs)
-    monkeypatch.setattr(quality, "USE_KERNELS", False)
-    slow = score(landmarks, scene, demo.camera, T, **kwargs)
-    assert fast.n_geo.sum() > 0 and (graded is None or fast.graded.max() > 0)
+    got = score(landmarks, scene, demo.camera, T, include_landmark_ids=True, chunk_pairs=chunk_pairs, **kwargs)
+    want = reference_score(landmarks, scene, demo.camera, T, **kwargs)
+    assert got.n_geo.sum() > 0 and (graded is None or got.graded.max() > 0)
+    if spec.get("lights") and scene is not None:
+        assert 0 < got.n_lidia.sum() < got.n_geo.sum()  # some landmarks lit, not all (shadows need a mesh)
     for key in ("n_fov", "n_geo", "n_lidia"):
-        np.testing.assert_array_equal(getattr(fast, key), getattr(slow, key), err_msg=key)
+        np.testing.assert_array_equal(getattr(got, key), want[key], err_msg=key)
     tolerance = 1e-12 if spec.get("metric", "trace") == "trace" else 1e-9  # eigenvalues of sums in two orders
     for key in ("fif", "lidia") + (("graded",) if graded is not None else ()):
-        np.testing.assert_allclose(getattr(fast, key), getattr(slow, key), rtol=tolerance, atol=0, err_msg=key)
-    for a, b in zip(fast.lidia_ids, slow.lidia_ids):
+        np.testing.assert_allclose(getattr(got, key), want[key], rtol=tolerance, atol=0, err_msg=key)
+    for a, b in zip(got.lidia_ids, want["lidia_ids"]):
         np.testing.assert_array_equal(a, b)
-    assert fast.n_rays == slow.n_rays
+    assert got.n_rays == want["n_rays"] and got.lighting == want["lighting"]
+
+
+def test_mounted_lights_add_to_what_the_world_lights_give(demo):
+    # An independent check of the mounted-light pass: with a spotlight added, P_LIDIA only grows, and it grows by
+    # landmarks inside the spotlight's cone whose segment to the spotlight is free.
+    T = demo_ring(8)
+    base = score(demo.landmarks, demo.scene, demo.camera, T, [SUN], include_landmark_ids=True)
+    more = score(demo.landmarks, demo.scene, demo.camera, T, [SUN, OFF_CENTRE], include_landmark_ids=True)
+    from lidia_core.lights import mounted_light_in_world, spot_cone
+
+    axes, positions = mounted_light_in_world(OFF_CENTRE, T)
+    index = {int(i): k for k, i in enumerate(demo.landmarks.ids)}
+    grew = 0
+    for b in range(T.shape[0]):
+        before, after = set(base.lidia_ids[b].tolist()), set(more.lidia_ids[b].tolist())
+        assert before <= after
+        added = np.array([index[i] for i in sorted(after - before)], dtype=np.int64)
+        grew += added.size
+        if added.size:
+            X = demo.landmarks.points[added]
+            assert spot_cone(X, positions[b], axes[b], OFF_CENTRE.cos_half_angle).all()
+            assert not demo.scene.occluded_segments(X, np.broadcast_to(positions[b], X.shape)).any()
+    assert grew > 0
 
 
 def test_kernels_compile_without_a_writable_cache_location(monkeypatch):
@@ -175,7 +210,7 @@ def test_kernels_compile_without_a_writable_cache_location(monkeypatch):
 
 def test_compile_kernels_leaves_one_signature_per_kernel_for_every_kind_of_call(demo):
     from lidia_core import kernels
-    from lidia_core.quality import compile_kernels
+    from lidia_core.warmup import compile_kernels
 
     compile_kernels()
     compiled = {name: set(getattr(kernels, name).signatures) for name in ("fov_pairs", "accumulate")}
@@ -189,15 +224,14 @@ def test_compile_kernels_leaves_one_signature_per_kernel_for_every_kind_of_call(
     assert {name: set(getattr(kernels, name).signatures) for name in compiled} == compiled
 
 
-def test_a_landmark_whose_squared_distance_underflows_is_at_the_centre_as_on_the_numpy_path(monkeypatch):
+def test_a_landmark_whose_squared_distance_underflows_is_at_the_centre_as_in_the_reference():
     T = look_at_T_cw([[0.0, 0.0, -5.0]], [0.0, 0.0, 0.0])
     C = camera_centers(T)[0]
     points = np.array([C + [1e-170, 0.0, 0.0], [0.1, 0.1, 1.0]])  # d = 1e-170: d² underflows to 0
     fast = score(LandmarkMap(points), None, CAMERA, T, [])
-    monkeypatch.setattr(quality, "USE_KERNELS", False)
-    slow = score(LandmarkMap(points), None, CAMERA, T, [])
-    assert fast.n_fov.tolist() == slow.n_fov.tolist() == [1]
-    assert np.isfinite(fast.fif).all() and fast.fif[0] == pytest.approx(slow.fif[0], rel=1e-12)
+    slow = reference_score(LandmarkMap(points), None, CAMERA, T, [])
+    assert fast.n_fov.tolist() == slow["n_fov"].tolist() == [1]
+    assert np.isfinite(fast.fif).all() and fast.fif[0] == pytest.approx(slow["fif"][0], rel=1e-12)
 
 
 def test_concurrent_calls_sharing_the_pool_give_the_sequential_results(demo):
@@ -222,11 +256,9 @@ def test_concurrent_calls_sharing_the_pool_give_the_sequential_results(demo):
         assert a.n_geo.sum() > 0
 
 
-@pytest.mark.parametrize("use_kernels", [True, False])
-def test_a_180_degree_headlamp_lights_the_landmark_straight_behind_it(use_kernels, monkeypatch):
+def test_a_180_degree_headlamp_lights_the_landmark_straight_behind_it():
     # θ = π lights every direction; a landmark exactly opposite the axis sits on the rounding edge of
     # along ≥ cos θ · d, and must not depend on how the dot product rounds.
-    monkeypatch.setattr(quality, "USE_KERNELS", use_kernels)
     rng = np.random.default_rng(11)
     centers = rng.normal(size=(400, 3)) * 7.0
     T = look_at_T_cw(centers, rng.normal(size=(400, 3)))
@@ -247,9 +279,8 @@ def test_a_180_degree_world_spotlight_lights_every_unoccluded_landmark():
     assert spot_cone(points, position, axis, Spotlight.from_degrees(position, axis, 180.0).cos_half_angle).all()
 
 
-@pytest.mark.parametrize("use_kernels", [True, False])
 @pytest.mark.parametrize("metric", ["trace", "logdet", "min_eig"])
-def test_the_smallest_sigma_a_map_takes_gives_finite_information_on_both_paths(use_kernels, metric, monkeypatch):
+def test_the_smallest_sigma_a_map_takes_gives_finite_information_on_both_paths(metric):
     # σ = 1e-170 made σ⁻² overflow: inf for the trace, and NaN sums that eigvalsh refused (LinAlgError) for
     # logdet and min_eig. A map now refuses σ below SIGMA_MIN; at SIGMA_MIN every metric is finite and scales
     # as σ⁻² (logdet: 6 log σ⁻²) against σ = 1.
@@ -259,7 +290,6 @@ def test_the_smallest_sigma_a_map_takes_gives_finite_information_on_both_paths(u
     with pytest.raises(InvalidInput) as err:
         LandmarkMap(np.zeros((1, 3)), sigma=1e-170)
     assert err.value.field == "landmarks.sigma"
-    monkeypatch.setattr(quality, "USE_KERNELS", use_kernels)
     T = look_at_T_cw([[0.0, 0.0, -5.0]], [0.0, 0.0, 0.0])
     points = np.random.default_rng(3).uniform(-1.0, 1.0, size=(40, 3))
     tiny = score(LandmarkMap(points, sigma=SIGMA_MIN), None, CAMERA, T, [], metric=metric)
@@ -287,7 +317,7 @@ def test_fov_mask_and_score_agree_on_the_image_border():
 
 def test_a_failing_chunk_stops_the_others_taking_work(demo, monkeypatch):
     calls = []
-    real = quality._fused_task
+    real = quality._chunk_task
 
     def first_fails(job, T_cw, l0, l1):
         calls.append(l0)
@@ -295,17 +325,17 @@ def test_a_failing_chunk_stops_the_others_taking_work(demo, monkeypatch):
             raise RuntimeError("chunk failed")
         return real(job, T_cw, l0, l1)
 
-    monkeypatch.setattr(quality, "_fused_task", first_fails)
+    monkeypatch.setattr(quality, "_chunk_task", first_fails)
     T = random_poses(200, seed=1)
     with pytest.raises(RuntimeError, match="chunk failed"):
         score(demo.landmarks, demo.scene, demo.camera, T, [SUN], chunk_pairs=3000)
-    n_chunks = len(quality._chunk_plan(200, len(demo.landmarks), 3000, quality.MIN_TASK_PAIRS, 4))
+    n_chunks = len(chunks.chunk_plan(200, len(demo.landmarks), 3000, chunks.MIN_TASK_PAIRS, 4))
     assert n_chunks > 100 and len(calls) <= 4  # the chunks already taken, not every chunk
 
 
 def test_read_only_and_fortran_ordered_poses_compile_nothing_new(demo):
     from lidia_core import kernels
-    from lidia_core.quality import compile_kernels
+    from lidia_core.warmup import compile_kernels
 
     compile_kernels()
     score(demo.landmarks, demo.scene, demo.camera, demo_ring(3), [SUN])
@@ -325,18 +355,16 @@ def test_read_only_and_fortran_ordered_poses_compile_nothing_new(demo):
 )  # fmt: skip
 def test_chunk_plan_covers_every_pair_once_within_the_bound(n_poses, n_landmarks, chunk_pairs, min_pairs, parts):
     seen = np.zeros((n_poses, n_landmarks), dtype=np.int64)
-    plan = quality._chunk_plan(n_poses, n_landmarks, chunk_pairs, min_pairs, parts)
+    plan = chunks.chunk_plan(n_poses, n_landmarks, chunk_pairs, min_pairs, parts)
     for a, b, l0, l1 in plan:
         assert (b - a) * (l1 - l0) <= chunk_pairs
         seen[a:b, l0:l1] += 1
     np.testing.assert_array_equal(seen, 1)
 
 
-@pytest.mark.parametrize("use_kernels", [True, False])
 @pytest.mark.parametrize("metric", ["trace", "logdet", "min_eig"])
-def test_a_landmark_a_hair_from_the_camera_centre_is_dropped_not_infinite(use_kernels, metric, monkeypatch):
+def test_a_landmark_a_hair_from_the_camera_centre_is_dropped_not_infinite(metric):
     # 1e-160 m in front of the camera: d² = 1e-320 is not 0, but σ⁻²/d² overflows; it has no usable bearing.
-    monkeypatch.setattr(quality, "USE_KERNELS", use_kernels)
     points = np.array([[0.0, 0.0, 1e-160], [0.3, 0.2, 2.0], [-0.3, 0.1, 3.0], [0.1, -0.2, 2.5], [0.2, 0.3, 4.0]])
     T = np.eye(4)[None]
     near = score(LandmarkMap(points), None, CAMERA, T, [], metric=metric)

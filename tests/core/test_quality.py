@@ -433,7 +433,7 @@ def test_ids_come_back_the_same_whatever_the_block_they_are_ordered_in(box_world
 
 def test_prepare_map_leaves_score_nothing_to_derive(box_world, monkeypatch):
     from lidia_core import landmarks as landmarks_module
-    from lidia_core.quality import prepare_map
+    from lidia_core.warmup import prepare_map
 
     landmarks, scene, camera, T = box_world
     fresh = LandmarkMap(landmarks.points.copy(), landmarks.ids.copy(), landmarks.sigma)

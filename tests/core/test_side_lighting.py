@@ -12,20 +12,12 @@ import pytest
 import trimesh
 
 from lidia_core import Camera, LandmarkMap, Scene, Spotlight, Sun, best_view, look_at_T_cw, score
-from lidia_core import quality as quality_module
 from lidia_core.errors import InvalidInput
 from lidia_core.information import pair_trace
 from lidia_core.ingest import consistency
 from lidia_core.planning import plan_on_sphere
 
 CAMERA = Camera(fx=200.0, fy=200.0, cx=200.0, cy=200.0, width=400, height=400)  # 90° field of view
-
-
-@pytest.fixture(params=["kernels", "numpy"])
-def path(request, monkeypatch):
-    """Run each test through the compiled kernels and through the NumPy path."""
-    monkeypatch.setattr(quality_module, "USE_KERNELS", request.param == "kernels")
-    return request.param
 
 
 def plane(half: float = 5.0) -> trimesh.Trimesh:
@@ -47,7 +39,7 @@ def down_from(height: float = 10.0) -> np.ndarray:
 
 
 @pytest.mark.parametrize("flip", [False, True])
-def test_plane_with_a_sun_from_below_lights_nothing(path, flip):
+def test_plane_with_a_sun_from_below_lights_nothing(flip):
     landmarks, scene, normals = plane_map()
     normals = -normals if flip else normals  # no orientation of the mesh is assumed
     sun = Sun((0.0, 0.0, 1.0))  # travels along +z: from below the plane
@@ -76,7 +68,7 @@ def test_plane_sun_from_below_the_graded_model_and_view_selection_agree():
     assert paper.best["lidia"].quality == paper.best["fif"].quality > 0
 
 
-def test_plane_camera_mounted_light_below_the_plane_lights_nothing(path):
+def test_plane_camera_mounted_light_below_the_plane_lights_nothing():
     """A camera-mounted spotlight 20 m ahead of a camera looking down sits 10 m below the plane, aimed back up."""
     landmarks, scene, normals = plane_map(500)
     lamp = Spotlight.from_degrees((0.0, 0.0, 20.0), (0.0, 0.0, -1.0), 80.0, frame="camera")
@@ -113,7 +105,7 @@ def heightfield(n: int = 41, size: float = 20.0, amplitude: float = 2.0):
 
 
 @pytest.mark.parametrize("elevation_deg", [20.0, -8.0])
-def test_terrain_under_a_low_sun_lights_the_slopes_that_face_it(path, elevation_deg):
+def test_terrain_under_a_low_sun_lights_the_slopes_that_face_it(elevation_deg):
     mesh = heightfield()
     corners = mesh.vertices[mesh.faces]
     points = corners.mean(axis=1)  # one landmark at each face's centroid
@@ -148,7 +140,7 @@ def test_terrain_under_a_low_sun_lights_the_slopes_that_face_it(path, elevation_
 
 
 @pytest.mark.parametrize("flip", [False, True])
-def test_thin_panel_is_lit_on_one_side_seen_from_both(path, flip):
+def test_thin_panel_is_lit_on_one_side_seen_from_both(flip):
     """A single-sheet panel in the plane x = 0, the sun from +x: lit from the front, dark from behind."""
     v = np.array([[0.0, -1.0, -1.0], [0.0, 1.0, -1.0], [0.0, 1.0, 1.0], [0.0, -1.0, 1.0]])
     mesh = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)
@@ -170,7 +162,7 @@ def test_thin_panel_is_lit_on_one_side_seen_from_both(path, flip):
     assert other.n_lidia.tolist() == [0, len(points)]
 
 
-def test_closed_box_is_unchanged_by_the_side_rule(path):
+def test_closed_box_is_unchanged_by_the_side_rule():
     box = trimesh.creation.box(extents=(2.0, 3.0, 1.5))
     points, _ = trimesh.sample.sample_surface_even(box, 800, seed=3)
     _, normals = consistency(points, box, 1e-6)

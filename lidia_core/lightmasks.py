@@ -1,0 +1,100 @@
+"""World-fixed lights' illumination masks as scoring reads them: over the map's spatial order, with their union
+for both sides of each landmark's surface, kept with the map for the last few light sets.
+
+A mask is P_illum of eq. (22)–(26) for one world-fixed light, ``(L,) bool``. The service's cache provides them
+(a :data:`MaskProvider`); without one they are cast here (:func:`lidia_core.lights.ordered_illumination_mask`).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+from lidia_core import culling
+from lidia_core.errors import InvalidInput
+from lidia_core.landmarks import LandmarkMap
+from lidia_core.lights import Light, illumination_mask, ordered_illumination_mask
+from lidia_core.raycast import Scene
+
+#: A function returning the (L,) bool illumination mask of a world-fixed light; the service passes a cached one.
+MaskProvider = Callable[[Light], np.ndarray]
+
+def world_masks(
+    landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None, ordered: bool = False
+) -> tuple:
+    """P_illum of each world-fixed light as an ``(L,) bool`` mask; ``masks`` supplies cached ones (in map order).
+
+    ordered : give the masks over ``landmarks.spatially_ordered`` instead of in map order
+    """
+    out = []
+    permute = ordered and landmarks.spatially_ordered is not landmarks
+    for light in lights:
+        if light.frame == "world":
+            if masks is None:
+                make = ordered_illumination_mask if ordered else illumination_mask
+                out.append(make(landmarks, scene, light))
+                continue
+            mask = masks(light)
+            if not isinstance(mask, np.ndarray) or mask.dtype != bool:
+                kind = f"dtype {mask.dtype}" if isinstance(mask, np.ndarray) else type(mask).__name__
+                raise InvalidInput("light_masks", f"a mask must be a numpy bool array, got {kind}")
+            if mask.shape != (len(landmarks),):
+                raise InvalidInput("light_masks", f"mask of shape {mask.shape} for a map of {len(landmarks)} landmarks")
+            out.append(mask[landmarks.spatial_order] if permute else mask)
+    return tuple(out)
+
+
+#: Light sets whose ordered masks and union a map keeps (:func:`ordered_world_masks`).
+_LIGHT_SETS_KEPT = 4
+_LIGHT_SETS_LOCK = threading.Lock()
+
+
+def ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None):
+    """The world lights' masks over ``landmarks.spatially_ordered``, ``(L,) bool`` each, and their union for both
+    sides of each surface, ``(2L,) bool`` (:func:`_union`).
+
+    Masks from a provider come in map order and are permuted: O(L) work that a caller scoring one pose at a time
+    (a planner) would pay on every call. The result is kept with the map for the last few light sets, keyed by
+    the lights and the very mask arrays the provider returned (a provider that returns new arrays is recomputed).
+    """
+    if masks is None or not lights:
+        ordered_masks = world_masks(landmarks, scene, lights, masks, ordered=True)
+        return ordered_masks, _union(ordered_masks, len(landmarks))
+    given = tuple(masks(light) for light in lights)
+    key = tuple((light.key, id(mask)) for light, mask in zip(lights, given))
+    kept = landmarks.cached("ordered light sets", dict)
+    with _LIGHT_SETS_LOCK:
+        hit = kept.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit[0], given)):
+        return hit[1], hit[2]
+    served = iter(given)
+    ordered_masks = world_masks(landmarks, scene, lights, lambda light: next(served), ordered=True)
+    union = _union(ordered_masks, len(landmarks))
+    with _LIGHT_SETS_LOCK:
+        while len(kept) >= _LIGHT_SETS_KEPT:
+            kept.pop(next(iter(kept)))
+        kept[key] = (given, ordered_masks, union)  # the given arrays are kept alive with their key
+    return ordered_masks, union
+
+
+def kept_nbytes(landmarks: LandmarkMap) -> int:
+    """Memory that scoring may keep with a map beyond :attr:`LandmarkMap.nbytes`: the fast visibility mode's
+    landmark tree (up to 12 bytes a landmark, on maps it applies to) and the ordered masks and union of the last
+    ``_LIGHT_SETS_KEPT`` light sets (3 bytes a landmark each, for sets of one light)."""
+    tree = 12 * len(landmarks) if len(landmarks) >= culling.FAST_MIN_LANDMARKS else 0
+    return tree + 3 * _LIGHT_SETS_KEPT * len(landmarks)
+
+
+def _union(masks, n: int) -> np.ndarray:
+    """⋃ of the masks for both sides of each landmark's surface (the paper's rule): ``(2L,) bool``, entry ``2l``
+    and ``2l + 1`` for landmark l, the layout of :func:`lidia_core.lights.world_lit_sides`."""
+    union = np.zeros(n, dtype=bool)
+    for mask in masks:
+        union |= mask
+    both = np.repeat(union, 2)
+    both.setflags(write=False)
+    return both
+
+

@@ -1,0 +1,52 @@
+"""Warm-up: what a server does once, at start or when it loads a map, so that no request pays for it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lidia_core import culling
+from lidia_core.geometry import Camera, look_at_T_cw
+from lidia_core.landmarks import LandmarkMap
+from lidia_core.lights import Spotlight, Sun
+from lidia_core.quality import scene_constants, score
+from lidia_core.raycast import Scene
+
+
+def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
+    """Compute now what :func:`score` derives from a map and its mesh on first use (the map's spatial order and
+    ordered copy, its points in the mesh's float32 frame, the shadow length), and build the mesh's Embree scene
+    and its closed parts' ray tests (:meth:`Scene.inside_closed`):
+    a server calls this when it loads a map, so no request pays for it."""
+    if scene is not None:
+        scene.warm()
+        scene.inside_closed(scene.center[None])  # the closed parts and their ray tests, for ScoreResult.inside_mesh
+    ordered = landmarks.spatially_ordered
+    scene_constants(ordered, scene)
+    _ = ordered.sq_norms, landmarks.points_checksum  # the trace's ‖X‖²; the masks' cache key
+    if len(landmarks) >= culling.FAST_MIN_LANDMARKS:
+        culling.landmark_tree(ordered)  # the fast visibility mode's
+
+
+def compile_kernels() -> None:
+    """Compile :mod:`lidia_core.kernels` for the argument types :func:`score` passes them (or load them from
+    numba's disk cache), on a four-landmark scene: a server calls this at start so that its first request does
+    not wait a few seconds for the compiler."""
+    scene = Scene(np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]]),
+                  np.array([[0, 1, 2], [0, 2, 3]]))  # fmt: skip
+    landmarks = LandmarkMap(np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.2, 0.0], [0.0, 0.0, -1.0]]))
+    normals = np.tile([0.0, 0.0, 1.0], (4, 1))
+    camera = Camera(100.0, 100.0, 50.0, 50.0, 100, 100)
+    T = look_at_T_cw([[0.3, 0.2, 4.0]], [0.0, 0.0, 0.0])
+    lights = [Sun((0.0, 0.2, -1.0)), Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 40.0, frame="camera")]
+    for metric in ("trace", "logdet"):
+        score(landmarks, scene, camera, T, lights, metric=metric, include_landmark_ids=True)
+        score(landmarks, scene, camera, T, lights, metric=metric, normals=normals)
+        score(landmarks, None, camera, T, lights[:1], metric=metric)
+    # The fast visibility mode's kernels, on a map large enough for it to apply.
+    grid = np.random.default_rng(0).uniform(-1.0, 1.0, (culling.FAST_MIN_LANDMARKS, 3)) * [1.0, 1.0, 0.0]
+    large = LandmarkMap(grid)
+    score(large, scene, camera, T, lights[:1], visibility="fast")
+    score(large, None, camera, T, lights[:1], visibility="fast")
+    from lidia_core.viewpoint import best_view
+
+    best_view(large, scene, camera, [0.3, 0.2, 4.0], lights[:1], n_directions=4, visibility="fast")
