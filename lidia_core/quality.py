@@ -151,6 +151,8 @@ class _Job:
     surface_eps: float = 0.0
     #: the chunks' selected pairs are those of positive graded weight, not P_LIDIA (view selection's tie-break)
     select_weighted: bool = False
+    #: whether the chunks cast occlusion rays (False: the landmarks are known to be unoccluded from every pose)
+    occlusion: bool = True
     lamp_cos: np.ndarray = field(default_factory=lambda: np.zeros(0))
     lamp_intensity: np.ndarray = field(default_factory=lambda: np.zeros(0))
     #: the lighting rule applied ("side" needs the normals)
@@ -194,7 +196,7 @@ def _prepare_chunk(job: _Job, T_cw: np.ndarray, l0: int, l1: int, here: bool = F
     size = n * (l1 - l0)
     pose_idx, lm_idx = np.empty(size, np.int64), np.empty(size, np.int64)
     centers, n_fov = np.empty((n, 3)), np.empty(n, np.int64)
-    scene = job.scene
+    scene = job.scene if job.occlusion else None
     if scene is not None:
         origins, directions = np.empty((size, 3), np.float32), np.empty((size, 3), np.float32)
         tfar, points32 = np.empty(size, np.float32), job.points32
@@ -540,8 +542,44 @@ def _ordered_normals(
     return normals, graded
 
 
+def score_from_position(
+    visible: LandmarkMap,
+    scene: Scene | None,
+    camera: Camera,
+    T_cw: np.ndarray,
+    lights: tuple[Light, ...],
+    *,
+    metric: str,
+    perturbation: str,
+    light_masks: MaskProvider | None,
+    normals: np.ndarray | None,
+    graded: GradedParams | None,
+    lighting: str,
+    include_landmark_ids: bool = False,
+    select_weighted: bool = False,
+) -> ScoreResult:
+    """:func:`score` of poses that share one camera centre, over the landmarks known to be unoccluded from it
+    (view selection: every orientation at a position sees the same unoccluded landmarks, whose occlusion rays the
+    caller casts once). The same chunks and kernels as :func:`score`, without the occlusion rays.
+
+    visible  : the map of those landmarks; T_cw : (B, 4, 4) float64, every pose with the same camera centre
+    lights, metric, perturbation, lighting : already checked; light_masks : masks over ``visible``
+    normals  : (V, 3) float64 unit normals of ``visible``, or None
+    select_weighted : ``lidia_ids`` lists the landmarks of positive graded weight instead of P_LIDIA
+    returns  : :class:`ScoreResult` (``n_rays``: the camera-mounted lights' rays; ``inside_mesh`` all False:
+               the caller checks its one position)
+    """
+    T = validate_poses_T_cw(T_cw)
+    normals, graded = _ordered_normals(visible, scene, normals, graded)
+    job, order = _score_job(visible, scene, camera, lights, metric, perturbation, include_landmark_ids,
+                            light_masks, normals, graded, lighting)  # fmt: skip
+    job.occlusion, job.select_weighted = False, select_weighted
+    parts = _run_poses(job, T, CHUNK_PAIRS, False)
+    return _score_result(visible, T, job, order, parts, inside=np.zeros(T.shape[0], dtype=bool))
+
+
 def _score_result(
-    landmarks: LandmarkMap, T: np.ndarray, job: _Job, order: np.ndarray | None, parts: list
+    landmarks: LandmarkMap, T: np.ndarray, job: _Job, order: np.ndarray | None, parts: list, inside=None
 ) -> ScoreResult:
     """The :class:`ScoreResult` of :func:`score` from its chunks' results ``(pose a, pose b, sums)``, in chunk order."""
     B, metric, perturbation, scene = T.shape[0], job.metric, job.perturbation, job.scene
@@ -578,8 +616,13 @@ def _score_result(
         occlusion_modelled=scene is not None,
         n_rays=int(n_rays),
         lighting=job.lighting,
-        inside_mesh=scene.inside_closed(camera_centers(T)) if scene is not None else np.zeros(B, dtype=bool),
+        inside_mesh=inside if inside is not None else _inside_mesh(scene, T),
     )
+
+
+def _inside_mesh(scene: Scene | None, T: np.ndarray) -> np.ndarray:
+    """(B,) bool: whether each pose's camera centre lies inside a closed part of the mesh."""
+    return scene.inside_closed(camera_centers(T)) if scene is not None else np.zeros(T.shape[0], dtype=bool)
 
 
 @dataclass(frozen=True, eq=False)

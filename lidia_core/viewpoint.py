@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lidia_core import culling
+from lidia_core.chunks import run_chunks
 from lidia_core.errors import InvalidInput
 from lidia_core.fov import fov_mask_relative32
 from lidia_core.geometry import Camera, as_finite_array, fibonacci_sphere, look_poses_T_cw
@@ -29,23 +30,17 @@ from lidia_core.lights import (
     Light,
     check_lighting,
     check_lights,
-    lit_by_mounted_light,
-    mounted_light_in_world,
-    reaches_seen_side,
-    shadow_length,
     world_lit_sides,
 )
 from lidia_core.photometry import (
     GradedParams,
     detectability,
-    facing_light,
     graded_inputs,
-    irradiance_from_facing,
     view_weight,
     world_irradiance_table,
 )
-from lidia_core.quality import score
-from lidia_core.raycast import Scene, blas_single_threaded, thread_pool, worker_count
+from lidia_core.quality import score, score_from_position
+from lidia_core.raycast import Scene, blas_single_threaded, worker_count
 
 PREDICTORS = ("lidia", "fif")
 
@@ -116,7 +111,7 @@ def _may_see(directions: np.ndarray, offsets32: np.ndarray, camera: Camera) -> n
 TIE_TOLERANCE = 1e-9
 
 
-def _tie_break(q: np.ndarray, T_all: np.ndarray, offsets32: np.ndarray, camera: Camera, lit_in_view, stop=None) -> int:
+def _tie_break(q: np.ndarray, T_all: np.ndarray, offsets32: np.ndarray, counted, stop=None) -> int:
     """The best orientation; among those within a relative 1e-9 of the best, the one that centres its chosen
     landmarks: whose optical axis is nearest the mean bearing of the landmarks it counts. Remaining ties go to
     the first in lattice order.
@@ -124,7 +119,8 @@ def _tie_break(q: np.ndarray, T_all: np.ndarray, offsets32: np.ndarray, camera: 
     The information depends on the camera position and on which landmarks are seen, not otherwise on the
     rotation, so many orientations at one position tie exactly (the whole object in view, say). The tied
     orientations are taken in chunks of at most ``_ORIENTATION_CHUNK_PAIRS`` (orientation, landmark) pairs, so
-    memory stays bounded however many tie; ``stop()`` is called between chunks.
+    memory stays bounded however many tie; ``stop()`` is called between chunks. ``counted(T)`` gives the
+    (M, G) bool mask of the landmarks orientations T (M, 4, 4) count.
     """
     top = float(np.max(q))
     if not np.isfinite(top):
@@ -140,9 +136,7 @@ def _tie_break(q: np.ndarray, T_all: np.ndarray, offsets32: np.ndarray, camera: 
         if stop is not None:
             stop()
         T = T_all[ties[a : a + per_chunk]]
-        mask = fov_mask_relative32(offsets32, T, camera)
-        if lit_in_view is not None:
-            mask, _ = lit_in_view(T, mask)
+        mask = counted(T)
         mean_bearing = mask.astype(np.float32) @ bearings  # (M, 3): one product for the chunk's orientations
         norm = np.linalg.norm(mean_bearing, axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -196,6 +190,62 @@ def best_view(
     stop       : called between chunks of orientations; it raises (e.g. :class:`lidia_core.errors.Cancelled`)
                  to end the work early. Memory is bounded by the chunks plus O(N · R) for the poses and qualities.
     """
+    C, dirs, roll_list = _view_inputs(landmarks, scene, camera, position, n_directions, directions, rolls)
+    lights = check_lights(lights)
+    metric = check_metric(metric)
+    perturbation = check_perturbation(perturbation)
+    lighting = check_lighting(lighting)
+    normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
+    culled = culling.applies(culling.check_visibility(visibility), landmarks) and scene is not None
+
+    g, n_rays = _unoccluded_from(landmarks, scene, camera, C, culled)
+    n_rolls = roll_list.shape[0]
+    n_orient = dirs.shape[0] * n_rolls
+    T_all = look_poses_T_cw(C, np.repeat(dirs, n_rolls, axis=0), np.tile(roll_list, dirs.shape[0]))
+    at = _Orientations(landmarks, scene, camera, C, g, lights, metric, perturbation, light_masks, normals, graded,
+                       lighting)  # fmt: skip
+    # Orientations that cannot see a single unoccluded landmark are skipped: their set is empty.
+    candidates = np.flatnonzero(np.repeat(_may_see(dirs, at.offsets32, camera), n_rolls))
+    qualities, cast = at.qualities(T_all, candidates, n_orient, stop)
+    n_rays += cast
+
+    best = {}
+    rescored: dict[int, object] = {}
+    for name, q in qualities.items():
+        k = _tie_break(q, T_all, at.offsets32, lambda T, name=name: at.counted(name, T), stop)
+        # Report the winner's quality as score() gives it for that pose alone: one implementation of the rays and
+        # the sums, so a user who re-scores the returned pose reads the same number.
+        if k not in rescored:
+            rescored[k] = score(
+                landmarks, scene, camera, T_all[k : k + 1], lights, metric=metric, perturbation=perturbation,
+                light_masks=light_masks, normals=normals, graded=graded, lighting=lighting, visibility=visibility,
+            )  # fmt: skip
+        best[name] = ViewChoice(
+            T_cw=T_all[k],
+            direction=dirs[k // n_rolls],
+            roll=float(roll_list[k % n_rolls]),
+            quality=float(getattr(rescored[k], name)[0]),
+            index=k,
+        )
+    shape = (dirs.shape[0], n_rolls)
+    return BestViewResult(
+        position=C,
+        directions=dirs,
+        rolls=roll_list,
+        lidia=qualities["lidia"].reshape(shape),
+        fif=qualities["fif"].reshape(shape),
+        graded=qualities["graded"].reshape(shape) if "graded" in qualities else None,
+        best=best,
+        metric=metric,
+        perturbation=perturbation,
+        n_rays=n_rays,
+        lighting=at.lighting,
+    )
+
+
+def _view_inputs(landmarks, scene, camera, position, n_directions, directions, rolls) -> tuple:
+    """best_view's map, position and candidate directions checked: the position C (3,), the unit directions
+    (N, 3) and the rolls (R,) float64."""
     if not isinstance(landmarks, LandmarkMap):
         raise InvalidInput("landmarks", "expected a LandmarkMap")
     if not isinstance(camera, Camera):
@@ -203,10 +253,6 @@ def best_view(
     C = as_finite_array(position, "position", (3,))
     if scene is not None and scene.inside_closed(C[None])[0]:
         raise InvalidInput("position", "lies inside a closed part of the mesh: a camera there sees only its inside")
-    lights = check_lights(lights)
-    metric = check_metric(metric)
-    perturbation = check_perturbation(perturbation)
-    lighting = check_lighting(lighting)
     if directions is None:
         dirs = fibonacci_sphere(n_directions)
     else:
@@ -218,10 +264,13 @@ def best_view(
     roll_list = default_rolls(camera) if rolls is None else as_finite_array(rolls, "rolls", (None,))
     if roll_list.shape[0] == 0:
         raise InvalidInput("rolls", "need at least one roll")
-    normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
-    culled = culling.applies(culling.check_visibility(visibility), landmarks) and scene is not None
-    applied = lighting if normals is not None else "paper"
+    return C, dirs, roll_list
 
+
+def _unoccluded_from(landmarks: LandmarkMap, scene: Scene | None, camera: Camera, C: np.ndarray, culled: bool):
+    """The landmarks a camera at C may see in some orientation: not at C, and unoccluded from it (one ray each;
+    in the fast mode, only those the cube map's depth grids leave). Returns their indices (G,) int64 and the rays
+    cast."""
     points = landmarks.points
     v = points - C
     candidate = np.einsum("ij,ij->i", v, v) >= MIN_SQ_DISTANCE  # not at the camera centre
@@ -233,163 +282,117 @@ def best_view(
         idx = np.flatnonzero(candidate)
         candidate[idx] = ~scene.occluded_segments(points[idx], np.broadcast_to(C, (idx.size, 3)))
         n_rays += int(idx.size)
-    g = np.flatnonzero(candidate)
-    Xg = points[g]
-    world = [li for li in lights if li.frame == "world"]
-    masks_g = [mask[g] for mask in world_masks(landmarks, scene, world, light_masks)]
-    # At one position each landmark shows the camera one side of its surface: the lights that reach that side.
-    lit_sides = world_lit_sides(world, masks_g, Xg, None if normals is None else normals[g], applied)
-    seen_back = np.zeros(g.size, dtype=np.intp)
-    if normals is not None:
-        seen_back = (np.einsum("ij,ij->i", normals[g], Xg - C) > 0).astype(np.intp)
-    lit_g = lit_sides[np.arange(g.size), seen_back]
-    mounted = tuple(light for light in lights if light.frame == "camera")
-    if metric == "trace":
-        info = pair_trace(Xg, C, landmarks.sigma, perturbation)[:, None]
-    else:
-        # About the position (lever arms X − C), well conditioned wherever the world origin is; to_metric
-        # takes the world perturbation's back to the origin (see lidia_core.information).
-        info = pair_fim(Xg, C, landmarks.sigma, "camera").reshape(-1, 36)
-    length = shadow_length(landmarks, scene)
-    offsets = Xg - C  # (G, 3) float64, camera → landmark
-    use_graded = normals is not None
-    if use_graded:
-        # At one position the world lights' irradiance and the view angle of each landmark are fixed.
-        n_g = normals[g]
-        nv = np.einsum("ij,ij->i", n_g, offsets)  # > 0: the camera sees the back of the surface
-        back = nv > 0
-        view_g = view_weight(np.abs(nv) / np.linalg.norm(offsets, axis=1), graded)
-        n_face = np.where(back[:, None], -n_g, n_g)  # normals turned towards the camera
-        table = world_irradiance_table(world, masks_g, Xg, n_g)
-        e_world = table[np.arange(g.size), back.astype(np.intp)]
+    return np.flatnonzero(candidate), n_rays
 
-    def in_view(T: np.ndarray, mask: np.ndarray, want_graded: bool):
-        """Given the FoV mask (M, G) of poses T (M, 4, 4): the (M, G) bool mask of landmarks in view and lit by
-        some light, the (M, G) float64 graded weights (0 out of view) when ``want_graded``, and the rays cast.
-        Each camera-mounted light casts once for both models."""
-        lit = mask & lit_g
-        E = np.broadcast_to(e_world, mask.shape).copy() if want_graded else None
-        cast = 0
-        for light in mounted:
-            directions, positions = mounted_light_in_world(light, T)
-            o_idx, l_idx = np.nonzero(mask if want_graded else mask & ~lit)
-            if want_graded or (use_graded and applied == "side"):
-                normal_facing = facing_light(
-                    n_face[l_idx], Xg[l_idx], directions[o_idx], None if positions is None else positions[o_idx]
-                )
-                if applied == "side":  # it lights nothing unless it reaches the side the camera sees
-                    reach = 1.0 if positions is None else np.linalg.norm(positions[o_idx] - Xg[l_idx], axis=1)
-                    keep = np.flatnonzero(reaches_seen_side(normal_facing, reach))
-                else:
-                    keep = np.flatnonzero(~lit[o_idx, l_idx] | (normal_facing > 0))
-                o_idx, l_idx, normal_facing = o_idx[keep], l_idx[keep], normal_facing[keep]
-            if o_idx.size == 0:
-                continue
-            got, k = lit_by_mounted_light(
-                Xg[l_idx], light, directions[o_idx], None if positions is None else positions[o_idx], scene,
-                length, viewing_segment_free=True, threads=1,
-            )  # fmt: skip
-            cast += k
-            o, lm = o_idx[got], l_idx[got]
-            lit[o, lm] = True
-            if want_graded:  # each (orientation, landmark) pair appears once per light
-                E[o, lm] += irradiance_from_facing(
-                    light, normal_facing[got], Xg[lm], None if positions is None else positions[o]
-                )
-        weights = np.where(mask, detectability(E, graded) * view_g, 0.0) if want_graded else None
-        return lit, weights, cast
 
-    n_rolls = roll_list.shape[0]
-    n_orient = dirs.shape[0] * n_rolls
-    T_all = look_poses_T_cw(C, np.repeat(dirs, n_rolls, axis=0), np.tile(roll_list, dirs.shape[0]))
-    offsets32 = np.ascontiguousarray(offsets, dtype=np.float32)
-    # Without camera-mounted lights one product gives every predictor: [info, info · lit, info · w] (G, 2k or 3k).
-    both = None
-    if not mounted:
-        columns = [info, info * lit_g[:, None]]
-        if use_graded:
-            columns.append(info * (detectability(e_world, graded) * view_g)[:, None])
-        both = np.concatenate(columns, axis=1)
+class _Orientations:
+    """The predictors of the orientations at one position, over the G landmarks unoccluded from it.
 
-    k_info = info.shape[1]
-    about = C if perturbation == "world" else None
+    The information of a landmark depends only on the position, and so does what the world-fixed lights give it:
+    without camera-mounted lights each orientation's sums are one product of its field-of-view mask with the
+    landmarks' columns ``[info, info · lit, info · w]``. Camera-mounted lights depend on the orientation: the
+    orientations are then scored by :func:`lidia_core.quality.score_from_position`, the chunks and kernels of
+    :func:`lidia_core.score` without the occlusion rays.
+    """
 
-    def to_metric(raw):
-        return raw[:, 0] if metric == "trace" else fim_metric(raw.reshape(-1, 6, 6), metric, about)
+    def __init__(self, landmarks, scene, camera, C, g, lights, metric, perturbation, light_masks, normals, graded,
+                 lighting):  # fmt: skip
+        self.scene, self.camera, self.metric, self.lights = scene, camera, metric, lights
+        self.perturbation, self.lighting_asked = perturbation, lighting
+        self.lighting = lighting if normals is not None else "paper"
+        self.graded = graded if normals is not None else None
+        self.about = C if perturbation == "world" else None
+        Xg = landmarks.points[g]
+        offsets = Xg - C  # (G, 3) float64, camera → landmark
+        self.offsets32 = np.ascontiguousarray(offsets, dtype=np.float32)
+        world = [light for light in lights if light.frame == "world"]
+        masks_g = [mask[g] for mask in world_masks(landmarks, scene, world, light_masks)]
+        normals_g = None if normals is None else normals[g]
+        self.mounted = any(light.frame == "camera" for light in lights)
+        if self.mounted:
+            by_key = {light.key: mask for light, mask in zip(world, masks_g)}
+            self.visible = LandmarkMap(Xg, np.arange(g.size), landmarks.sigma)
+            self.masks = lambda light: by_key[light.key]
+            self.normals_g = normals_g
+            return
+        # At one position each landmark shows the camera one side of its surface: the lights that reach that side.
+        lit_sides = world_lit_sides(world, masks_g, Xg, normals_g, self.lighting)
+        seen_back = np.zeros(g.size, dtype=np.intp)
+        if normals_g is not None:
+            nv = np.einsum("ij,ij->i", normals_g, offsets)  # > 0: the camera sees the back of the surface
+            seen_back = (nv > 0).astype(np.intp)
+        self.lit_g = lit_sides[np.arange(g.size), seen_back]
+        if metric == "trace":
+            info = pair_trace(Xg, C, landmarks.sigma, perturbation)[:, None]
+        else:
+            # About the position (lever arms X − C), well conditioned wherever the world origin is; _metric takes
+            # the world perturbation's back to the origin (see lidia_core.information).
+            info = pair_fim(Xg, C, landmarks.sigma, "camera").reshape(-1, 36)
+        self.k_info = info.shape[1]
+        columns = [info, info * self.lit_g[:, None]]
+        self.weights_g = None
+        if normals_g is not None:
+            # The world lights' irradiance and the view angle of each landmark are fixed at one position.
+            e_world = world_irradiance_table(world, masks_g, Xg, normals_g)[np.arange(g.size), seen_back]
+            view = view_weight(np.abs(nv) / np.linalg.norm(offsets, axis=1), graded)
+            self.weights_g = detectability(e_world, graded) * view
+            columns.append(info * self.weights_g[:, None])
+        self.columns = np.concatenate(columns, axis=1)
 
-    def run(idx: np.ndarray):
+    @property
+    def names(self) -> tuple[str, ...]:
+        return ("lidia", "fif") + (("graded",) if self.graded is not None else ())
+
+    def _metric(self, raw: np.ndarray) -> np.ndarray:
+        return raw[:, 0] if self.metric == "trace" else fim_metric(raw.reshape(-1, 6, 6), self.metric, self.about)
+
+    def _scored(self, T: np.ndarray, ids: bool = False, select_weighted: bool = False):
+        return score_from_position(
+            self.visible, self.scene, self.camera, T, self.lights, metric=self.metric,
+            perturbation=self.perturbation, light_masks=self.masks, normals=self.normals_g, graded=self.graded,
+            lighting=self.lighting_asked, include_landmark_ids=ids, select_weighted=select_weighted,
+        )  # fmt: skip
+
+    def _chunk(self, T: np.ndarray, stop) -> tuple[dict, int]:
+        """The predictors of orientations T (M, 4, 4) and the rays they cast."""
         if stop is not None:
             stop()
-        fif_part, lidia_part, graded_part, cast = run_raw(idx)
+        if self.mounted:
+            r = self._scored(T)
+            return {name: getattr(r, name) for name in self.names}, r.n_rays
+        q = fov_mask_relative32(self.offsets32, T, self.camera).astype(np.float64) @ self.columns
+        k = self.k_info
         # Each chunk's 6 × 6 sums are reduced to their metric at once: O(N · R) floats are kept, not 36 × that.
-        return to_metric(fif_part), to_metric(lidia_part), (to_metric(graded_part) if use_graded else None), cast
+        raw = {"fif": q[:, :k], "lidia": q[:, k : 2 * k], "graded": q[:, 2 * k :]}
+        return {name: self._metric(raw[name]) for name in self.names}, 0
 
-    def run_raw(idx: np.ndarray):
-        T = T_all[idx]
-        mask = fov_mask_relative32(offsets32, T, camera)
-        if both is not None:
-            q = mask.astype(np.float64) @ both
-            return q[:, :k_info], q[:, k_info : 2 * k_info], (q[:, 2 * k_info :] if use_graded else None), 0
-        lit, weights, cast = in_view(T, mask, use_graded)
-        graded_q = weights @ info if use_graded else None
-        return mask.astype(np.float64) @ info, lit.astype(np.float64) @ info, graded_q, cast
+    def qualities(self, T_all: np.ndarray, candidates: np.ndarray, n_orient: int, stop) -> tuple[dict, int]:
+        """Every predictor's quality of each of the ``n_orient`` orientations (N · R,) float64 (the candidates
+        scored, the others seeing nothing), in chunks of at most ``_ORIENTATION_CHUNK_PAIRS`` pairs on the pool;
+        and the rays cast."""
+        per_chunk = max(1, _ORIENTATION_CHUNK_PAIRS // max(1, self.offsets32.shape[0]))
+        plan = [(a, min(a + per_chunk, candidates.size), 0, 0) for a in range(0, candidates.size, per_chunk)]
+        # Camera-mounted lights score each chunk on the pool themselves.
+        workers = 1 if self.mounted else worker_count()
+        parts = run_chunks(lambda _, T, l0, l1: self._chunk(T, stop), None, T_all[candidates], plan, workers)
+        # An orientation that sees nothing has empty sums: its metric is that of the zero matrix.
+        empty = self._metric(np.zeros((1, 1 if self.metric == "trace" else 36)))[0]
+        out = {name: np.full(n_orient, empty) for name in self.names}
+        for (a, b, *_), (part, _) in zip(plan, parts):
+            for name in self.names:
+                out[name][candidates[a:b]] = part[name]
+        return out, sum(cast for _, cast in parts)
 
-    # Orientations that cannot see a single unoccluded landmark are skipped: their set is empty.
-    candidates = np.flatnonzero(np.repeat(_may_see(dirs, offsets32, camera), n_rolls))
-    per_chunk = max(1, _ORIENTATION_CHUNK_PAIRS // max(1, g.size))
-    spans = [candidates[a : a + per_chunk] for a in range(0, candidates.size, per_chunk)]
-    if len(spans) > 1 and worker_count() > 1:
-        parts = list(thread_pool().map(run, spans))
-    else:
-        parts = [run(span) for span in spans]
-    # An orientation that sees nothing has empty sums: its metric is that of the zero matrix.
-    empty = to_metric(np.zeros((1, k_info)))[0]
-    fif_q = np.full(n_orient, empty)
-    lidia_q = np.full(n_orient, empty)
-    graded_q = np.full(n_orient, empty) if use_graded else None
-    for span, (fif_part, lidia_part, graded_part, cast) in zip(spans, parts):
-        fif_q[span], lidia_q[span] = fif_part, lidia_part
-        if use_graded:
-            graded_q[span] = graded_part
-        n_rays += cast
-
-    counted = {
-        "fif": None,
-        "lidia": lambda T, mask: (in_view(T, mask, False)[0], 0),
-        "graded": lambda T, mask: (in_view(T, mask, True)[1] > 0, 0),
-    }
-    best = {}
-    rescored: dict[int, object] = {}
-    for name, q in (("lidia", lidia_q), ("fif", fif_q), ("graded", graded_q)):
-        if q is None:
-            continue
-        k = _tie_break(q, T_all, offsets32, camera, counted[name], stop)
-        # Report the winner's quality as score() gives it for that pose alone: one implementation of the rays and
-        # the sums, so a user who re-scores the returned pose reads the same number.
-        if k not in rescored:
-            rescored[k] = score(
-                landmarks, scene, camera, T_all[k : k + 1], lights, metric=metric, perturbation=perturbation,
-                light_masks=light_masks, normals=normals, graded=graded, lighting=lighting, visibility=visibility,
-            )  # fmt: skip
-        quality = float(getattr(rescored[k], name)[0])
-        best[name] = ViewChoice(
-            T_cw=T_all[k],
-            direction=dirs[k // roll_list.shape[0]],
-            roll=float(roll_list[k % roll_list.shape[0]]),
-            quality=quality,
-            index=k,
-        )
-    shape = (dirs.shape[0], roll_list.shape[0])
-    return BestViewResult(
-        position=C,
-        directions=dirs,
-        rolls=roll_list,
-        lidia=lidia_q.reshape(shape),
-        fif=fif_q.reshape(shape),
-        graded=graded_q.reshape(shape) if use_graded else None,
-        best=best,
-        metric=metric,
-        perturbation=perturbation,
-        n_rays=n_rays,
-        lighting=applied,
-    )
+    def counted(self, name: str, T: np.ndarray) -> np.ndarray:
+        """(M, G) bool: the landmarks each orientation T (M, 4, 4) counts under a predictor (in view; for LIDIA
+        also lit, for the graded model of positive weight), for the tie-break."""
+        if not self.mounted or name == "fif":
+            mask = fov_mask_relative32(self.offsets32, T, self.camera)
+            if name == "fif":
+                return mask
+            return mask & (self.lit_g if name == "lidia" else self.weights_g > 0)[None]
+        r = self._scored(T, ids=True, select_weighted=name == "graded")
+        mask = np.zeros((T.shape[0], self.offsets32.shape[0]), dtype=bool)
+        for row, ids in enumerate(r.lidia_ids):
+            mask[row, ids] = True
+        return mask

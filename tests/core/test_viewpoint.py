@@ -108,15 +108,18 @@ def test_tie_break_picks_the_direction_that_centres_the_landmarks(square_camera)
         assert angle < 3.0, (name, angle)  # the lattice is ~3.7° apart: the nearest direction to the centroid
 
 
-@pytest.mark.parametrize("mounted", [False, True])
+@pytest.mark.parametrize("mounted", ["none", "headlamp", "spotlight off the centre, mounted sun"])
 def test_best_view_graded_equals_score_of_every_orientation(mounted):
     from lidia_core.demo import demo_map
 
     stored = demo_map()
     position = np.array([10.0, 5.0, 2.0])
     lights = [Sun((-0.6, -0.5, -0.4), intensity=0.8)]
-    if mounted:
+    if mounted == "headlamp":
         lights.append(Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 20.0, frame="camera", intensity=40.0))
+    elif mounted != "none":
+        lights += [Spotlight.from_degrees((0.5, -0.3, 0.0), (0.1, 0.0, 1.0), 25.0, frame="camera", intensity=40.0),
+                   Sun((0.2, 0.3, 1.0), frame="camera", intensity=0.5)]  # fmt: skip
     view = best_view(stored.landmarks, stored.scene, stored.camera, position, lights, n_directions=40,
                      normals=stored.normals)  # fmt: skip
     dirs = np.repeat(view.directions, len(view.rolls), axis=0)
@@ -125,6 +128,8 @@ def test_best_view_graded_equals_score_of_every_orientation(mounted):
                 normals=stored.normals)  # fmt: skip
     np.testing.assert_allclose(view.graded.ravel(), ref.graded, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(view.lidia.ravel(), ref.lidia, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(view.fif.ravel(), ref.fif, rtol=1e-9, atol=1e-12)
+    assert (ref.n_lidia < ref.n_geo).any() and ref.lidia.max() > 0  # the lights light some, not all
     best = view.best["graded"]
     again = score(stored.landmarks, stored.scene, stored.camera, best.T_cw, lights, normals=stored.normals)
     assert again.graded[0] == pytest.approx(best.quality, rel=1e-6)
