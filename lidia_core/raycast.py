@@ -99,6 +99,20 @@ def blas_single_threaded(fn: Callable) -> Callable:
     return wrapper
 
 
+def _over_pool(run: Callable, n: int, threads: int | None) -> list:
+    """``run(a, b)`` over equal spans of ``n`` rays, in order: split over every core (``threads`` None) or
+    ``threads`` of them for a large batch, the calling thread casting the last span instead of idling; in one
+    call on this thread for a small one, where handing work to the pool costs more than it saves."""
+    workers = worker_count() if threads is None else max(1, threads)
+    if workers == 1 or n < _PARALLEL_MIN_RAYS:
+        return [run(0, n)]
+    bounds = np.linspace(0, n, workers + 1).astype(int)
+    spans = list(zip(bounds[:-1], bounds[1:]))
+    futures = [thread_pool().submit(run, a, b) for a, b in spans[:-1]]
+    last = run(*spans[-1])
+    return [future.result() for future in futures] + [last]
+
+
 def clean_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     """Validate a triangle mesh, drop its degenerate faces and the vertices no remaining face uses.
 
@@ -278,25 +292,12 @@ class Scene:
         if n == 0:
             return np.zeros(0, dtype=bool)
         embree = self._embree
-        workers = worker_count() if threads is None else max(1, threads)
-        if workers == 1 or n < _PARALLEL_MIN_RAYS:
-            return embree.run(origins32, directions32, dists=tfar32, query="OCCLUDED") != -1
-        bounds = np.linspace(0, n, workers + 1).astype(int)
-        spans = list(zip(bounds[:-1], bounds[1:]))
-        # The pool casts all but the last part; the calling thread casts that one instead of idling.
-        futures = [
-            thread_pool().submit(
-                embree.run,
-                origins32[a:b],
-                directions32[a:b],
-                dists=np.ascontiguousarray(tfar32[a:b]),
-                query="OCCLUDED",
-            )
-            for a, b in spans[:-1]
-        ]
-        a, b = spans[-1]
-        last = embree.run(origins32[a:b], directions32[a:b], dists=np.ascontiguousarray(tfar32[a:b]), query="OCCLUDED")
-        return np.concatenate([f.result() for f in futures] + [last]) != -1
+
+        def run(a: int, b: int) -> np.ndarray:
+            return embree.run(origins32[a:b], directions32[a:b], dists=np.ascontiguousarray(tfar32[a:b]),
+                              query="OCCLUDED")  # fmt: skip
+
+        return np.concatenate(_over_pool(run, n, threads)) != -1
 
     def distances_normalized(self, origins32: np.ndarray, directions32: np.ndarray, threads: int | None = 1) -> np.ndarray:
         """Raw Embree distance query in the normalised frame: the t of the first hit along ``o + t·d``, t ≥ 0.
@@ -308,13 +309,8 @@ class Scene:
         if n == 0:
             return np.zeros(0, dtype=np.float32)
         embree = self._embree
-        workers = worker_count() if threads is None else max(1, threads)
-        if workers == 1 or n < _PARALLEL_MIN_RAYS:
-            return embree.run(origins32, directions32, query="DISTANCE")
-        bounds = np.linspace(0, n, workers + 1).astype(int)
-        parts = thread_pool().map(lambda ab: embree.run(origins32[ab[0] : ab[1]], directions32[ab[0] : ab[1]],
-                                                        query="DISTANCE"), zip(bounds[:-1], bounds[1:]))  # fmt: skip
-        return np.concatenate(list(parts))
+        parts = _over_pool(lambda a, b: embree.run(origins32[a:b], directions32[a:b], query="DISTANCE"), n, threads)
+        return np.concatenate(parts)
 
     @cached_property
     def face_normals(self) -> np.ndarray:
@@ -400,15 +396,12 @@ class Scene:
         o32 = self.normalized(origins)
         d32 = np.ascontiguousarray(directions / self.diameter, dtype=np.float32)
         embree = self._embree
-        workers = worker_count() if threads is None else max(1, threads)
 
         def run(a: int, b: int):
             out = embree.run(o32[a:b], d32[a:b], query="INTERSECT", output=1)
             return out["tfar"], out["primID"]
 
-        bounds = np.linspace(0, n, (workers if n >= _PARALLEL_MIN_RAYS else 1) + 1).astype(int)
-        spans = list(zip(bounds[:-1], bounds[1:]))
-        parts = [run(*spans[0])] if len(spans) == 1 else list(thread_pool().map(lambda ab: run(*ab), spans))
+        parts = _over_pool(run, n, threads)
         face = np.concatenate([p[1] for p in parts]).astype(np.int64) if n else np.zeros(0, np.int64)
         t = np.concatenate([p[0] for p in parts]).astype(np.float64) if n else np.zeros(0)
         t[face < 0] = np.inf
