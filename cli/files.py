@@ -39,7 +39,20 @@ def _json(path: Path, what: str = "input"):
 
 
 def read_poses_file(path: Path, camera_frame: str | None = None) -> dict:
-    """A request document (a dict in the wire format) holding the poses of ``path``."""
+    """A request document (a dict in the wire format) holding the poses of ``path``: the poses of a JSON file as
+    they are, those of a CSV or NPZ file as ``T_cw`` matrices (see :func:`read_pose_arrays`)."""
+    T_cw, doc = read_pose_arrays(path, camera_frame)
+    if "poses" not in doc:
+        doc["poses"] = [{"T_cw": T.tolist()} for T in T_cw]
+    return doc
+
+
+def read_pose_arrays(path: Path, camera_frame: str | None = None) -> tuple[np.ndarray, dict]:
+    """The poses of a poses file as world-to-camera (optical) matrices ``(B, 4, 4) float64``, and the file's
+    request fields besides its poses (``camera_frame``; a JSON file's lights and options as written, its poses
+    too, validated). CSV and NPZ files go to arrays directly, with the wire format's checks."""
+    from lidia_service.schemas import QualityRequest, parse_model, poses_to_T_cw
+
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".json":
@@ -52,17 +65,21 @@ def read_poses_file(path: Path, camera_frame: str | None = None) -> dict:
                     str(path), f"camera_frame {doc['camera_frame']!r} conflicts with --camera-frame {camera_frame}"
                 )
             doc["camera_frame"] = camera_frame
-        return doc
+        request = parse_model(QualityRequest, doc, str(path))
+        return poses_to_T_cw(request.poses, request.camera_frame), doc
+    frame = camera_frame or "optical"
     if suffix == ".csv":
-        poses = _poses_from_csv(path)
+        T_cw = _poses_from_csv(path, frame)
     elif suffix == ".npz":
-        poses = _poses_from_npz(path)
+        T_cw = _poses_from_npz(path, frame)
     else:
         raise InvalidInput(str(path), f"unsupported poses file type {suffix!r} (use .json, .csv or .npz)")
-    return {"poses": poses, "camera_frame": camera_frame or "optical"}
+    return T_cw, {"camera_frame": frame}
 
 
-def _poses_from_csv(path: Path) -> list[dict]:
+def _poses_from_csv(path: Path, camera_frame: str) -> np.ndarray:
+    from lidia_service.schemas import T_cw_from_layout
+
     try:
         text = _check(path, "poses").read_text(encoding="utf-8")
     except UnicodeDecodeError:
@@ -72,33 +89,38 @@ def _poses_from_csv(path: Path) -> list[dict]:
         raise InvalidInput(str(path), "empty")
     header = tuple(c.strip() for c in rows[0])
     if set(header) == set(ROS_COLUMNS) and len(header) == 7:
-        kind = "ros"
+        layout, columns = "ros", ROS_COLUMNS
     elif set(header) == set(COLMAP_COLUMNS) and len(header) == 7:
-        kind = "colmap"
+        layout, columns = "q_cw_t_cw", COLMAP_COLUMNS
     else:
         raise InvalidInput(
             f"{path}:1",
             f"header must name {','.join(ROS_COLUMNS)} (ROS T_wc) or {','.join(COLMAP_COLUMNS)} (COLMAP T_cw)",
         )
-    poses = []
+    order = [header.index(c) for c in columns]  # the file's columns in the layout's order
+    values, lines = [], []
     for lineno, row in enumerate(rows[1:], start=2):
         if not row or not any(c.strip() for c in row):
             continue
         if len(row) != 7:
             raise InvalidInput(f"{path}:{lineno}", f"expected 7 columns, got {len(row)}")
         try:
-            v = dict(zip(header, (float(c) for c in row)))
+            numbers = [float(c) for c in row]
         except ValueError:
             raise InvalidInput(f"{path}:{lineno}", "not a number") from None
-        if kind == "ros":
-            poses.append({"position": {"x": v["x"], "y": v["y"], "z": v["z"]},
-                          "orientation": {"x": v["qx"], "y": v["qy"], "z": v["qz"], "w": v["qw"]}})  # fmt: skip
-        else:
-            poses.append({"q_cw": [v["qw"], v["qx"], v["qy"], v["qz"]], "t_cw": [v["tx"], v["ty"], v["tz"]]})
-    return poses
+        values.append([numbers[k] for k in order])
+        lines.append(lineno)
+    values = np.array(values, dtype=np.float64).reshape(-1, 7)
+    try:
+        return T_cw_from_layout(layout, values, camera_frame)
+    except InvalidInput as exc:  # "poses[i]…" names the file's line
+        i = int(exc.field.split("[", 1)[1].split("]", 1)[0])
+        raise InvalidInput(f"{path}:{lines[i]}", str(exc).split(": ", 1)[1]) from None
 
 
-def _poses_from_npz(path: Path) -> list[dict]:
+def _poses_from_npz(path: Path, camera_frame: str) -> np.ndarray:
+    from lidia_service.schemas import T_cw_from_layout
+
     try:
         with np.load(_check(path, "poses"), allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
@@ -109,12 +131,15 @@ def _poses_from_npz(path: Path) -> list[dict]:
     if len(forms) != 1 or extra or (("t_cw" in arrays) != (forms == ["q_cw"])):
         raise InvalidInput(str(path), f"expected exactly one of T_cw, T_wc or q_cw + t_cw; found {sorted(arrays)}")
     form = forms[0]
-    if form == "q_cw":
-        q, t = np.asarray(arrays["q_cw"], float), np.asarray(arrays["t_cw"], float)
-        if q.ndim != 2 or q.shape[1] != 4 or t.shape != (q.shape[0], 3):
-            raise InvalidInput(f"{path}: q_cw", f"expected q_cw (B, 4) and t_cw (B, 3), got {q.shape} and {t.shape}")
-        return [{"q_cw": qi.tolist(), "t_cw": ti.tolist()} for qi, ti in zip(q, t)]
-    T = np.asarray(arrays[form], float)
+    try:
+        if form == "q_cw":
+            q, t = np.asarray(arrays["q_cw"], float), np.asarray(arrays["t_cw"], float)
+            if q.ndim != 2 or q.shape[1] != 4 or t.shape != (q.shape[0], 3):
+                raise InvalidInput(f"{path}: q_cw", f"expected q_cw (B, 4) and t_cw (B, 3), got {q.shape} and {t.shape}")
+            return T_cw_from_layout("q_cw_t_cw", np.hstack([q, t]), camera_frame)
+        T = np.asarray(arrays[form], float)
+    except (TypeError, ValueError):
+        raise InvalidInput(f"{path}: {form}", "not numbers") from None
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise InvalidInput(f"{path}: {form}", f"expected (B, 4, 4), got {T.shape}")
     if not np.all(np.isfinite(T)):
@@ -123,7 +148,7 @@ def _poses_from_npz(path: Path) -> list[dict]:
         if np.any(np.abs(T[:, 3] - (0.0, 0.0, 0.0, 1.0)) > 0):
             raise InvalidInput(f"{path}: T_wc", "the last row of each pose must be [0, 0, 0, 1]")
         T = invert_pose(T)
-    return [{"T_cw": Ti.tolist()} for Ti in T]
+    return T_cw_from_layout("T_cw", T.reshape(-1, 16), camera_frame)
 
 
 def read_lights_file(path: Path) -> list:

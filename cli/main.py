@@ -594,9 +594,9 @@ def score_cmd(
     check_choice(metric, METRIC_CHOICES, "--metric")
     check_choice(perturbation, PERTURBATION_CHOICES, "--perturbation")
     check_choice(camera_frame, ("optical", "body"), "--camera-frame")
-    from lidia_cli.files import read_poses_file, write_results
-    from lidia_service.handlers import score_request
-    from lidia_service.schemas import QualityRequest
+    from lidia_cli.files import read_pose_arrays, write_results
+    from lidia_service.handlers import quality_response, request_options
+    from lidia_service.schemas import QualityRequest, parse_model
 
     if out is not None:
         check_out_path(out)
@@ -611,12 +611,12 @@ def score_cmd(
         model = read_colmap(poses_from_colmap)
         if not model.image_names:
             raise InvalidInput(str(poses_from_colmap), "the COLMAP model has no registered image")
-        request_doc = {"poses": [{"T_cw": T.tolist()} for T in model.image_T_cw], "camera_frame": "optical"}
+        T_cw, request_doc = np.asarray(model.image_T_cw, dtype=np.float64).reshape(-1, 4, 4), {"camera_frame": "optical"}
         typer.echo(f"scoring the {len(model.image_names)} registered images of {poses_from_colmap} "
                    f"({model.image_names[0]} ... {model.image_names[-1]}), in image-id order", err=True)  # fmt: skip
         poses = poses_from_colmap
     else:
-        request_doc = read_poses_file(poses, camera_frame)
+        T_cw, request_doc = read_pose_arrays(poses, camera_frame)
     if lights is not None:
         request_doc["lights"] = read_lights_file(lights)
     for key, value in (("metric", metric), ("perturbation", perturbation), ("lighting", lighting)):
@@ -625,11 +625,10 @@ def score_cmd(
     request_doc["visibility"] = visibility
     if include_landmark_ids:
         request_doc["include_landmark_ids"] = True
-    from lidia_service.schemas import parse_model
-
-    request = parse_model(QualityRequest, request_doc, str(poses))
-    stored = open_map(name, store)
-    response = _score_with_progress(stored, request, score_request)
+    request = parse_model(QualityRequest, {**request_doc, "poses": []}, str(poses))  # the lights and options
+    options = request_options(request)
+    stored, result = _score_with_progress(local_engine(store), name, T_cw, request.lights, options)
+    response = quality_response(stored, result, options, request.camera_frame, request.lights)
     _summary(response)
     warn_response(response)
     if out is not None:
@@ -642,31 +641,39 @@ def score_cmd(
 PROGRESS_CHUNK = 2000
 
 
-def _score_with_progress(stored, request, handler):
-    """Score in chunks of poses with a progress bar on stderr (shown only on a terminal)."""
+def _score_with_progress(engine, name: str, T_cw: np.ndarray, lights: list, options):
+    """The engine's scores of poses ``T_cw (B, 4, 4)`` in chunks of PROGRESS_CHUNK poses (the light masks cast once
+    for all of them), with a progress bar on a terminal, else one line at the start and one at the end."""
     from rich.progress import Progress
 
-    n = len(request.poses)
+    n = int(T_cw.shape[0])
     if n <= PROGRESS_CHUNK:
-        return handler(stored, request)
+        return engine.score_poses(name, T_cw, lights, options)
     console = _stderr_console()
-    parts = []
     if not console.is_terminal:  # a log: one line at the start and one at the end
         from lidia_cli.progress import StageLines
 
         lines = StageLines("score")
         lines(f"scoring {n} poses", 0, n)
-        for a in range(0, n, PROGRESS_CHUNK):
-            parts.append(handler(stored, request.model_copy(update={"poses": request.poses[a : a + PROGRESS_CHUNK]})))
+        scored = engine.score_poses(name, T_cw, lights, options, chunk_poses=PROGRESS_CHUNK)
         lines(f"scoring {n} poses", n, n)
-        return parts[0].model_copy(update={"results": [r for p in parts for r in p.results]})
-    with Progress(console=console, transient=True, disable=not console.is_terminal) as progress:
+        return scored
+    with Progress(console=console, transient=True) as progress:
         task = progress.add_task(f"scoring {n} poses", total=n)
-        for a in range(0, n, PROGRESS_CHUNK):
-            chunk = request.model_copy(update={"poses": request.poses[a : a + PROGRESS_CHUNK]})
-            parts.append(handler(stored, chunk))
-            progress.advance(task, len(chunk.poses))
-    return parts[0].model_copy(update={"results": [r for p in parts for r in p.results]})
+        return engine.score_poses(name, T_cw, lights, options, chunk_poses=PROGRESS_CHUNK,
+                                  progress=lambda done, total: progress.update(task, completed=done))  # fmt: skip
+
+
+def local_engine(store: Path | None):
+    """The engine over the local store, with the built-in demo map and without the service's request limits (a
+    user's own machine and files): what the CLI's scoring, best-view and plan commands call."""
+    from lidia_service.engine import Engine
+    from lidia_service.settings import Settings, default_store_root
+
+    unlimited = 1 << 62
+    return Engine(Settings(store=store if store is not None else default_store_root(), demo=True, zenoh=False,
+                           max_poses=unlimited, max_score_work=unlimited, max_view_work=unlimited,
+                           max_orientations=unlimited, max_plan_work=unlimited, operation_timeout_s=1e9))  # fmt: skip
 
 
 def _summary(response) -> None:
@@ -717,7 +724,6 @@ def best_view_cmd(
     """The best viewing direction from a position, under LIDIA and under FIF."""
     check_choice(metric, METRIC_CHOICES, "--metric")
     check_choice(perturbation, PERTURBATION_CHOICES, "--perturbation")
-    from lidia_service.handlers import best_view_request
     from lidia_service.schemas import BestViewRequest, parse_model
 
     try:
@@ -735,7 +741,7 @@ def best_view_cmd(
         except ValueError:
             raise InvalidInput("--rolls", f"expected comma-separated degrees, got {rolls!r}") from None
     request = parse_model(BestViewRequest, doc, "best-view")
-    response = best_view_request(open_map(name, store), request)
+    response = local_engine(store).best_view(name, request)
     warn_response(response)
     if as_json:
         typer.echo(response.model_dump_json(indent=2))
@@ -939,10 +945,11 @@ def plan_cmd(
     check_choice(mode, ("sphere", "box"), "--mode")
     check_choice(model, ("lidia", "fif", "graded"), "--model")
     check_choice(orientation, ("target", "best_view"), "--orientation")
-    from lidia_service.handlers import plan_request, resolve_plan_request
+    from lidia_service.handlers import resolve_plan_request
     from lidia_service.schemas import PlanRequest, parse_model
 
-    stored = open_map(name, store)
+    engine = local_engine(store)
+    stored = engine.get_map(name)
     # Only what was given: the defaults (sphere, start, goal, box) are the service's (resolve_plan_request).
     given = {"start": start and _xyz_option(start, "--start"), "goal": goal and _xyz_option(goal, "--goal"),
              "target": target and _xyz_option(target, "--target"), "step_deg": step_deg, "step_m": step_m,
@@ -977,7 +984,7 @@ def plan_cmd(
             for title, response in plans:
                 typer.echo(f"{title}: {_plan_line(name, response)}")
         return
-    response = plan_request(stored, request)
+    response = engine.plan(name, request)
     warn_response(response)
     if plot is not None:
         _plan_plot(stored, request, plot, True)

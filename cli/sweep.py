@@ -235,19 +235,18 @@ def sweep_command(
     from rich.console import Console
     from rich.progress import Progress
 
-    from lidia_cli.files import read_poses_file
-    from lidia_service.schemas import QualityRequest, parse_model, poses_to_T_cw
+    from lidia_cli.files import read_pose_arrays
+    from lidia_service.schemas import QualityRequest, parse_model
 
     console = Console(stderr=True)
     check_out(out)
-    request_doc = read_poses_file(poses, camera_frame)
+    T_cw, request_doc = read_pose_arrays(poses, camera_frame)
     for key, value in (("metric", metric), ("perturbation", perturbation)):
         if value is not None:
             request_doc[key] = value
-    request = parse_model(QualityRequest, request_doc, str(poses))
+    request = parse_model(QualityRequest, {**request_doc, "poses": []}, str(poses))
     if request.lights:
         console.print(f"lidia: warning: {poses}: its lights are not used; the light series gives them")
-    T_cw = poses_to_T_cw(request.poses, request.camera_frame)
     labels, light_sets = read_light_series(lights_series)
     stored = open_map(name, store)
     root = str(store_root(store).resolve()) if scheduler is not None and shared_store else None

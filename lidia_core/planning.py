@@ -34,6 +34,7 @@ from lidia_core.errors import InvalidInput
 from lidia_core.geometry import Camera, as_finite_array, look_at_T_cw
 from lidia_core.information import check_perturbation
 from lidia_core.landmarks import LandmarkMap
+from lidia_core.lightmasks import MaskProvider
 from lidia_core.lights import Light, check_lighting, check_lights, illumination_cache_key, illumination_mask
 from lidia_core.quality import score
 from lidia_core.raycast import Scene
@@ -90,7 +91,7 @@ class _Quality:
     """Quality of poses under one model, with the world-fixed lights' masks computed once."""
 
     def __init__(self, landmarks, scene, camera, lights, model, metric, normals=None, perturbation="camera",
-                 lighting="side", visibility="exact"):  # fmt: skip
+                 lighting="side", visibility="exact", light_masks=None):  # fmt: skip
         self.args = (landmarks, scene, camera)
         self.visibility = check_visibility(visibility)
         self.lights = check_lights(lights)
@@ -102,9 +103,11 @@ class _Quality:
             raise InvalidInput("model", "the graded model needs the landmarks' normals (a map ingested with a mesh)")
         # The side-aware rule needs the normals whatever the model; the graded model needs them to exist.
         self.normals = normals if (self.model == "graded" or self.lighting == "side") and scene is not None else None
-        masks = {illumination_cache_key(landmarks, scene, li): illumination_mask(landmarks, scene, li)
-                 for li in self.lights if li.frame == "world"}  # fmt: skip
-        self.masks = lambda light: masks[illumination_cache_key(landmarks, scene, light)]
+        if light_masks is None:  # each world-fixed light's mask cast once for the whole plan
+            masks = {illumination_cache_key(landmarks, scene, li): illumination_mask(landmarks, scene, li)
+                     for li in self.lights if li.frame == "world"}  # fmt: skip
+            light_masks = lambda light: masks[illumination_cache_key(landmarks, scene, light)]  # noqa: E731
+        self.masks = light_masks
         self.calls = 0
 
     def __call__(self, T_cw: np.ndarray) -> np.ndarray:
@@ -259,7 +262,7 @@ def plan_on_sphere(
     landmarks: LandmarkMap, scene: Scene | None, camera: Camera, lights: list[Light], center, radius: float,
     start, goal, *, model: str = "lidia", metric: str = "trace", iterations: int = 500, step: float = 0.15,
     epsilon: float = 1e-3, seed: int = 0, normals=None, perturbation: str = "camera", lighting: str = "side",
-    visibility: str = "exact", stop: Callable[[], None] | None = None,
+    visibility: str = "exact", light_masks: MaskProvider | None = None, stop: Callable[[], None] | None = None,
 ) -> PlanResult:  # fmt: skip
     """RRT* over camera positions on the sphere (``center (3,)``, ``radius`` m), each pose looking at the centre.
 
@@ -268,6 +271,8 @@ def plan_on_sphere(
     normals     : (L, 3) float64 landmark normals: needed by ``model="graded"`` and by the side-aware lighting
     perturbation, lighting : as :func:`lidia_core.score` (defaults "camera" and "side"; without normals the
                   paper's lighting rule applies)
+    light_masks : the world-fixed lights' masks (a server's cache), as for :func:`lidia_core.score`; by default
+                  each is cast once for the whole plan
     stop        : called before each iteration; it raises to end the work early
     """
     t0 = time.perf_counter()
@@ -280,7 +285,8 @@ def plan_on_sphere(
     s = _on_sphere(start, center, "start")
     g = _on_sphere(goal, center, "goal")
     _refuse_inside(scene, {"start": center + radius * s, "goal": center + radius * g})
-    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, perturbation, lighting, visibility)
+    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, perturbation, lighting, visibility,
+                 light_masks)
     rng = np.random.default_rng(seed)
 
     def poses(states):
@@ -347,7 +353,7 @@ def plan_in_box(
     robot_radius: float = 0.0, quality_floor: float | None = None, floor_spacing: float | None = None,
     iterations: int = 500, step: float = 1.0, epsilon: float = 1e-3, seed: int = 0, normals=None,
     perturbation: str = "camera", lighting: str = "side", visibility: str = "exact",
-    stop: Callable[[], None] | None = None,
+    light_masks: MaskProvider | None = None, stop: Callable[[], None] | None = None,
 ) -> PlanResult:  # fmt: skip
     """RRT* over positions in the box ``[box_min, box_max]`` avoiding the mesh.
 
@@ -355,6 +361,7 @@ def plan_in_box(
                     ``model``; the edges' intermediate poses look along the direction of their nearer node)
     quality_floor : if given, every pose on the path (nodes, and samples along edges every ``floor_spacing`` m,
                     default step / 4) must have at least this quality
+    light_masks   : the world-fixed lights' masks, as for :func:`plan_on_sphere`
     stop          : called before each iteration; it raises to end the work early
     """
     from lidia_core.viewpoint import best_view
@@ -378,7 +385,8 @@ def plan_in_box(
     iterations = _check_iterations(iterations)
     if not (isinstance(step, (int, float)) and np.isfinite(step) and step > 0):
         raise InvalidInput("step", f"must be a positive number of metres, got {step!r}")
-    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, perturbation, lighting, visibility)
+    q = _Quality(landmarks, scene, camera, lights, model, metric, normals, perturbation, lighting, visibility,
+                 light_masks)
     rng = np.random.default_rng(seed)
     spacing = floor_spacing or step / 4.0
     views: dict[bytes, np.ndarray] = {}

@@ -110,6 +110,25 @@ class ScoreResult:
     def __len__(self) -> int:
         return int(self.lidia.shape[0])
 
+    @classmethod
+    def concatenate(cls, parts: Sequence[ScoreResult]) -> ScoreResult:
+        """One result of the poses of ``parts`` in order (batches scored in chunks, under the same options)."""
+        if len(parts) == 1:
+            return parts[0]
+
+        def joined(name: str):
+            values = [getattr(part, name) for part in parts]
+            return None if values[0] is None else np.concatenate(values)
+
+        first = parts[0]
+        return cls(
+            lidia=joined("lidia"), fif=joined("fif"), graded=joined("graded"), n_fov=joined("n_fov"),
+            n_geo=joined("n_geo"), n_lidia=joined("n_lidia"),
+            lidia_ids=None if first.lidia_ids is None else [ids for part in parts for ids in part.lidia_ids],
+            metric=first.metric, perturbation=first.perturbation, occlusion_modelled=first.occlusion_modelled,
+            n_rays=sum(part.n_rays for part in parts), lighting=first.lighting, inside_mesh=joined("inside_mesh"),
+        )  # fmt: skip
+
 
 @dataclass(eq=False, slots=True)
 class _Job:

@@ -19,7 +19,7 @@ from lidia_core.errors import LidiaError, TooLarge
 from lidia_core.geometry import quat_wxyz_to_matrix
 from lidia_core.warmup import compile_kernels
 from lidia_service.auth import token_matches
-from lidia_service.engine import Engine
+from lidia_service.engine import Engine, check_pose_count
 from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for, problem_headers
 from lidia_service.rest import POSE_CONVENTIONS, router
 from lidia_service.schemas import POSE_LIMIT, PoseKeyCounter, field_path
@@ -111,10 +111,12 @@ class BodyLimit:
                 if received > limit:
                     exceeded = f"the body is over the limit of {limit} bytes"
                     raise TooLarge(exceeded)
-                if poses is not None and poses.feed(chunk) > self.settings.max_poses:
-                    exceeded = (f"at least {poses.count} poses in one request; the limit is "
-                                f"{self.settings.max_poses}")  # fmt: skip
-                    raise TooLarge(exceeded)
+                if poses is not None:
+                    try:
+                        check_pose_count(poses.feed(chunk), self.settings.max_poses, at_least=True)
+                    except TooLarge as exc:
+                        exceeded = str(exc)
+                        raise
             return message
 
         async def guarded_send(message):

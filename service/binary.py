@@ -26,7 +26,6 @@ import numpy as np
 from pydantic import Field
 
 from lidia_core import InvalidInput, ScoreResult
-from lidia_core.errors import TooLarge
 from lidia_core.jsonio import loads
 from lidia_service.schemas import (
     POSE_LAYOUTS,
@@ -83,14 +82,14 @@ def encode_pose_batch(layout: str, values: np.ndarray, **fields) -> bytes:
     return _frame(b"LPB1", {"layout": layout, "n": int(values.shape[0]), **fields}, values)
 
 
-def decode_pose_batch(payload: bytes, max_poses: int) -> tuple[PoseBatchHeader, np.ndarray]:
-    """The header and the ``(B, k) float64`` rows of a PoseBatch payload (InvalidInput, TooLarge)."""
+def decode_pose_batch(payload: bytes, check_count) -> tuple[PoseBatchHeader, np.ndarray]:
+    """The header and the ``(B, k) float64`` rows of a PoseBatch payload (InvalidInput; ``check_count(B)`` raises
+    TooLarge for a batch over its limit, before the rows are read)."""
     from lidia_service.schemas import parse_model
 
     raw_header, body = _unframe(payload, b"LPB1", "lidia.PoseBatch")
     header = parse_model(PoseBatchHeader, raw_header, "payload.header")
-    if header.n > max_poses:
-        raise TooLarge(f"{header.n} poses in one request; the limit is {max_poses}")
+    check_count(header.n)
     k = POSE_LAYOUTS[header.layout]
     if len(body) != header.n * k * 8:
         raise InvalidInput("payload", f"expected {header.n} × {k} float64 after the header, got {len(body)} bytes")

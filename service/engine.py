@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -22,14 +23,22 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disa
 from lidia_core import illumination_cache_key, illumination_mask
 from lidia_core.budget import Budget
 from lidia_core.demo import demo_map
-from lidia_core.errors import MapNotFound, TooLarge
+from lidia_core.errors import Cancelled, DeadlineExceeded, MapNotFound, TooLarge
 from lidia_core.lightmasks import kept_nbytes
 from lidia_core.lights import Light
+from lidia_core.quality import ScoreResult
 from lidia_core.store import MapStore, StoredMap, check_name
 from lidia_core.warmup import prepare_map
 from lidia_service import handlers
 from lidia_service.errors import Busy
-from lidia_service.schemas import BestViewRequest, BestViewResponse, QualityRequest, QualityResponse
+from lidia_service.schemas import (
+    BestViewRequest,
+    BestViewResponse,
+    Options,
+    QualityRequest,
+    QualityResponse,
+    poses_to_T_cw,
+)
 from lidia_service.settings import Settings
 
 log = logging.getLogger("lidia.service")
@@ -37,7 +46,17 @@ log = logging.getLogger("lidia.service")
 #: (pose, landmark) pairs scored between two checks of an operation's deadline and client.
 SCORE_CHUNK_PAIRS = 20_000_000
 
+#: The operations the engine serves, by the names their metrics carry on every transport (REST, zenoh, CLI).
+OPERATIONS = ("list_maps", "get_map", "create_map", "delete_map", "quality", "best_view", "plan")
+
 disable_created_metrics()  # *_created series only clutter this service's metrics
+
+
+def check_pose_count(n_poses: int, limit: int, at_least: bool = False) -> None:
+    """Refuse (TooLarge) a batch of more than ``limit`` poses, the one rule of every transport; ``at_least``: the
+    count is a lower bound, taken on the raw body before it is parsed."""
+    if n_poses > limit:
+        raise TooLarge(f"{'at least ' if at_least else ''}{n_poses} poses in one request; the limit is {limit}")
 
 
 @dataclass
@@ -275,25 +294,65 @@ class Engine:
         return self.store.manifest(map_id)
 
     # ------------------------------------------------------------------------------------------------------------
-    def score(self, map_id: str, request: QualityRequest, gone: Callable[[], bool] | None = None) -> QualityResponse:
-        if len(request.poses) > self.settings.max_poses:
-            raise TooLarge(f"{len(request.poses)} poses in one request; the limit is {self.settings.max_poses}")
+    @contextmanager
+    def timed(self, operation: str, transport: str) -> Iterator[None]:
+        """Time an operation and count its outcome (ok, error, deadline, cancelled) under its fixed name."""
+        if operation not in OPERATIONS:
+            raise ValueError(f"unknown operation {operation!r}")
+        start, outcome = time.perf_counter(), "error"
+        try:
+            yield
+            outcome = "ok"
+        except Cancelled as exc:
+            outcome = "deadline" if isinstance(exc, DeadlineExceeded) else "cancelled"
+            raise
+        finally:
+            self.observe(operation, transport, time.perf_counter() - start, outcome)
+
+    def check_pose_count(self, n_poses: int, at_least: bool = False) -> None:
+        """Refuse (TooLarge) a batch of more than ``max_poses`` poses (``at_least``: counted before parsing)."""
+        check_pose_count(n_poses, self.settings.max_poses, at_least)
+
+    def score_poses(
+        self,
+        map_id: str,
+        T_cw: np.ndarray,
+        light_specs: list,
+        options: Options,
+        gone: Callable[[], bool] | None = None,
+        progress: Callable[[int, int], None] | None = None,
+        chunk_poses: int | None = None,
+    ) -> tuple[StoredMap, ScoreResult]:
+        """Score world-to-camera poses ``(B, 4, 4) float64`` on a map: what every transport's quality operation
+        does (JSON, the binary batch, the CLI). Scored in chunks of poses with the deadline and the client checked
+        between them (``chunk_poses`` bounds a chunk; ``progress(done, total)`` is called after each), the light
+        masks from the cache shared by every chunk and request."""
+        n = int(T_cw.shape[0])
+        self.check_pose_count(n)
         stored = self.get_map(map_id)
-        self.check_score_work(stored, len(request.poses))
-        n_landmarks = max(1, len(stored.landmarks))
-        per_chunk = max(1, SCORE_CHUNK_PAIRS // n_landmarks)
+        self.check_score_work(stored, n)
+        per_chunk = max(1, SCORE_CHUNK_PAIRS // max(1, len(stored.landmarks)))
+        if chunk_poses is not None:
+            per_chunk = min(per_chunk, max(1, int(chunk_poses)))
+        masks = self.light_masks(stored)
+        parts = []
         with self.heavy("quality", gone) as stop:
-            if len(request.poses) <= per_chunk:
-                response = handlers.score_request(stored, request, self.light_masks(stored))
-            else:  # in chunks of poses, with the deadline and the client checked between them
-                parts = []
-                for a in range(0, len(request.poses), per_chunk):
+            for a in range(0, n, per_chunk) if n else [0]:
+                if parts:
                     stop()
-                    chunk = request.model_copy(update={"poses": request.poses[a : a + per_chunk]})
-                    parts.append(handlers.score_request(stored, chunk, self.light_masks(stored)))
-                response = parts[0].model_copy(update={"results": [r for p in parts for r in p.results]})
-        self.poses.inc(len(request.poses))
-        return response
+                parts.append(handlers.score_arrays(stored, T_cw[a : a + per_chunk], light_specs, options, masks))
+                if progress is not None:
+                    progress(min(a + per_chunk, n), n)
+        self.poses.inc(n)
+        return stored, ScoreResult.concatenate(parts)
+
+    def score(self, map_id: str, request: QualityRequest, gone: Callable[[], bool] | None = None) -> QualityResponse:
+        """The quality operation on a wire request."""
+        self.check_pose_count(len(request.poses))
+        options = handlers.request_options(request)
+        T_cw = poses_to_T_cw(request.poses, request.camera_frame)
+        stored, result = self.score_poses(map_id, T_cw, request.lights, options, gone)
+        return handlers.quality_response(stored, result, options, request.camera_frame, request.lights)
 
     def check_score_work(self, stored: StoredMap, n_poses: int) -> None:
         """Refuse (TooLarge) a batch whose poses × landmarks is over ``max_score_work``."""
@@ -314,7 +373,7 @@ class Engine:
         stored = self.get_map(map_id)
         self.check_plan_work(stored, request)
         with self.heavy("plan", gone) as stop:
-            return handlers.plan_request(stored, request, stop=stop)
+            return handlers.plan_request(stored, request, self.light_masks(stored), stop=stop)
 
     def save_map(self, name: str, bundle, replace: bool = False) -> dict:
         if name == "demo":

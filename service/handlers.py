@@ -20,12 +20,10 @@ from lidia_service.schemas import (
     PlanRequest,
     PlanResponse,
     PoseQuality,
-    QualityRequest,
     QualityResponse,
     T_cw_to_wire,
     ViewChoiceOut,
     lights_from_specs,
-    poses_to_T_cw,
 )
 
 MaskProvider = Callable | None
@@ -56,7 +54,10 @@ def score_arrays(
     )  # fmt: skip
 
 
-def quality_response(stored: StoredMap, result: ScoreResult, options: Options, camera_frame: str) -> QualityResponse:
+def quality_response(
+    stored: StoredMap, result: ScoreResult, options: Options, camera_frame: str, light_specs: list
+) -> QualityResponse:
+    """The wire response of scored poses, with the warnings about its lights."""
     ids = result.lidia_ids if options.include_landmark_ids else [None] * len(result)
     lidia, fif = result.lidia.tolist(), result.fif.tolist()
     graded = result.graded.tolist() if result.graded is not None else [None] * len(result)
@@ -84,6 +85,7 @@ def quality_response(stored: StoredMap, result: ScoreResult, options: Options, c
         lighting_applied=result.lighting,
         n_inside_mesh=int(sum(inside)),
         results=results,
+        warnings=light_warnings(light_specs),
     )
 
 
@@ -91,16 +93,6 @@ def request_options(request) -> Options:
     return Options(metric=request.metric, perturbation=request.perturbation,
                    include_landmark_ids=request.include_landmark_ids, lighting=request.lighting,
                    visibility=request.visibility)  # fmt: skip
-
-
-def score_request(stored: StoredMap, request: QualityRequest, light_masks: MaskProvider = None) -> QualityResponse:
-    """Score the request's poses on a map."""
-    options = request_options(request)
-    T_cw = poses_to_T_cw(request.poses, request.camera_frame)
-    result = score_arrays(stored, T_cw, request.lights, options, light_masks)
-    response = quality_response(stored, result, options, request.camera_frame)
-    response.warnings.extend(light_warnings(request.lights))
-    return response
 
 
 def best_view_request(
@@ -173,7 +165,9 @@ def resolve_plan_request(stored: StoredMap, request: PlanRequest) -> PlanRequest
     return request.model_copy(update=update)
 
 
-def plan_request(stored: StoredMap, request: PlanRequest, stop: Callable | None = None) -> PlanResponse:
+def plan_request(
+    stored: StoredMap, request: PlanRequest, light_masks: MaskProvider = None, stop: Callable | None = None
+) -> PlanResponse:
     """Plan a path on a map under the request's lights (defaults filled by :func:`resolve_plan_request`)."""
     from lidia_core.planning import plan_in_box, plan_on_sphere
 
@@ -183,7 +177,7 @@ def plan_request(stored: StoredMap, request: PlanRequest, stop: Callable | None 
               "epsilon": request.epsilon, "seed": request.seed,
               "normals": stored.normals if stored.scene is not None else None,
               "perturbation": request.perturbation, "lighting": request.lighting,
-              "visibility": request.visibility, "stop": stop}  # fmt: skip
+              "visibility": request.visibility, "light_masks": light_masks, "stop": stop}  # fmt: skip
     args = (stored.landmarks, stored.scene, stored.camera, lights)
     if request.mode == "sphere":
         result = plan_on_sphere(*args, _xyz(request.sphere.center), request.sphere.radius, _xyz(request.start),

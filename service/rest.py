@@ -4,7 +4,6 @@ in the threadpool, never on the event loop."""
 from __future__ import annotations
 
 import shutil
-import time
 import zipfile
 from pathlib import Path, PurePosixPath
 from typing import Annotated
@@ -15,7 +14,7 @@ from fastapi.responses import PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from lidia_core import InvalidInput, LidiaError
-from lidia_core.errors import Cancelled, DeadlineExceeded, MapExists, TooLarge
+from lidia_core.errors import MapExists, TooLarge
 from lidia_core.ingest import MESH_SUFFIXES, POINT_SUFFIXES, IngestOptions, ingest_colmap, ingest_points
 from lidia_core.ingest import camera_from_dict as _camera_from_dict
 from lidia_core.jsonio import loads
@@ -97,16 +96,9 @@ def _gone(request: Request):
 
 
 def _timed(engine: Engine, operation: str, work):
-    start, outcome = time.perf_counter(), "error"
-    try:
-        result = work()
-        outcome = "ok"
-        return result
-    except Cancelled as exc:
-        outcome = "deadline" if isinstance(exc, DeadlineExceeded) else "cancelled"
-        raise
-    finally:
-        engine.observe(operation, "rest", time.perf_counter() - start, outcome)
+    """``work()`` timed and counted under the operation's fixed name (:meth:`Engine.timed`)."""
+    with engine.timed(operation, "rest"):
+        return work()
 
 
 def _json_response(model) -> Response:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import time
 from concurrent.futures import ThreadPoolExecutor
 
 from pydantic import ValidationError
@@ -108,11 +107,12 @@ class ZenohService:
         # complete=True: each replica answers the whole key space, so a query with the default target
         # (BEST_MATCHING) goes to one replica, not to all of them.
         self._declared = [
-            s.declare_queryable(f"{PREFIX}/maps", self._dispatch(self._list), complete=True),
-            s.declare_queryable(f"{PREFIX}/maps/*", self._dispatch(self._manifest), complete=True),
-            s.declare_queryable(f"{PREFIX}/maps/*/quality", self._dispatch(self._quality), complete=True),
-            s.declare_queryable(f"{PREFIX}/maps/*/best-view", self._dispatch(self._best_view), complete=True),
-            s.declare_queryable(f"{PREFIX}/maps/*/plan", self._dispatch(self._plan), complete=True),
+            s.declare_queryable(f"{PREFIX}/maps", self._dispatch(self._list, "list_maps"), complete=True),
+            s.declare_queryable(f"{PREFIX}/maps/*", self._dispatch(self._manifest, "get_map"), complete=True),
+            s.declare_queryable(f"{PREFIX}/maps/*/quality", self._dispatch(self._quality, "quality"), complete=True),
+            s.declare_queryable(f"{PREFIX}/maps/*/best-view", self._dispatch(self._best_view, "best_view"),
+                                complete=True),  # fmt: skip
+            s.declare_queryable(f"{PREFIX}/maps/*/plan", self._dispatch(self._plan, "plan"), complete=True),
             s.liveliness().declare_token(f"{PREFIX}/alive/{self.settings.instance}"),
         ]
 
@@ -133,39 +133,35 @@ class ZenohService:
             self.session.close()
 
     # ------------------------------------------------------------------------------------------------------------
-    def _dispatch(self, work):
-        """A zenoh callback that only hands the query to the pool."""
+    def _dispatch(self, work, operation: str):
+        """A zenoh callback that only hands the query to the pool; ``operation`` names it in the metrics."""
 
         def callback(query):
             try:
-                self._pool.submit(self._answer, work, query)
+                self._pool.submit(self._answer, work, operation, query)
             except RuntimeError:  # shutting down: still finish the query
                 self._reply_problem(query, problem_body(503, "unavailable", "Service not ready", "shutting down"))
 
         return callback
 
-    def _answer(self, work, query) -> None:
-        start, outcome, operation = time.perf_counter(), "error", work.__name__.strip("_")
-        try:
-            with query:
-                pose_limit = POSE_LIMIT.set(self.engine.settings.max_poses)
-                try:
+    def _answer(self, work, operation: str, query) -> None:
+        with query:
+            pose_limit = POSE_LIMIT.set(self.engine.settings.max_poses)
+            try:
+                with self.engine.timed(operation, "zenoh"):
                     self._check_size(query)
                     payload, encoding = work(query)
-                    query.reply(query.key_expr, payload, encoding=encoding)
-                    outcome = "ok"
-                except ValidationError as exc:
-                    loc, msg = validation_message(exc)
-                    self._reply_problem(query, problem_body(422, "invalid-input", "Invalid input", f"{loc}: {msg}",
-                                                            str(query.key_expr), field=loc))  # fmt: skip
-                except Exception as exc:
-                    if problem_class(exc).status >= 500:
-                        log.exception("zenoh query on %s failed", query.key_expr)
-                    self._reply_problem(query, problem_for(exc, str(query.key_expr)))
-                finally:
-                    POSE_LIMIT.reset(pose_limit)
-        finally:
-            self.engine.observe(operation, "zenoh", time.perf_counter() - start, outcome)
+                query.reply(query.key_expr, payload, encoding=encoding)
+            except ValidationError as exc:
+                loc, msg = validation_message(exc)
+                self._reply_problem(query, problem_body(422, "invalid-input", "Invalid input", f"{loc}: {msg}",
+                                                        str(query.key_expr), field=loc))  # fmt: skip
+            except Exception as exc:
+                if problem_class(exc).status >= 500:
+                    log.exception("zenoh query on %s failed", query.key_expr)
+                self._reply_problem(query, problem_for(exc, str(query.key_expr)))
+            finally:
+                POSE_LIMIT.reset(pose_limit)
 
     def _check_size(self, query) -> None:
         """Refuse a payload over ``max_body_bytes`` (TooLarge) before a byte of it is copied or parsed."""
@@ -204,22 +200,16 @@ class ZenohService:
         if encoding.startswith("application/octet-stream") and "lidia.PoseBatch" in encoding:
             if encoding != POSE_BATCH_ENCODING:
                 raise InvalidInput("encoding", f"unsupported binary format {encoding!r}; use {POSE_BATCH_ENCODING!r}")
-            header, values = decode_pose_batch(query.payload.to_bytes(), self.engine.settings.max_poses)
-            stored = self.engine.get_map(map_id)
-            self.engine.check_score_work(stored, header.n)
+            header, values = decode_pose_batch(query.payload.to_bytes(), self.engine.check_pose_count)
             options = Options(metric=header.metric, perturbation=header.perturbation, lighting=header.lighting,
                               visibility=header.visibility)  # fmt: skip
             T_cw = T_cw_from_layout(header.layout, values, header.camera_frame)
-            with self.engine.heavy("quality"):
-                result = handlers.score_arrays(stored, T_cw, header.lights, options, self.engine.light_masks(stored))
-            self.engine.poses.inc(len(result))
+            stored, result = self.engine.score_poses(map_id, T_cw, header.lights, options)
             return encode_quality_batch(
                 stored.name, stored.checksum, result, options, header.camera_frame, handlers.light_warnings(header.lights)
             ), QUALITY_BATCH_ENCODING
         raw = query.payload.to_bytes() if query.payload is not None else b""
-        counted = PoseKeyCounter().feed(raw)  # before the JSON is parsed
-        if counted > self.engine.settings.max_poses:
-            raise TooLarge(f"at least {counted} poses in one request; the limit is {self.engine.settings.max_poses}")
+        self.engine.check_pose_count(PoseKeyCounter().feed(raw), at_least=True)  # before the JSON is parsed
         request = self._json(query, QualityRequest)
         return self.engine.score(map_id, request).model_dump_json().encode(), JSON
 

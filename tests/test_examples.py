@@ -6,8 +6,7 @@ import runpy
 
 import numpy as np
 
-from lidia_cli.files import read_poses_file
-from lidia_service.schemas import QualityRequest, parse_model, poses_to_T_cw
+from lidia_cli.files import read_pose_arrays
 from tests.scenes import EXAMPLES
 
 
@@ -27,8 +26,7 @@ def test_examples_are_fresh(tmp_path):
 def test_example_poses_are_the_same_poses_in_every_file():
     T = {}
     for name in ("poses.json", "poses_ros.csv", "poses_colmap.csv", "poses.npz"):
-        request = parse_model(QualityRequest, read_poses_file(EXAMPLES / name), name)
-        T[name] = poses_to_T_cw(request.poses, request.camera_frame)
+        T[name], _ = read_pose_arrays(EXAMPLES / name)
     for name, T_cw in T.items():
         np.testing.assert_allclose(T_cw, T["poses.npz"], atol=1e-9, err_msg=name)
     centres = -np.einsum("bji,bj->bi", T["poses.npz"][:, :3, :3], T["poses.npz"][:, :3, 3])

@@ -9,7 +9,6 @@ from pydantic import ValidationError
 from lidia_core import InvalidInput, score
 from lidia_core.demo import demo_map
 from lidia_core.geometry import invert_pose, look_at_T_cw, matrix_to_quat_wxyz
-from lidia_service.handlers import score_request
 from lidia_service.schemas import (
     R_BODY_FROM_OPTICAL,
     QualityRequest,
@@ -18,6 +17,7 @@ from lidia_service.schemas import (
     parse_model,
     poses_to_T_cw,
 )
+from tests.wire import score_stored
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,7 @@ def test_the_three_pose_forms_score_identically(demo):
     for form in range(3):
         request = parse_model(QualityRequest, {"poses": [three_forms(t)[form] for t in T], "lights": lights}, "t")
         np.testing.assert_allclose(poses_to_T_cw(request.poses), T, atol=1e-12)
-        response = score_request(demo, request)
+        response = score_stored(demo, request)
         np.testing.assert_allclose([r.lidia for r in response.results], reference.lidia, rtol=1e-9)
         np.testing.assert_allclose([r.fif for r in response.results], reference.fif, rtol=1e-9)
         assert [r.n_geo for r in response.results] == reference.n_geo.tolist()

@@ -15,8 +15,9 @@ from lidia_core import Sun, score
 from lidia_core.city import city_camera, generate_city, street_poses
 from lidia_core.store import StoredMap
 from lidia_service.binary import PoseBatchHeader
-from lidia_service.handlers import best_view_request, score_request
+from lidia_service.handlers import best_view_request
 from lidia_service.schemas import BestViewRequest, PlanRequest, QualityRequest, T_cw_to_wire
+from tests.wire import score_stored
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def test_quality_request_in_fast_mode_gives_the_cores_fast_scores(city_map):
     T = street_poses(generate_city(300.0, 80_000, seed=4), 12, seed=3)
     sun = {"type": "sun", "direction": [-0.5, -0.3, -0.8]}
     wire = [T_cw_to_wire(t)["pose"] for t in T]
-    responses = {mode: score_request(city_map, QualityRequest(poses=wire, lights=[sun], visibility=mode))
+    responses = {mode: score_stored(city_map, QualityRequest(poses=wire, lights=[sun], visibility=mode))
                  for mode in ("exact", "fast")}  # fmt: skip
     core = score(city_map.landmarks, city_map.scene, city_map.camera, T, [Sun((-0.5, -0.3, -0.8))],
                  normals=city_map.normals, visibility="fast")  # fmt: skip
