@@ -379,15 +379,17 @@ def _options(scale, transform, sigma, min_track_length=0, max_reprojection_error
     )
 
 
-def _ingest_target(name: str, store: Path | None, replace: bool):
-    """The store to ingest into, refusing a bad or taken name before any file is read."""
-    from lidia_core.store import check_name
-
-    check_name(name)
-    target = _store(store)
-    if target.exists(name) and not replace:
-        raise MapExists(f"a map named {name!r} already exists (use --replace to overwrite it)")
-    return target
+def _ingest(kind: str, source: Path, name: str, store: Path | None, replace: bool, inputs: Callable[[], dict]):
+    """Ingest through the engine (:meth:`Engine.create_map`), refusing a bad or taken name before any file is read;
+    one line per stage on stderr when it is not a terminal. ``inputs()`` reads the options and the camera: the
+    keyword arguments of ``create_map``."""
+    engine = local_engine(store)
+    engine.check_new_map(name, replace, "--replace")
+    lines = _log_lines("ingest")
+    manifest = engine.create_map(name, kind, source, replace=replace, progress=lines, **inputs())
+    if lines is not None:
+        lines.finish()
+    return manifest
 
 
 def _report_ingest(name: str, manifest: dict, as_json: bool) -> None:
@@ -439,14 +441,12 @@ def ingest_colmap_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """Ingest a COLMAP model (points3D as landmarks, a COLMAP camera or a camera JSON)."""
-    from lidia_core.ingest import ingest_colmap, read_camera_json
+    from lidia_core.ingest import read_camera_json
 
-    target = _ingest_target(name, store, replace)
-    options = _options(scale, transform, sigma, min_track_length, max_reprojection_error, delta)
-    cam = read_camera_json(camera) if camera is not None else None
-    lines = _log_lines("ingest")
-    bundle = ingest_colmap(model_dir, mesh_path=mesh, camera=cam, camera_id=camera_id, options=options, progress=lines)
-    _report_ingest(name, _save_reported(target, name, bundle, replace, lines), as_json)
+    manifest = _ingest("colmap", model_dir, name, store, replace, lambda: dict(
+        options=_options(scale, transform, sigma, min_track_length, max_reprojection_error, delta), mesh_path=mesh,
+        camera=read_camera_json(camera) if camera is not None else None, camera_id=camera_id))  # fmt: skip
+    _report_ingest(name, manifest, as_json)
 
 
 @ingest_app.command("points")
@@ -465,13 +465,11 @@ def ingest_points_cmd(
     as_json: JsonOption = False,
 ) -> None:
     """Ingest a point file and a camera, with an optional mesh."""
-    from lidia_core.ingest import ingest_points, read_camera_json
+    from lidia_core.ingest import read_camera_json
 
-    target = _ingest_target(name, store, replace)
-    options = _options(scale, transform, sigma, delta=delta)
-    lines = _log_lines("ingest")
-    bundle = ingest_points(points, camera=read_camera_json(camera), mesh_path=mesh, options=options, progress=lines)
-    _report_ingest(name, _save_reported(target, name, bundle, replace, lines), as_json)
+    manifest = _ingest("points", points, name, store, replace, lambda: dict(
+        options=_options(scale, transform, sigma, delta=delta), mesh_path=mesh, camera=read_camera_json(camera)))
+    _report_ingest(name, manifest, as_json)
 
 
 def _log_lines(command: str):
@@ -481,16 +479,6 @@ def _log_lines(command: str):
     from lidia_cli.progress import StageLines
 
     return StageLines(command)
-
-
-def _save_reported(target, name: str, bundle, replace: bool, lines) -> dict:
-    if lines is None:
-        return target.save(name, bundle, replace=replace)
-    lines("writing the map", 0, 1)
-    manifest = target.save(name, bundle, replace=replace)
-    lines("writing the map", 1, 1)
-    lines.finish()
-    return manifest
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
@@ -23,7 +24,9 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disa
 from lidia_core import illumination_cache_key, illumination_mask
 from lidia_core.budget import Budget
 from lidia_core.demo import demo_map
-from lidia_core.errors import Cancelled, DeadlineExceeded, MapNotFound, TooLarge
+from lidia_core.errors import Cancelled, DeadlineExceeded, InvalidInput, MapExists, MapNotFound, TooLarge
+from lidia_core.geometry import Camera
+from lidia_core.ingest import IngestOptions, ingest_colmap, ingest_points
 from lidia_core.lightmasks import kept_nbytes
 from lidia_core.lights import Light
 from lidia_core.quality import ScoreResult
@@ -50,6 +53,14 @@ SCORE_CHUNK_PAIRS = 20_000_000
 OPERATIONS = ("list_maps", "get_map", "create_map", "delete_map", "quality", "best_view", "plan")
 
 disable_created_metrics()  # *_created series only clutter this service's metrics
+
+
+def shown_as(text: str, names: dict[str, str]) -> str:
+    """``text`` with each path of ``names`` replaced by what it is shown as (longest path first): a server's
+    upload folders never reach a client."""
+    for path in sorted(names, key=len, reverse=True):
+        text = text.replace(path, names[path])
+    return text
 
 
 def check_pose_count(n_poses: int, limit: int, at_least: bool = False) -> None:
@@ -375,12 +386,58 @@ class Engine:
         with self.heavy("plan", gone) as stop:
             return handlers.plan_request(stored, request, self.light_masks(stored), stop=stop)
 
-    def save_map(self, name: str, bundle, replace: bool = False) -> dict:
+    def check_new_map(self, name: str, replace: bool, replace_hint: str = "replace") -> str:
+        """The one check of a new map's name, before any file is read: a slug (:func:`~lidia_core.store.check_name`),
+        not the built-in demo's, and free unless ``replace`` (``replace_hint`` names that option in the message)."""
+        check_name(name)
         if name == "demo":
-            from lidia_core import InvalidInput
-
             raise InvalidInput("name", "'demo' is reserved for the built-in demo map")
-        return self.store.save(name, bundle, replace=replace)
+        if self.store.exists(name) and not replace:
+            raise MapExists(f"a map named {name!r} already exists (set {replace_hint} to overwrite it)")
+        return name
+
+    def create_map(
+        self,
+        name: str,
+        kind: str,
+        source: Path,
+        *,
+        options: IngestOptions,
+        mesh_path: Path | None = None,
+        camera: Camera | None = None,
+        camera_id: int | None = None,
+        replace: bool = False,
+        progress: Callable[[str, int, int], None] | None = None,
+        client_names: dict[str, str] | None = None,
+    ) -> dict:
+        """Ingest a map and store it as ``name``: what ``POST /v1/maps`` and ``lidia ingest`` do.
+
+        kind   : "colmap" (``source`` a COLMAP model folder; the camera from it, ``camera_id``, or ``camera``) or
+                 "points" (``source`` a landmark file: PLY, NPY, CSV; ``camera`` needed)
+        progress : ``progress(stage, done, total)`` per stage of the ingest and of the write
+        client_names : what the files' paths are shown as in the manifest (an upload's client file names)
+        returns the stored map's manifest
+        """
+        self.check_new_map(name, replace)
+        if kind == "colmap":
+            bundle = ingest_colmap(source, mesh_path=mesh_path, camera=camera, camera_id=camera_id, options=options,
+                                   progress=progress)  # fmt: skip
+        elif kind == "points":
+            if camera is None:
+                raise InvalidInput("camera", "a point file needs a camera JSON")
+            bundle = ingest_points(source, camera=camera, mesh_path=mesh_path, options=options, progress=progress)
+        else:
+            raise ValueError(f"unknown map source kind {kind!r}")
+        for key in ("landmarks", "mesh"):
+            entry = bundle.info.get("sources", {}).get(key)
+            if client_names and isinstance(entry, dict) and "path" in entry:
+                entry["path"] = shown_as(entry["path"], client_names)
+        if progress is not None:
+            progress("writing the map", 0, 1)
+        manifest = self.store.save(name, bundle, replace=replace)
+        if progress is not None:
+            progress("writing the map", 1, 1)
+        return manifest
 
     def delete_map(self, name: str) -> None:
         self.store.delete(name)

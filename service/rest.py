@@ -14,14 +14,13 @@ from fastapi.responses import PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from lidia_core import InvalidInput, LidiaError
-from lidia_core.errors import MapExists, TooLarge
-from lidia_core.ingest import MESH_SUFFIXES, POINT_SUFFIXES, IngestOptions, ingest_colmap, ingest_points
+from lidia_core.errors import TooLarge
+from lidia_core.ingest import MESH_SUFFIXES, POINT_SUFFIXES, IngestOptions
 from lidia_core.ingest import camera_from_dict as _camera_from_dict
 from lidia_core.jsonio import loads
 from lidia_core.landmarks import SIGMA_MIN
-from lidia_core.store import check_name
 from lidia_service.auth import token_matches
-from lidia_service.engine import Engine
+from lidia_service.engine import Engine, shown_as
 from lidia_service.errors import ServiceUnavailable, Unauthorized
 from lidia_service.schemas import (
     BestViewRequest,
@@ -225,11 +224,7 @@ def create_map(
         float | None, Form(gt=0, le=1e6, description="COLMAP: drop points with a larger mean reprojection error, px")
     ] = None,  # fmt: skip
 ) -> dict:
-    check_name(name)
-    if name == "demo":
-        raise InvalidInput("name", "'demo' is reserved for the built-in demo map")
-    if engine.store.exists(name) and not replace:
-        raise MapExists(f"a map named {name!r} already exists (set replace to overwrite it)")
+    engine.check_new_map(name, replace)
     limit = engine.settings.max_upload_bytes
 
     settings = engine.settings
@@ -257,22 +252,15 @@ def create_map(
                 if mesh is not None:
                     mesh_path = _save_upload(mesh, directory, "mesh", MESH_SUFFIXES, limit)
                     names[str(mesh_path)] = _client_name(mesh, mesh_path)
-                if source.suffix == ".zip":
+                kind = "colmap" if source.suffix == ".zip" else "points"
+                if kind == "colmap":
                     model = _extract_colmap_zip(source, directory, limit)
                     names[str(model)] = names[str(source)]
-                    bundle = ingest_colmap(model, mesh_path=mesh_path, camera=cam, camera_id=camera_id,
-                                           options=options)  # fmt: skip
-                else:
-                    if cam is None:
-                        raise InvalidInput("camera", "a point file needs a camera JSON")
-                    bundle = ingest_points(source, camera=cam, mesh_path=mesh_path, options=options)
+                    source = model
+                return engine.create_map(name, kind, source, options=options, mesh_path=mesh_path, camera=cam,
+                                         camera_id=camera_id, replace=replace, client_names=names)  # fmt: skip
             except LidiaError as exc:
                 raise _without_paths(exc, names) from None
-            for key in ("landmarks", "mesh"):
-                entry = bundle.info.get("sources", {}).get(key)
-                if isinstance(entry, dict) and "path" in entry:
-                    entry["path"] = _hide_paths(entry["path"], names)
-            return engine.save_map(name, bundle, replace=replace)
 
     return _timed(engine, "create_map", work)
 
@@ -283,20 +271,13 @@ def _client_name(upload: UploadFile, saved: Path) -> str:
     return name or saved.name
 
 
-def _hide_paths(text: str, names: dict[str, str]) -> str:
-    """``text`` with the server's upload paths replaced by the client's names (longest path first)."""
-    for path in sorted(names, key=len, reverse=True):
-        text = text.replace(path, names[path])
-    return text
-
-
 def _without_paths(exc: LidiaError, names: dict[str, str]) -> LidiaError:
     """The same error with the server's upload paths replaced in its field and message."""
     if isinstance(exc, InvalidInput):
         message = str(exc)[len(exc.field) + 2 :]
-        return InvalidInput(_hide_paths(exc.field, names), _hide_paths(message, names))
+        return InvalidInput(shown_as(exc.field, names), shown_as(message, names))
     try:
-        return type(exc)(_hide_paths(str(exc), names))
+        return type(exc)(shown_as(str(exc), names))
     except TypeError:  # pragma: no cover - every LidiaError takes its message
         return exc
 

@@ -101,11 +101,11 @@ def test_a_map_saved_through_one_replica_is_served_by_the_other(replicas_parts):
             assert str(got[0].replier_id.zid) == zid_b  # answered by b, which never saw the upload
             return json.loads(got[0].ok.payload.to_bytes())
 
-        first = engine_a.save_map("boxes", sweep_bundle(sweep_map(300, seed=1)))
+        first = engine_a.store.save("boxes", sweep_bundle(sweep_map(300, seed=1)))
         assert ask_b()["map_checksum"] == first["map_checksum"]
         # Replaced through a: b's next request reads the new map (its cache key is the map directory's identity,
         # and a replace swaps whole directories, so b never reads half of one).
-        second = engine_a.save_map("boxes", sweep_bundle(sweep_map(300, seed=2)), replace=True)
+        second = engine_a.store.save("boxes", sweep_bundle(sweep_map(300, seed=2)), replace=True)
         assert second["map_checksum"] != first["map_checksum"]
         assert ask_b()["map_checksum"] == second["map_checksum"]
     finally:
