@@ -22,7 +22,7 @@ from lidia_service.auth import token_matches
 from lidia_service.engine import Engine, check_pose_count
 from lidia_service.errors import PROBLEM_JSON, problem_body, problem_class, problem_for, problem_headers
 from lidia_service.rest import POSE_CONVENTIONS, router
-from lidia_service.schemas import POSE_LIMIT, PoseKeyCounter, field_path
+from lidia_service.schemas import POSE_LIMIT, PoseKeyCounter, field_path, invalid_json
 from lidia_service.settings import Settings
 
 log = logging.getLogger("lidia.service")
@@ -249,8 +249,8 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None, z
         if first.get("type") == "json_invalid":  # FastAPI puts the character offset where the field would be
             offset = first.get("loc", ())[-1] if first.get("loc") else 0
             line, column = json_position(await request.body(), int(offset) if str(offset).isdigit() else 0)
-            reason = (first.get("ctx") or {}).get("error", "JSON decode error")
-            loc, detail = "body", f"body: not valid JSON at line {line}, column {column} ({reason})"
+            loc, detail = invalid_json(line, column, (first.get("ctx") or {}).get("error", "JSON decode error"))
+            detail = f"{loc}: {detail}"
         issues = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg", ""))} for e in errors[:20]
                   if e.get("type") != "json_invalid"]  # fmt: skip
         body = problem_body(422, "invalid-input", "Invalid input", detail, request.url.path, field=loc, errors=issues)

@@ -24,6 +24,7 @@ Lights
 from __future__ import annotations
 
 import contextvars
+import re
 from typing import Annotated, Literal
 
 import numpy as np
@@ -371,9 +372,23 @@ def field_path(loc) -> str:
     return path
 
 
+def invalid_json(line: int, column: int, reason: str) -> tuple[str, str]:
+    """A body that is not JSON, as (field, message): the one wording of every transport."""
+    return "body", f"not valid JSON at line {line}, column {column} ({reason})"
+
+
+_AT_LINE = re.compile(r"^(?P<reason>.*?) at line (?P<line>\d+) column (?P<column>\d+)$")
+
+
 def validation_message(exc: ValidationError) -> tuple[str, str]:
-    """The first error of a pydantic ValidationError as (field path, message), for one-line reports."""
+    """The first error of a pydantic ValidationError as (field path, message), for one-line reports; a body that
+    is not JSON (``model_validate_json``) says where it breaks (:func:`invalid_json`)."""
     err = exc.errors()[0]
+    if err.get("type") == "json_invalid" and not err.get("loc"):
+        where = _AT_LINE.match(str((err.get("ctx") or {}).get("error", "")))
+        if where:
+            reason = "nested too deeply" if where["reason"].startswith("recursion limit") else where["reason"]
+            return invalid_json(int(where["line"]), int(where["column"]), reason)
     return field_path(err.get("loc", ())) or "body", err.get("msg", "invalid")
 
 

@@ -29,7 +29,6 @@ from pydantic import ValidationError
 
 from lidia_core import InvalidInput
 from lidia_core.errors import TooLarge
-from lidia_core.jsonio import loads
 from lidia_service import handlers
 from lidia_service.binary import (
     POSE_BATCH_ENCODING,
@@ -180,9 +179,9 @@ class ZenohService:
 
     @staticmethod
     def _json(query, model):
-        raw = query.payload.to_bytes() if query.payload is not None else b"{}"
-        document = loads(raw, "payload") if raw else {}
-        return model.model_validate(document)
+        """The query's JSON body validated in one step (an empty payload is ``{}``)."""
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        return model.model_validate_json(raw or b"{}")
 
     # ------------------------------------------------------------------------------------------------------------
     def _list(self, query):

@@ -95,6 +95,23 @@ def test_rest_broken_json_says_line_and_column_and_puts_no_offset_in_field(servi
     assert f"line {expected[0]}, column {expected[1]}" in body["detail"] and not any(c.isdigit() for c in body["field"])
 
 
+def test_zenoh_broken_json_is_reported_as_over_rest(service):
+    # One formatter: the same field and the same place in the text, whichever parser found it.
+    http, session = service
+    text = '{\n  "poses": [\n    {"T_cw": [1,, 2]}\n  ]\n}'
+    try:
+        json.loads(text)
+    except json.JSONDecodeError as exc:
+        expected = f"line {exc.lineno}, column {exc.colno}"
+    rest = assert_problem(http.post("/v1/maps/demo/quality", content=text.encode(),
+                                    headers={"content-type": "application/json"}), 422, "invalid-input")  # fmt: skip
+    for key in ("quality", "best-view", "plan"):
+        (reply,) = list(session.get(f"lidia/v1/maps/demo/{key}", payload=text.encode(), timeout=30))
+        zen = json.loads(reply.err.payload.to_bytes())
+        assert zen["status"] == 422 and zen["field"] == rest["field"] == "body"
+        assert zen["detail"].startswith("body: not valid JSON at ") and expected in zen["detail"], zen["detail"]
+
+
 def test_zenoh_answers_one_maps_manifest_like_rest(service):
     http, session = service
     (reply,) = list(session.get("lidia/v1/maps/demo", timeout=30))
