@@ -12,6 +12,7 @@ Frames and units
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -129,24 +130,34 @@ class Camera:
 # ----------------------------------------------------------------------------------------------------------------
 # Rotations and poses
 # ----------------------------------------------------------------------------------------------------------------
-def _check_quaternion_norm(q: np.ndarray, field: str) -> np.ndarray:
+def unit_quaternions(q: np.ndarray, field: str = "quaternion", row_field: Callable[[int], str] | None = None):
+    """The one rule for quaternions, wherever they come from: a norm within ``QUATERNION_NORM_TOLERANCE`` of 1 is
+    normalised, any other refused (InvalidInput naming ``field``, or ``row_field(i)`` of the first bad row i).
+
+    q       : (..., 4) float64
+    returns : (..., 4) float64, unit
+    """
     norms = np.linalg.norm(q, axis=-1, keepdims=True)
-    if np.any(np.abs(norms - 1.0) > QUATERNION_NORM_TOLERANCE):
-        worst = float(np.max(np.abs(norms - 1.0)))
-        raise InvalidInput(field, f"quaternion norm off 1 by {worst:.3g} (tolerance {QUATERNION_NORM_TOLERANCE})")
+    off = np.abs(norms[..., 0] - 1.0).reshape(-1)
+    bad = np.flatnonzero(off > QUATERNION_NORM_TOLERANCE)
+    if bad.size:
+        where = row_field(int(bad[0])) if row_field is not None else field
+        raise InvalidInput(where, f"quaternion norm {float(norms.reshape(-1)[bad[0]]):.6g} is off 1 by more than "
+                                  f"{QUATERNION_NORM_TOLERANCE}")  # fmt: skip
     return q / norms
 
 
-def quat_wxyz_to_matrix(q_wxyz) -> np.ndarray:
+def quat_wxyz_to_matrix(q_wxyz, row_field: Callable[[int], str] | None = None) -> np.ndarray:
     """Rotation matrices from unit quaternions ordered (w, x, y, z) (SciPy's ``Rotation``).
 
-    q_wxyz  : (..., 4) float64; norms within 1e-3 of 1 are normalised, others refused
-    returns : (..., 3, 3) float64
+    q_wxyz    : (..., 4) float64; norms within 1e-3 of 1 are normalised, others refused (:func:`unit_quaternions`)
+    row_field : names the row of a refused quaternion in the error
+    returns   : (..., 3, 3) float64
     """
     q = np.asarray(q_wxyz, dtype=np.float64)
     if q.shape[-1:] != (4,) or not np.all(np.isfinite(q)):
         raise InvalidInput("quaternion", f"expected finite (..., 4), got shape {q.shape}")
-    q = _check_quaternion_norm(q, "quaternion")
+    q = unit_quaternions(q, "quaternion", row_field)
     flat = q.reshape(-1, 4)
     if flat.shape[0] == 0:
         return np.zeros(q.shape[:-1] + (3, 3))
@@ -189,12 +200,24 @@ def invert_pose(T) -> np.ndarray:
     return pose_matrix(R_inv, -np.einsum("...ij,...j->...i", R_inv, T[..., :3, 3]))
 
 
-def validate_poses_T_cw(T_cw, field: str = "poses") -> np.ndarray:
-    """Check a batch of world-to-camera transforms and return it as ``(B, 4, 4) float64``.
+#: How far a pose's rotation block may be from orthonormal with determinant +1 (``|R·Rᵀ − I|``, ``|det R − 1|``).
+RIGIDITY_TOLERANCE = 1e-6
+
+_POSE_DEFECTS = {
+    1: "last row of a pose must be [0, 0, 0, 1]",
+    2: "rotation block is not orthonormal with determinant +1",
+    3: "contains NaN or infinite values",
+}
+
+
+def validate_poses_T_cw(T_cw, field: str = "poses", row_field: Callable[[int], str] | None = None) -> np.ndarray:
+    """Check a batch of world-to-camera transforms and return it as ``(B, 4, 4) float64``: the one rule for the
+    rigidity of poses, wherever they come from.
 
     Accepts ``(4, 4)`` or ``(B, 4, 4)``. The rotation block must be orthonormal with determinant +1 (within
-    1e-6) and the last row ``[0, 0, 0, 1]``. The result is C-contiguous and writable (a copy where the input
-    is not).
+    ``RIGIDITY_TOLERANCE``) and the last row ``[0, 0, 0, 1]``. The result is C-contiguous and writable (a copy
+    where the input is not). A defect names ``field`` (``field[i]`` for a rotation), or ``row_field(i)`` of the
+    first bad pose i when given.
     """
     try:
         T = np.asarray(T_cw, dtype=np.float64)
@@ -210,13 +233,10 @@ def validate_poses_T_cw(T_cw, field: str = "poses") -> np.ndarray:
         return T
     from lidia_core.kernels import first_bad_pose  # numba: loaded when a pose is first checked
 
-    bad, defect = first_bad_pose(T, 1e-6)
-    if defect == 3:
-        raise InvalidInput(field, "contains NaN or infinite values")
-    if defect == 1:
-        raise InvalidInput(field, "last row of a pose must be [0, 0, 0, 1]")
-    if defect == 2:
-        raise InvalidInput(f"{field}[{bad}]", "rotation block is not orthonormal with determinant +1")
+    bad, defect = first_bad_pose(T, RIGIDITY_TOLERANCE)
+    if defect:
+        where = row_field(int(bad)) if row_field is not None else (f"{field}[{bad}]" if defect == 2 else field)
+        raise InvalidInput(where, _POSE_DEFECTS[defect])
     return T
 
 

@@ -32,11 +32,11 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationEr
 
 from lidia_core import InvalidInput, Spotlight, Sun
 from lidia_core.geometry import (
-    QUATERNION_NORM_TOLERANCE,
     invert_pose,
     matrix_to_quat_wxyz,
     pose_matrix,
     quat_wxyz_to_matrix,
+    validate_poses_T_cw,
 )
 
 #: Coordinates beyond this many metres are refused (they overflow norms long before they mean anything).
@@ -256,17 +256,6 @@ class QualityResponse(BaseModel):
 POSE_LAYOUTS = {"T_cw": 16, "q_cw_t_cw": 7, "ros": 7}
 
 
-def _unit_quaternions(q: np.ndarray, field: str, index: np.ndarray) -> np.ndarray:
-    norms = np.linalg.norm(q, axis=1)
-    bad = np.flatnonzero(np.abs(norms - 1.0) > QUATERNION_NORM_TOLERANCE)
-    if bad.size:
-        raise InvalidInput(
-            f"poses[{index[bad[0]]}].{field}",
-            f"quaternion norm {norms[bad[0]]:.6g} is off 1 by more than {QUATERNION_NORM_TOLERANCE}",
-        )
-    return q / norms[:, None]
-
-
 def T_cw_from_layout(layout: str, values: np.ndarray, camera_frame: CameraFrame = "optical", index=None) -> np.ndarray:
     """World-to-camera (optical) matrices from rows of numbers; ``(B, k) float64`` → ``(B, 4, 4) float64``.
 
@@ -282,24 +271,15 @@ def T_cw_from_layout(layout: str, values: np.ndarray, camera_frame: CameraFrame 
     if np.any(np.abs(values) > MAX_COORDINATE):
         bad = int(np.flatnonzero(np.any(np.abs(values) > MAX_COORDINATE, axis=1))[0])
         raise InvalidInput(f"poses[{index[bad]}]", f"a number beyond ±{MAX_COORDINATE:g}")
+    # The core's rules for rigid matrices and unit quaternions, naming the request's pose.
     if layout == "T_cw":
-        T = values.reshape(-1, 4, 4).copy()
-        R = T[:, :3, :3]
-        bad_row = np.any(T[:, 3] != np.array([0.0, 0.0, 0.0, 1.0]), axis=1)
-        err = np.abs(np.einsum("bij,bkj->bik", R, R) - np.eye(3)).max(axis=(1, 2)) if len(T) else np.zeros(0)
-        bad_rot = (err > 1e-6) | (np.linalg.det(R) < 0) if len(T) else np.zeros(0, bool)
-        for mask, message in (
-            (bad_row, "the last row must be [0, 0, 0, 1]"),
-            (bad_rot, "the rotation block is not a rotation"),
-        ):
-            if np.any(mask):
-                raise InvalidInput(f"poses[{index[np.flatnonzero(mask)[0]]}].T_cw", message)
+        T = validate_poses_T_cw(values.reshape(-1, 4, 4).copy(), row_field=lambda i: f"poses[{index[i]}].T_cw")
     elif layout == "q_cw_t_cw":
-        q = _unit_quaternions(values[:, :4], "q_cw", index)
-        T = pose_matrix(quat_wxyz_to_matrix(q), values[:, 4:])
+        R = quat_wxyz_to_matrix(values[:, :4], row_field=lambda i: f"poses[{index[i]}].q_cw")
+        T = pose_matrix(R, values[:, 4:])
     else:
-        q = _unit_quaternions(values[:, [6, 3, 4, 5]], "orientation", index)
-        T = invert_pose(pose_matrix(quat_wxyz_to_matrix(q), values[:, :3]))
+        R = quat_wxyz_to_matrix(values[:, [6, 3, 4, 5]], row_field=lambda i: f"poses[{index[i]}].orientation")
+        T = invert_pose(pose_matrix(R, values[:, :3]))
     if camera_frame == "body":
         # The pose given is the body's: T_cw(optical) = T_optical_body · T_body_world.
         T = pose_matrix(R_BODY_FROM_OPTICAL.T, np.zeros(3)) @ T

@@ -147,3 +147,38 @@ def test_lights_convert_and_bad_lights_are_refused():
 def test_request_model_is_strict_about_unknown_keys():
     with pytest.raises(ValidationError):
         QualityRequest.model_validate({"poses": [], "metrik": "trace"})
+
+
+def test_the_wire_and_the_core_apply_one_rigidity_rule_and_one_quaternion_rule():
+    from lidia_core.geometry import QUATERNION_NORM_TOLERANCE, RIGIDITY_TOLERANCE, quat_wxyz_to_matrix
+    from lidia_core.geometry import validate_poses_T_cw as core_check
+
+    def message(exc) -> str:
+        return str(exc.value).split(": ", 1)[1]
+
+    for stretch, refused in ((1 + 0.2 * RIGIDITY_TOLERANCE, False), (1 + 3 * RIGIDITY_TOLERANCE, True)):
+        T = np.eye(4)
+        T[:3, :3] *= stretch  # |R·Rᵀ − I| ≈ 2 (s − 1), |det R − 1| ≈ 3 (s − 1): inside, then outside the tolerance
+        T[0, 3] = 2.0
+        wire = {"poses": [{"T_cw": np.eye(4).tolist()}, {"T_cw": T.tolist()}]}
+        poses = parse_model(QualityRequest, wire, "t").poses
+        if not refused:
+            core_check(T)
+            np.testing.assert_array_equal(poses_to_T_cw(poses)[1], T)
+            continue
+        with pytest.raises(InvalidInput) as core:
+            core_check(T[None])
+        with pytest.raises(InvalidInput) as over_wire:
+            poses_to_T_cw(poses)
+        assert over_wire.value.field == "poses[1].T_cw" and message(over_wire) == message(core)
+    for norm, refused in ((1 + 0.5 * QUATERNION_NORM_TOLERANCE, False), (1 + 2 * QUATERNION_NORM_TOLERANCE, True)):
+        q = [norm, 0.0, 0.0, 0.0]
+        poses = parse_model(QualityRequest, {"poses": [{"q_cw": q, "t_cw": [0.0, 0.0, 1.0]}]}, "t").poses
+        if not refused:
+            np.testing.assert_allclose(poses_to_T_cw(poses)[0, :3, :3], quat_wxyz_to_matrix(q), atol=0)
+            continue
+        with pytest.raises(InvalidInput) as core:
+            quat_wxyz_to_matrix(q)
+        with pytest.raises(InvalidInput) as over_wire:
+            poses_to_T_cw(poses)
+        assert over_wire.value.field == "poses[0].q_cw" and message(over_wire) == message(core)
