@@ -81,10 +81,11 @@ def ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, mas
 
 def kept_nbytes(landmarks: LandmarkMap) -> int:
     """Memory that scoring may keep with a map beyond :attr:`LandmarkMap.nbytes`: the fast visibility mode's
-    landmark tree (up to 12 bytes a landmark, on maps it applies to) and the ordered masks and union of the last
-    ``_LIGHT_SETS_KEPT`` light sets (3 bytes a landmark each, for sets of one light)."""
+    landmark tree (up to 12 bytes a landmark, on maps it applies to); the ordered masks and union of the last
+    ``_LIGHT_SETS_KEPT`` light sets (3 bytes a landmark each, for sets of one light) and their lit, irradiance and
+    detectability tables (34 bytes a landmark each); two ordered copies of the normals (24 bytes a landmark each)."""
     tree = 12 * len(landmarks) if len(landmarks) >= culling.FAST_MIN_LANDMARKS else 0
-    return tree + 3 * _LIGHT_SETS_KEPT * len(landmarks)
+    return tree + (3 + 34) * _LIGHT_SETS_KEPT * len(landmarks) + 2 * 24 * len(landmarks)
 
 
 def _union(masks, n: int) -> np.ndarray:

@@ -29,6 +29,7 @@ reference the tests hold this path to.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -506,11 +507,8 @@ def _score_job(
     order = None if ordered is landmarks else landmarks.spatial_order
     world_masks, lit_both_sides = ordered_world_masks(landmarks, scene, world_lights, light_masks)
     applied = lighting if normals is not None else "paper"
-    if applied == "paper":  # both sides read the union (kept with the map for the last light sets)
-        lit_world = lit_both_sides
-    else:
-        lit_world = world_lit_sides(world_lights, world_masks, ordered.points, normals, applied).ravel()
-    table = world_irradiance_table(world_lights, world_masks, ordered.points, normals) if normals is not None else None
+    lit_world, table, world_detect = _world_tables(ordered, world_lights, world_masks, lit_both_sides, normals,
+                                                   graded, applied, bool(mounted), kept=light_masks is not None)  # fmt: skip
     points32, shadow_len, frame, eps32 = scene_constants(ordered, scene)
     job = _Job(
         points=ordered.points,
@@ -527,9 +525,8 @@ def _score_job(
         include_ids=include_landmark_ids,
         normals=normals,
         graded=graded if normals is not None else None,
-        world_irradiance=table.ravel() if table is not None else None,
-        # d(E) of the world lights alone; with camera-mounted lights E is only known per pair
-        world_detectability=detectability(table, graded).ravel() if table is not None and not mounted else _EMPTY,
+        world_irradiance=table,
+        world_detectability=world_detect,
         sq_norms=ordered.sq_norms,
         inv_sigma2=_inv_square(landmarks.sigma),
         intrinsics=camera.intrinsics,
@@ -553,12 +550,67 @@ def _ordered_normals(
     landmarks: LandmarkMap, scene: Scene | None, normals: np.ndarray | None, graded: GradedParams | None
 ) -> tuple[np.ndarray | None, GradedParams | None]:
     """The graded model's inputs checked (:func:`~lidia_core.photometry.graded_inputs`), the normals permuted into
-    the map's spatial order, in which the work runs."""
+    the map's spatial order, in which the work runs. Read-only normals (a stored map's) are checked and permuted
+    once and kept with the map, keyed by the very array: O(L) work a caller scoring one pose at a time would pay
+    on every call."""
+    frozen_input = isinstance(normals, np.ndarray) and not normals.flags.writeable and scene is not None
+    if frozen_input:
+        kept = landmarks.cached("ordered normals", dict)
+        hit = kept.get(id(normals))
+        if hit is not None and hit[0] is normals:
+            return hit[1], graded or GradedParams()
+    given = normals
     normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
     ordered = landmarks.spatially_ordered
     if normals is not None and ordered is not landmarks:
         normals = normals[landmarks.spatial_order]
+    if frozen_input:
+        with _TABLES_LOCK:
+            while len(kept) >= 2:
+                kept.pop(next(iter(kept)))
+            kept[id(given)] = (given, normals)  # the given array kept alive with its key
     return normals, graded
+
+
+#: Light sets whose tables (:func:`_world_tables`) a map keeps.
+_TABLES_KEPT = 4
+_TABLES_LOCK = threading.Lock()
+
+
+def _world_tables(ordered: LandmarkMap, lights, masks, union, normals, graded, lighting: str, mounted: bool,
+                  kept: bool):  # fmt: skip
+    """What the world-fixed lights give each landmark, whatever the pose, over the spatially ordered map:
+
+    lit_world  : (2L,) bool, ⋃ P_illum per landmark and side (:func:`lidia_core.lights.world_lit_sides`)
+    irradiance : (2L,) float64 per landmark and side, or None without normals
+    detect     : (2L,) float64, d(E) of that irradiance when no camera-mounted light adds to it, else empty
+
+    O(L) work per light set; with ``kept`` (the masks come from a cache, the same arrays each call) the tables are
+    kept with the map for the last few light sets, keyed by those arrays, the normals, the rule and the curves.
+    """
+    key = (tuple(id(m) for m in masks), id(normals), lighting, graded, mounted)
+    store = ordered.cached("world tables", dict) if kept else None
+    if store is not None:
+        with _TABLES_LOCK:
+            hit = store.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], (*masks, normals))):
+            return hit[1]
+    if lighting == "paper":  # both sides read the union (kept with the map for the last light sets)
+        lit_world = union
+    else:
+        lit_world = world_lit_sides(lights, masks, ordered.points, normals, lighting).ravel()
+    irradiance = detect = None
+    if normals is not None:
+        irradiance = world_irradiance_table(lights, masks, ordered.points, normals).ravel()
+        # d(E) of the world lights alone; with camera-mounted lights E is only known per pair
+        detect = detectability(irradiance, graded) if not mounted else _EMPTY
+    tables = (lit_world, irradiance, detect if detect is not None else _EMPTY)
+    if store is not None:
+        with _TABLES_LOCK:
+            while len(store) >= _TABLES_KEPT:
+                store.pop(next(iter(store)))
+            store[key] = ((*masks, normals), tables)  # the arrays of the key kept alive with it
+    return tables
 
 
 def score_from_position(

@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from lidia_core.errors import BuiltinMap, InvalidInput, MapCorrupt, MapExists, MapNotFound
-from lidia_core.geometry import Camera
+from lidia_core.geometry import Camera, frozen
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.raycast import Scene
 
@@ -90,6 +90,11 @@ class StoredMap:
     scene: Scene | None
     normals: np.ndarray | None
     manifest: dict
+
+    def __post_init__(self) -> None:
+        # Read-only, so that scoring may keep what it derives from them with the map (keyed by the array).
+        if self.normals is not None and self.normals.flags.writeable:
+            object.__setattr__(self, "normals", frozen(np.asarray(self.normals, dtype=np.float64)))
 
     @property
     def checksum(self) -> str:

@@ -447,3 +447,43 @@ def test_prepare_map_leaves_score_nothing_to_derive(box_world, monkeypatch):
     monkeypatch.setattr(Scene, "normalized", derived_again)
     result = score(fresh, fresh_scene, camera, T, [Spotlight.from_degrees((0, 0, 0), (0, 0, 1), 30.0, frame="camera")])
     assert np.all(result.n_geo > 0)
+
+
+def test_a_cached_light_set_and_read_only_normals_are_derived_once_per_map(monkeypatch):
+    # A planner scores one pose at a time: what depends only on the map and its lights (the normals checked and
+    # ordered, the lit, irradiance and detectability tables) is computed on the first call and kept with the map.
+    from lidia_core import photometry, quality
+    from lidia_core.demo import demo_map, demo_ring
+    from lidia_core.lights import illumination_mask
+
+    demo = demo_map()
+    landmarks = LandmarkMap(demo.landmarks.points.copy(), demo.landmarks.ids.copy())
+    sun = Sun((-0.6, 0.5, -0.4))
+    mask = illumination_mask(landmarks, demo.scene, sun)
+    normals = demo.normals.copy()
+    normals.setflags(write=False)
+    calls = {"normals": 0, "tables": 0}
+    real_unit, real_sides = photometry.unit_normals, quality.world_lit_sides
+
+    def unit(*args):
+        calls["normals"] += 1
+        return real_unit(*args)
+
+    def sides(*args):
+        calls["tables"] += 1
+        return real_sides(*args)
+
+    monkeypatch.setattr(photometry, "unit_normals", unit)
+    monkeypatch.setattr(quality, "world_lit_sides", sides)
+    T = demo_ring(5)
+    first = [score(landmarks, demo.scene, demo.camera, T[i], [sun], light_masks=lambda light: mask, normals=normals)
+             for i in range(5)]  # fmt: skip
+    assert calls == {"normals": 1, "tables": 1}
+    whole = score(landmarks, demo.scene, demo.camera, T, [sun], normals=demo.normals.copy())  # writable: no cache
+    assert calls == {"normals": 2, "tables": 2}
+    for i, r in enumerate(first):
+        for key in ("lidia", "fif", "graded"):
+            np.testing.assert_allclose(getattr(r, key)[0], getattr(whole, key)[i], rtol=1e-12, err_msg=key)
+    # Another mask array for the same light is another key: recomputed, not served stale.
+    score(landmarks, demo.scene, demo.camera, T[0], [sun], light_masks=lambda light: ~mask, normals=normals)
+    assert calls["tables"] == 3
