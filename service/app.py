@@ -137,6 +137,22 @@ class BodyLimit:
             POSE_LIMIT.reset(pose_limit)
 
 
+#: A quality request whose declared body is smaller than this holds a few dozen poses at most: its work is one
+#: chunk between two of the engine's checks, so watching for its client would cost more (a task group, about a
+#: third of a millisecond) than it could save. Best-view and plan requests are always watched.
+WATCH_MIN_BYTES = 16 << 10
+
+
+def _short_quality(scope) -> bool:
+    """Whether a POST is a quality request with a declared body under ``WATCH_MIN_BYTES``."""
+    if not scope["path"].rstrip("/").endswith("/quality"):
+        return False
+    for name, value in scope.get("headers") or ():
+        if name == b"content-length":
+            return value.isdigit() and int(value) < WATCH_MIN_BYTES
+    return False
+
+
 class ClientWatch:
     """ASGI middleware: once a POST's body is read, watch for the client going away.
 
@@ -148,7 +164,7 @@ class ClientWatch:
         self.app = app
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http" or scope["method"] != "POST":
+        if scope["type"] != "http" or scope["method"] != "POST" or _short_quality(scope):
             return await self.app(scope, receive, send)
         gone = threading.Event()
         gone_async = anyio.Event()
