@@ -1077,7 +1077,7 @@ def view_cmd(
 def eval_cmd(
     scene: Annotated[str, typer.Option("--scene", help="'demo' or a mesh file (PLY, OBJ, STL, GLB, OFF).")] = "demo",
     scale: Annotated[float, typer.Option("--scale", help="Multiply the mesh by this (model units → metres).")] = 1.0,
-    quick: Annotated[bool, typer.Option("--quick", metavar="", help="A small run (under two minutes on two cores).")] = False,
+    quick: Annotated[bool, typer.Option("--quick", metavar="", help="A smoke run of every stage (about 20 s on two cores).")] = False,
     out: Annotated[Path, typer.Option("--out", help="Output folder: results.json, table.md, PNGs, the map.")] = Path(
         "eval-out"
     ),

@@ -41,9 +41,8 @@ def test_readme_wire_example_is_one_pose_in_three_forms():
 #   <!-- readme-test: serve -->        each line starts a server: it must print "serving" and answer /healthz, or,
 #                                      when its comment says "exits N", exit N with one line on stderr;
 #   <!-- readme-test: with-server -->  the block runs against `lidia serve --demo --zenoh-config examples/zenoh.json5`;
-#   <!-- readme-test: slow: why -->    runs only with LIDIA_README_SLOW=1 (minutes of work);
 #   <!-- readme-test: skip: why -->    not run (the set-up itself, data not shipped), the reason says why.
-# Ports: 8000, 9000 and 7447 are replaced by free ones (in the commands and in the copied zenoh.json5).
+# Ports: 8000, 9000, 7447, 8080 and 8786 are replaced by free ones (in the commands and in the copied zenoh.json5).
 
 import os  # noqa: E402
 import shutil  # noqa: E402
@@ -78,7 +77,7 @@ def workdir(tmp_path_factory):
     """A copy of the repository root's files the README uses, with free ports in place of the README's."""
     d = tmp_path_factory.mktemp("readme")
     shutil.copytree(ROOT / "examples", d / "examples")
-    ports = {"8000": str(_free_port()), "9000": str(_free_port()), "7447": str(_free_port())}
+    ports = {name: str(_free_port()) for name in ("8000", "9000", "7447", "8080", "8786")}
     cfg = d / "examples" / "zenoh.json5"
     cfg.write_text(cfg.read_text().replace("7447", ports["7447"]))
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
@@ -105,14 +104,14 @@ def _run_block(block: dict, wd: dict, timeout: float = 240) -> subprocess.Comple
     return subprocess.run(argv, cwd=wd["dir"], env=wd["env"], capture_output=True, text=True, timeout=timeout)
 
 
-def _wait_healthy(proc: subprocess.Popen, url: str, seconds: float = 60) -> None:
+def _wait_healthy(proc: subprocess.Popen, url: str, seconds: float = 60, path: str = "/healthz") -> None:
     import httpx
 
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         assert proc.poll() is None, f"the server exited with {proc.returncode}"
         try:
-            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+            if httpx.get(f"{url}{path}", timeout=2).status_code == 200:
                 return
         except httpx.TransportError:
             pass
@@ -134,7 +133,7 @@ def _serve_line(line: str, wd: dict) -> None:
             return
         port = re.search(r"--port (\d+)", command)
         url = f"http://127.0.0.1:{port.group(1) if port else wd['ports']['8000']}"
-        _wait_healthy(proc, url)
+        _wait_healthy(proc, url, path="/" if command.startswith("lidia view") else "/healthz")  # the view's page
     finally:
         if proc.poll() is None:
             proc.terminate()
@@ -146,8 +145,8 @@ BLOCKS = readme_blocks()
 
 def test_readme_has_its_command_blocks_and_every_mark_is_known():
     assert len(BLOCKS) >= 8
-    assert {b["mark"] for b in BLOCKS} <= {None, "serve", "with-server", "slow", "skip"}
-    assert all(b["why"] for b in BLOCKS if b["mark"] in ("slow", "skip"))  # a reason for each block not run
+    assert {b["mark"] for b in BLOCKS} <= {None, "serve", "with-server", "skip"}  # no block is left out for its time
+    assert all(b["why"] for b in BLOCKS if b["mark"] == "skip")  # a reason for each block not run
 
 
 @pytest.fixture(scope="module")
@@ -168,8 +167,6 @@ def demo_server(workdir):
 def test_readme_block_runs_as_written(block, workdir, request):
     if block["mark"] == "skip":
         pytest.skip(f"README says: {block['why']}")
-    if block["mark"] == "slow" and os.environ.get("LIDIA_README_SLOW") != "1":
-        pytest.skip(f"slow ({block['why']}); LIDIA_README_SLOW=1 runs it")
     if block["mark"] == "serve":
         for line in block["body"].splitlines():
             if line.strip() and not line.startswith("#"):

@@ -59,7 +59,7 @@ DEFAULT_SUNS = {
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """What one run measures. ``quick`` shrinks every count so the run takes well under two minutes."""
+    """What one run measures. ``quick`` shrinks every count to a smoke run of every stage (seconds, not minutes)."""
 
     quick: bool = False
     seed: int = 0
@@ -78,9 +78,10 @@ class EvalConfig:
     @classmethod
     def make(cls, quick: bool = False, seed: int = 0) -> EvalConfig:
         if quick:
-            suns = {k: DEFAULT_SUNS[k] for k in ("from +x", "from -y", "from +z", "from -z, low")}
-            return cls(quick=True, seed=seed, suns=suns, n_db_images=16, n_fidelity=4, n_view_positions=2,
-                       n_directions=150)  # fmt: skip
+            # A smoke run of every stage and output (about 15 s on 2 cores): two suns, a few poses per range.
+            suns = {k: DEFAULT_SUNS[k] for k in ("from +x", "from -z, low")}
+            return cls(quick=True, seed=seed, suns=suns, n_db_images=12, n_fidelity=3, n_view_positions=1,
+                       n_directions=100)  # fmt: skip
         return cls(quick=False, seed=seed)
 
 
