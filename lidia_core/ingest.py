@@ -676,12 +676,12 @@ def build_bundle(
 
 
 def _source(path: Path) -> dict:
-    from lidia_core.store import _sha256
+    from lidia_core.store import sha256_of
 
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.is_file())
-        return {"path": str(path), "files": {p.name: _sha256(p) for p in files}}
-    return {"path": str(path), "sha256": _sha256(path)}
+        return {"path": str(path), "files": {p.name: sha256_of(p) for p in files}}
+    return {"path": str(path), "sha256": sha256_of(path)}
 
 
 def ingest_colmap(

@@ -19,17 +19,32 @@ from lidia_core.lights import Light, illumination_mask, ordered_illumination_mas
 from lidia_core.raycast import Scene
 
 #: A function returning the (L,) bool illumination mask of a world-fixed light; the service passes a cached one.
+#: Its masks are in map order, or over ``landmarks.spatially_ordered`` when the provider is marked
+#: :func:`spatial` (the order scoring works in: nothing to permute per light set).
 MaskProvider = Callable[[Light], np.ndarray]
+
+
+def spatial(provider: MaskProvider) -> MaskProvider:
+    """Mark a mask provider whose masks are over ``landmarks.spatially_ordered``
+    (:func:`lidia_core.lights.ordered_illumination_mask`), not in map order."""
+    provider.spatial = True
+    return provider
+
+
+def is_spatial(provider: MaskProvider | None) -> bool:
+    return bool(getattr(provider, "spatial", False))
 
 def world_masks(
     landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None, ordered: bool = False
 ) -> tuple:
-    """P_illum of each world-fixed light as an ``(L,) bool`` mask; ``masks`` supplies cached ones (in map order).
+    """P_illum of each world-fixed light as an ``(L,) bool`` mask; ``masks`` supplies cached ones (in map order,
+    or spatially ordered for a :func:`spatial` provider).
 
     ordered : give the masks over ``landmarks.spatially_ordered`` instead of in map order
     """
     out = []
-    permute = ordered and landmarks.spatially_ordered is not landmarks
+    reordered = landmarks.spatially_ordered is not landmarks
+    given_ordered = is_spatial(masks)
     for light in lights:
         if light.frame == "world":
             if masks is None:
@@ -42,7 +57,14 @@ def world_masks(
                 raise InvalidInput("light_masks", f"a mask must be a numpy bool array, got {kind}")
             if mask.shape != (len(landmarks),):
                 raise InvalidInput("light_masks", f"mask of shape {mask.shape} for a map of {len(landmarks)} landmarks")
-            out.append(mask[landmarks.spatial_order] if permute else mask)
+            if not reordered or ordered == given_ordered:
+                out.append(mask)
+            elif ordered:  # map order → spatial order
+                out.append(mask[landmarks.spatial_order])
+            else:  # spatial order → map order
+                in_map = np.empty_like(mask)
+                in_map[landmarks.spatial_order] = mask
+                out.append(in_map)
     return tuple(out)
 
 
@@ -55,9 +77,10 @@ def ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, mas
     """The world lights' masks over ``landmarks.spatially_ordered``, ``(L,) bool`` each, and their union for both
     sides of each surface, ``(2L,) bool`` (:func:`_union`).
 
-    Masks from a provider come in map order and are permuted: O(L) work that a caller scoring one pose at a time
-    (a planner) would pay on every call. The result is kept with the map for the last few light sets, keyed by
-    the lights and the very mask arrays the provider returned (a provider that returns new arrays is recomputed).
+    Masks from a provider in map order are permuted: O(L) work that a caller scoring one pose at a time (a
+    planner) would pay on every call; a :func:`spatial` provider's are used as they are. The result (and the
+    union) is kept with the map for the last few light sets, keyed by the lights and the very mask arrays the
+    provider returned (a provider that returns new arrays is recomputed).
     """
     if masks is None or not lights:
         ordered_masks = world_masks(landmarks, scene, lights, masks, ordered=True)
@@ -70,7 +93,9 @@ def ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, mas
     if hit is not None and all(a is b for a, b in zip(hit[0], given)):
         return hit[1], hit[2]
     served = iter(given)
-    ordered_masks = world_masks(landmarks, scene, lights, lambda light: next(served), ordered=True)
+    replay = lambda light: next(served)  # noqa: E731  (the arrays just fetched, in the provider's order)
+    ordered_masks = world_masks(landmarks, scene, lights, spatial(replay) if is_spatial(masks) else replay,
+                                ordered=True)  # fmt: skip
     union = _union(ordered_masks, len(landmarks))
     with _LIGHT_SETS_LOCK:
         while len(kept) >= _LIGHT_SETS_KEPT:

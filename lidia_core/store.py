@@ -147,7 +147,7 @@ def check_files(path: Path, name: str, manifest: dict) -> None:
             raise MapCorrupt(f"map {name!r}: {filename} is {size} bytes, {expected} expected (truncated or padded)")
 
 
-def _sha256(path: Path) -> str:
+def sha256_of(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
@@ -450,7 +450,7 @@ class MapStore:
             counts.update(mesh_vertices=int(bundle.scene.vertices.shape[0]), mesh_faces=int(faces.shape[0]))
         if bundle.normals is not None:
             _write_array(directory, "landmark_normals.npy", np.asarray(bundle.normals, dtype="<f8"))
-        checksums = {f: _sha256(directory / f) for f in _ARRAY_FILES if (directory / f).exists()}
+        checksums = {f: sha256_of(directory / f) for f in _ARRAY_FILES if (directory / f).exists()}
         from lidia_core import __version__
 
         manifest = {
@@ -525,7 +525,7 @@ class MapStore:
         def array(filename: str) -> np.ndarray:
             file = path / filename
             try:
-                if _sha256(file) != manifest["checksums"][filename]:
+                if sha256_of(file) != manifest["checksums"][filename]:
                     raise MapCorrupt(f"map {name!r}: {filename} does not match its checksum")
                 return np.load(file, allow_pickle=False)
             except MapCorrupt:

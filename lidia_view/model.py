@@ -102,7 +102,7 @@ def graded_weights(stored, T_cw, lights, idx: np.ndarray, light_masks=None, grad
 
     T_cw : (4, 4) float64; idx : (K,) int64 map indices; returns (K,) float64 in [0, 1]
     """
-    from lidia_core.lights import illumination_mask
+    from lidia_core.lightmasks import world_masks
 
     params = graded or GradedParams()
     T = np.asarray(T_cw, dtype=np.float64).reshape(1, 4, 4)
@@ -118,7 +118,8 @@ def graded_weights(stored, T_cw, lights, idx: np.ndarray, light_masks=None, grad
     length = shadow_length(stored.landmarks, stored.scene)
     for light in lights:
         if light.frame == "world":
-            mask = (light_masks or (lambda lt: illumination_mask(stored.landmarks, stored.scene, lt)))(light)[idx]
+            (mask,) = world_masks(stored.landmarks, stored.scene, [light], light_masks)  # in map order
+            mask = mask[idx]
             direction, position = light.direction, None if isinstance(light, Sun) else light.position
         else:
             directions, positions = mounted_light_in_world(light, T)

@@ -21,14 +21,14 @@ from pathlib import Path
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
 
-from lidia_core import illumination_cache_key, illumination_mask
+from lidia_core import illumination_cache_key
 from lidia_core.budget import Budget
 from lidia_core.demo import demo_map
 from lidia_core.errors import Cancelled, DeadlineExceeded, InvalidInput, MapExists, MapNotFound, TooLarge
 from lidia_core.geometry import Camera
 from lidia_core.ingest import IngestOptions, ingest_colmap, ingest_points
-from lidia_core.lightmasks import kept_nbytes
-from lidia_core.lights import Light
+from lidia_core.lightmasks import kept_nbytes, spatial
+from lidia_core.lights import Light, ordered_illumination_mask
 from lidia_core.quality import ScoreResult
 from lidia_core.store import MapStore, StoredMap, check_name
 from lidia_core.warmup import prepare_map
@@ -271,20 +271,22 @@ class Engine:
         return stored
 
     def light_masks(self, stored: StoredMap) -> Callable[[Light], np.ndarray]:
-        """A mask provider for the core: illumination masks of world-fixed lights, cached per (map, light)."""
+        """A mask provider for the core: illumination masks of world-fixed lights, cached per (map, light), over
+        the map's spatial order (:func:`lidia_core.lightmasks.spatial`), the order scoring works in."""
 
         def provide(light: Light) -> np.ndarray:
             key = "mask:" + illumination_cache_key(stored.landmarks, stored.scene, light)
 
             def build():
-                mask = illumination_mask(stored.landmarks, stored.scene, light)
+                mask = ordered_illumination_mask(stored.landmarks, stored.scene, light)
+                mask.setflags(write=False)
                 return mask, mask.nbytes + 256
 
             mask = self.cache.get_or_create(key, "mask", build)
             self.cache_bytes.set(self.cache.nbytes)
             return mask
 
-        return provide
+        return spatial(provide)
 
     def list_maps(self) -> list[dict]:
         entries = []

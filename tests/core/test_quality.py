@@ -487,3 +487,31 @@ def test_a_cached_light_set_and_read_only_normals_are_derived_once_per_map(monke
     # Another mask array for the same light is another key: recomputed, not served stale.
     score(landmarks, demo.scene, demo.camera, T[0], [sun], light_masks=lambda light: ~mask, normals=normals)
     assert calls["tables"] == 3
+
+
+def test_a_spatially_ordered_mask_provider_scores_as_one_in_map_order():
+    # The service caches masks in the order scoring uses (spatial); a caller's provider may give them in map
+    # order. Both give the same numbers, and both read back in map order as illumination_mask() casts them.
+    from lidia_core.demo import demo_map, demo_ring
+    from lidia_core.lightmasks import spatial, world_masks
+    from lidia_core.lights import illumination_mask, ordered_illumination_mask
+
+    demo = demo_map()
+    suns = [Sun((-0.6, 0.5, -0.4)), Sun((0.3, 0.2, -1.0))]
+    in_map = {s.key: illumination_mask(demo.landmarks, demo.scene, s) for s in suns}
+    in_space = {s.key: ordered_illumination_mask(demo.landmarks, demo.scene, s) for s in suns}
+    assert demo.landmarks.spatially_ordered is not demo.landmarks  # the two orders differ on this map
+    assert any(not np.array_equal(in_map[k], in_space[k]) for k in in_map)
+    by_map = lambda light: in_map[light.key]  # noqa: E731
+    by_space = spatial(lambda light: in_space[light.key])
+    for ordered in (False, True):
+        for a, b in zip(world_masks(demo.landmarks, demo.scene, suns, by_map, ordered),
+                        world_masks(demo.landmarks, demo.scene, suns, by_space, ordered)):  # fmt: skip
+            np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(world_masks(demo.landmarks, demo.scene, suns[:1], by_space)[0], in_map[suns[0].key])
+    T = demo_ring(6)
+    a = score(demo.landmarks, demo.scene, demo.camera, T, suns, light_masks=by_map, normals=demo.normals)
+    b = score(demo.landmarks, demo.scene, demo.camera, T, suns, light_masks=by_space, normals=demo.normals)
+    for key in ("lidia", "fif", "graded", "n_lidia"):
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+    assert 0 < a.n_lidia.sum() < a.n_geo.sum()

@@ -27,13 +27,13 @@ SUN = {"type": "sun", "direction": [-0.6, 0.5, -0.4]}
 def mask_casts(monkeypatch):
     """The illumination masks the engine casts (its cache misses), one entry per light."""
     casts = []
-    real = engine_module.illumination_mask
+    real = engine_module.ordered_illumination_mask
 
     def counted(landmarks, scene, light):
         casts.append(light.key)
         return real(landmarks, scene, light)
 
-    monkeypatch.setattr(engine_module, "illumination_mask", counted)
+    monkeypatch.setattr(engine_module, "ordered_illumination_mask", counted)
     return casts
 
 
