@@ -29,8 +29,8 @@ def chunk_plan(
 ) -> list[tuple[int, int, int, int]]:
     """Chunks ``(pose a, pose b, landmark l0, landmark l1)`` of at most ``chunk_pairs`` pairs each.
 
-    Work of ``k · min_pairs`` pairs or more is cut into at least ``min(k, parts)`` chunks, so that the pipeline
-    (or the pool) has something to overlap even for one pose against a large map; chunks span whole poses when
+    Work of ``k · min_pairs`` pairs or more is cut into at least ``min(k, parts)`` chunks, so that the pool has
+    something to overlap even for one pose against a large map; chunks span whole poses when
     a pose fits. A pose split over several chunks gives each a contiguous range of the spatially ordered map: a
     region of the object. The ranges may differ in how much of them is in view, but each core then walks only
     its region's part of Embree's tree, and that is faster (measured) than balanced, interleaved ranges.

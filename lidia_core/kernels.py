@@ -5,14 +5,17 @@ float32 frame (:meth:`lidia_core.raycast.Scene.normalized`).
 
 Scoring does a few dozen floating-point operations per (pose, landmark) pair around one Embree ray. As NumPy
 array expressions those cost about 40 ns a pair on one core (gathers, temporaries, several passes over memory),
-a third to a half of Embree's own time per ray; fused into one loop they cost a few. Two kernels:
+a third to a half of Embree's own time per ray; fused into one loop they cost a few. These loops are the one
+implementation of the scoring model:
 
 - :func:`fov_pairs` walks a chunk's (pose, landmark) pairs once: the field-of-view test of eq. (20), and for
   each pair inside it the occlusion ray (landmark → camera, the first epsilon skipped) and its indices;
+- :func:`mounted_light_rays`, once per camera-mounted light away from the optical centre: the P_geo pairs that
+  light may still change and their shadow rays (Embree casts them; the free ones are lit);
 - :func:`accumulate` takes Embree's answers and sums, per pose, the FIM (its trace, or the 6 × 6 matrix for
   the other metrics) over P_geo (FIF), over P_LIDIA, and weighted by the graded model, with the counts.
 
-Both release the GIL, so chunks run on every core at once. Each is a literal transcription of the NumPy
+They release the GIL, so chunks run on every core at once. Each is a literal transcription of the NumPy
 expressions it replaces (:func:`lidia_core.fov.fov_mask`, :meth:`lidia_core.raycast.Scene.segment_rays`,
 :func:`lidia_core.information.trace_from_offsets`, :func:`lidia_core.photometry.detectability` and
 :func:`~lidia_core.photometry.view_weight`); ``tests/core/test_kernels.py`` holds them to it. They are compiled

@@ -768,8 +768,7 @@ def score_light_sets(
     rays cast once, and every light set's P_LIDIA, graded weights and sums are evaluated on them (the sets of
     world-fixed lights in one compiled pass, :func:`lidia_core.kernels.accumulate_sets`). Each result equals
     ``score(landmarks, scene, camera, T_cw, light_sets[k], ...)`` bit for bit: the same chunks, the same
-    additions in the same order (sets whose camera-mounted lights take the NumPy path share their rays among
-    themselves, on that path's chunks). ``n_rays`` of each result counts the rays :func:`score` would cast for
+    additions in the same order. ``n_rays`` of each result counts the rays :func:`score` would cast for
     that set; the occlusion rays among them were cast once for all sets.
 
     T_cw       : (B, 4, 4) or (4, 4) float64 world-to-camera poses

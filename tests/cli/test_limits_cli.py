@@ -61,7 +61,7 @@ def test_a_deeply_nested_camera_file_exits_3(tmp_path):
 
 
 def test_lying_and_complex_npy_files_exit_3(tmp_path):
-    from tests.core.test_ingest_limits import lying_npy
+    from tests.helpers.ingest import lying_npy
 
     (tmp_path / "cam.json").write_text(json.dumps(CAMERA))
     lying_npy(tmp_path / "huge.npy")

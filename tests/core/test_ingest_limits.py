@@ -15,16 +15,9 @@ from lidia_core.demo import demo_scene
 from lidia_core.errors import InvalidInput, TooLarge
 from lidia_core.headers import count_lines, mesh_face_bound, npy_header, ply_counts
 from lidia_core.ingest import IngestOptions, ingest_points, read_mesh, read_points
+from tests.helpers.ingest import lying_npy
 
 CAMERA = Camera(500.0, 500.0, 320.0, 240.0, 640, 480)
-
-
-def lying_npy(path, shape=(10**12, 3)):
-    """A 128-byte .npy whose header claims ``shape`` of float64 (8 × 3 × 10¹² bytes), with no data at all."""
-    header = {"descr": "<f8", "fortran_order": False, "shape": shape}
-    with open(path, "wb") as fh:
-        np.lib.format.write_array_header_1_0(fh, header)
-    return path
 
 
 def test_npy_whose_header_claims_a_huge_shape_is_refused_before_loading(tmp_path):

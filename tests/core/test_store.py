@@ -8,18 +8,10 @@ import threading
 import numpy as np
 import pytest
 
-from lidia_core import Camera, InvalidInput, LandmarkMap, MapNotFound
-from lidia_core.demo import demo_scene
+from lidia_core import Camera, InvalidInput, MapNotFound
 from lidia_core.errors import MapCorrupt, MapExists
 from lidia_core.store import MapBundle, MapStore
-
-
-def bundle(n: int = 200, seed: int = 0, with_mesh: bool = True) -> MapBundle:
-    demo = demo_scene(n_landmarks=n, seed=seed)
-    ids = np.arange(n, dtype=np.int64) * 3 + 11
-    landmarks = LandmarkMap(demo.landmarks.points, ids, sigma=0.002)
-    normals = np.tile([0.0, 0.0, 1.0], (n, 1)) if with_mesh else None
-    return MapBundle(landmarks, demo.camera, demo.scene if with_mesh else None, normals, {"sources": {"kind": "test"}})
+from tests.helpers.store import bundle
 
 
 def test_store_round_trip_keeps_everything(tmp_path):

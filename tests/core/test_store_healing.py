@@ -5,7 +5,6 @@ processes, killed with SIGKILL."""
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import time
@@ -14,18 +13,9 @@ from pathlib import Path
 import pytest
 
 from lidia_core.store import MapStore
-from tests.core.test_store import bundle
+from tests.helpers.store import bundle, killed_replace
 
 ROOT = Path(__file__).resolve().parents[2]
-
-REPLACE_AND_DIE = """
-import os, sys
-import lidia_core.store as store
-from tests.core.test_store import bundle
-store.FORCE_RENAME_FALLBACK = True  # as on NFS: no renameat2(RENAME_EXCHANGE)
-store.BETWEEN_RENAMES_HOOK = lambda: os.kill(os.getpid(), 9)
-store.MapStore(sys.argv[1]).save("craft", bundle(seed=1), replace=True)
-"""
 
 LEAVE_LEFTOVERS = """
 import sys, time
@@ -45,17 +35,8 @@ def _python(code: str, *args: str, **kwargs):
                           **kwargs)  # fmt: skip
 
 
-def _killed_replace(root: Path) -> dict:
-    """Store map 'craft' (seed 0), then replace it (seed 1) in a process killed between the two renames."""
-    MapStore(root).save("craft", bundle(seed=0))
-    result = _python(REPLACE_AND_DIE, str(root))
-    assert result.returncode == -signal.SIGKILL, result.stderr
-    assert not (root / "maps" / "craft").exists()  # in neither place: what a reader saw before the journal
-    return json.loads((root / ".journal" / "craft.json").read_text())
-
-
 def test_a_replace_killed_between_its_renames_is_rolled_forward_by_the_next_reader(tmp_path):
-    _killed_replace(tmp_path)
+    killed_replace(tmp_path)
     loaded = MapStore(tmp_path).load("craft")
     assert loaded.checksum == bundle(seed=1).landmarks.checksum  # the new map, complete before the journal
     assert not (tmp_path / ".journal" / "craft.json").exists()
@@ -65,7 +46,7 @@ def test_a_replace_killed_between_its_renames_is_rolled_forward_by_the_next_read
 def test_a_replace_whose_new_map_is_gone_is_rolled_back(tmp_path):
     import shutil
 
-    journal = _killed_replace(tmp_path)
+    journal = killed_replace(tmp_path)
     shutil.rmtree(tmp_path / ".staging" / journal["staging"])
     store = MapStore(tmp_path)
     assert store.manifest("craft")["map_checksum"] == bundle(seed=0).landmarks.checksum  # the old map is back
@@ -73,7 +54,7 @@ def test_a_replace_whose_new_map_is_gone_is_rolled_back(tmp_path):
 
 
 def test_heal_at_start_replays_the_journal(tmp_path):
-    _killed_replace(tmp_path)
+    killed_replace(tmp_path)
     done = MapStore(tmp_path).heal()
     assert done["journals"] == 1
     assert [e.name for e in MapStore(tmp_path).list()] == ["craft"]

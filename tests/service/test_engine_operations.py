@@ -17,8 +17,8 @@ from lidia_service.binary import POSE_BATCH_ENCODING, encode_pose_batch
 from lidia_service.engine import Engine
 from lidia_service.schemas import Options, PlanRequest, QualityRequest
 from lidia_service.settings import Settings
+from tests.helpers.http import metric_value
 from tests.service.conftest import zget
-from tests.service.test_limits import metric_value
 
 SUN = {"type": "sun", "direction": [-0.6, 0.5, -0.4]}
 

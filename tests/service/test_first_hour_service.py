@@ -9,8 +9,8 @@ import httpx
 import pytest
 
 from lidia_service.settings import Settings
+from tests.helpers.http import assert_problem
 from tests.service.conftest import free_port, running, write_zenoh_config, zenoh_peer_config
-from tests.service.test_rest_api import assert_problem
 
 POSE = {"position": {"x": 14, "y": 0, "z": 4}, "orientation": {"x": -0.5, "y": -0.5, "z": 0.5, "w": 0.5}}
 SUN = {"type": "sun", "direction": [-1, 0, 0]}

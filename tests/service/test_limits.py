@@ -14,8 +14,8 @@ import pytest
 
 from lidia_service.binary import POSE_BATCH_ENCODING
 from lidia_service.settings import Settings
+from tests.helpers.http import assert_problem, metric_value
 from tests.service.conftest import free_port, running, write_zenoh_config, zenoh_peer_config, zget
-from tests.service.test_rest_api import assert_problem
 
 POSE = {"position": {"x": 14.0, "y": 0.0, "z": 4.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
 #: A plan that takes many seconds on the demo map (about 2.5 ms an iteration here), within the work limit.
@@ -55,15 +55,6 @@ def zs(limited):
         time.sleep(0.05)
     yield session
     session.close()
-
-
-def metric_value(http: httpx.Client, name: str, **labels) -> float:
-    text = http.get("/metrics").text
-    total = 0.0
-    for line in text.splitlines():
-        if line.startswith(name + "{") and all(f'{k}="{v}"' in line for k, v in labels.items()):
-            total += float(line.rsplit(" ", 1)[1])
-    return total
 
 
 def raw_post(port: int, path: str, body: bytes, headers: dict | None = None, send_body: bool = True) -> socket.socket:
@@ -268,7 +259,7 @@ def _npy(array) -> bytes:
 
 
 def test_upload_errors_and_manifests_name_the_clients_file_never_a_server_path(http, limited):
-    from tests.core.test_ingest_limits import lying_npy
+    from tests.helpers.ingest import lying_npy
 
     path = lying_npy(limited.settings.store.parent / "lie.npy")
     r = http.post(
@@ -313,7 +304,7 @@ def test_scoring_in_chunks_of_poses_equals_the_core_and_its_work_is_bounded(http
     import lidia_service.engine as engine_module
     from lidia_core import score
     from lidia_core.demo import demo_scene
-    from tests.service.test_rest_api import ring_request
+    from tests.helpers.http import ring_request
 
     request, T = ring_request(40)
     monkeypatch.setattr(engine_module, "SCORE_CHUNK_PAIRS", 3000 * 7)  # 7 poses a chunk on the demo map
@@ -363,10 +354,10 @@ def test_the_pose_key_counter_counts_each_pose_once_however_the_body_is_split():
 
 
 def test_an_ingest_past_its_deadline_is_504_and_stores_nothing(tmp_path):
-    from tests.service.test_rest_api import _upload_files
+    from tests.helpers.http import upload_files
 
     settings = Settings(store=tmp_path / "store", zenoh=False, instance="ing", ingest_timeout_s=1e-6)
-    demo, files = _upload_files(tmp_path)
+    demo, files = upload_files(tmp_path)
     with running(settings) as srv, httpx.Client(base_url=srv.url, timeout=30) as client:
         r = client.post("/v1/maps", data={"name": "late", "camera": json.dumps(demo.camera.to_dict())}, files=files)
         assert_problem(r, 504, "deadline-exceeded")
@@ -377,10 +368,9 @@ def test_an_ingest_past_its_deadline_is_504_and_stores_nothing(tmp_path):
 def test_a_running_service_recovers_a_map_another_replica_left_between_renames(tmp_path):
     from lidia_core.store import MapStore
     from lidia_service.engine import Engine
-    from tests.core.test_store import bundle
-    from tests.core.test_store_healing import _killed_replace
+    from tests.helpers.store import bundle, killed_replace
 
     MapStore(tmp_path).save("seed", bundle(seed=2))
     engine = Engine(Settings(store=tmp_path, zenoh=False, instance="replica"))  # started before the crash
-    _killed_replace(tmp_path)  # another process on the same store dies mid-replace
+    killed_replace(tmp_path)  # another process on the same store dies mid-replace
     assert engine.get_map("craft").checksum == bundle(seed=1).landmarks.checksum

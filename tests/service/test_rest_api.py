@@ -13,24 +13,9 @@ import pytest
 from lidia_core import Sun, best_view, look_at_T_cw, score
 from lidia_core.demo import demo_map, demo_scene
 from lidia_service.schemas import T_cw_to_wire
+from tests.helpers.http import SUN, assert_problem, ring_request, upload_files
 from tests.scenes import EXAMPLES
 from tests.service.conftest import running
-
-SUN = {"type": "sun", "direction": [-1.0, 0.3, -0.2]}
-
-
-def ring_request(n: int = 6, **extra) -> tuple[dict, np.ndarray]:
-    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    T = look_at_T_cw(np.stack([13 * np.cos(angles), 13 * np.sin(angles), np.full(n, 3.0)], axis=1), [0.0, 0.0, 0.0])
-    return {"poses": [{"T_cw": t.tolist()} for t in T], "lights": [SUN], **extra}, T
-
-
-def assert_problem(response: httpx.Response, status: int, code: str) -> dict:
-    assert response.status_code == status, response.text
-    assert response.headers["content-type"].startswith("application/problem+json")
-    body = response.json()
-    assert body["type"] == f"urn:lidia:problem:{code}" and body["status"] == status and body["title"] and body["detail"]
-    return body
 
 
 def test_rest_health_ready_and_list(http):
@@ -107,16 +92,8 @@ def test_rest_limits_answer_413_problems(http, server):
     assert http.get("/healthz").status_code == 200
 
 
-def _upload_files(tmp_path):
-    demo = demo_scene(n_landmarks=600, seed=11)
-    buf = io.BytesIO()
-    np.save(buf, demo.landmarks.points)
-    mesh = demo.mesh.export(file_type="ply")
-    return demo, {"landmarks": ("any/../name.npy", buf.getvalue()), "mesh": ("craft.ply", mesh)}
-
-
 def test_rest_upload_score_conflict_replace_delete(http, tmp_path):
-    demo, files = _upload_files(tmp_path)
+    demo, files = upload_files(tmp_path)
     form = {"name": "craft", "camera": json.dumps(demo.camera.to_dict())}
     r = http.post("/v1/maps", data=form, files=files)
     assert r.status_code == 201, r.text
@@ -172,7 +149,7 @@ def test_rest_zipped_colmap_upload_ignores_member_paths(http, server):
 
 def test_rest_writes_need_the_token_when_one_is_set(service_settings, tmp_path):
     settings = service_settings.model_copy(update={"api_token": "s3cret", "zenoh": False, "store": tmp_path / "store"})
-    demo, files = _upload_files(tmp_path)
+    demo, files = upload_files(tmp_path)
     form = {"name": "craft", "camera": json.dumps(demo.camera.to_dict())}
     with running(settings) as srv, httpx.Client(base_url=srv.url) as http:
         r = http.post("/v1/maps", data=form, files=files)
@@ -206,7 +183,7 @@ def test_rest_readyz_is_503_when_the_store_is_unreadable(service_settings, tmp_p
 
 
 def test_rest_restart_keeps_maps_and_scores(service_settings, tmp_path):
-    demo, files = _upload_files(tmp_path)
+    demo, files = upload_files(tmp_path)
     request, _ = ring_request(5)
     settings = service_settings.model_copy(update={"zenoh": False, "store": tmp_path / "store"})
     with running(settings) as srv, httpx.Client(base_url=srv.url) as http:

@@ -17,8 +17,8 @@ from lidia_service.binary import (
     encode_pose_batch,
 )
 from lidia_service.schemas import T_cw_to_wire
+from tests.helpers.http import SUN, ring_request
 from tests.service.conftest import zget
-from tests.service.test_rest_api import SUN, ring_request
 
 KEY = "lidia/v1/maps/demo/quality"
 
@@ -101,11 +101,11 @@ def test_zenoh_liveliness_token_is_discoverable(zsession, service_settings):
 
 
 def test_concurrent_queries_get_serial_answers_while_an_upload_runs(http, zsession, tmp_path):
-    from tests.service.test_rest_api import _upload_files
+    from tests.helpers.http import upload_files
 
     requests = [ring_request(n)[0] for n in (1, 3, 7, 12)]
     serial = [http.post("/v1/maps/demo/quality", json=r).json() for r in requests]
-    demo, files = _upload_files(tmp_path)
+    demo, files = upload_files(tmp_path)
     results, errors = {}, []
 
     def rest_worker(i):
