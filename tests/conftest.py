@@ -10,18 +10,6 @@ from lidia_core import Camera, Scene
 from tests.scenes import grid_on_face
 
 
-def pytest_configure(config) -> None:
-    """With several workers, compile the scoring kernels once, here, before the workers start: in a fresh
-    checkout each worker (and every subprocess a test starts) would otherwise compile them itself, about 18 s
-    of CPU each, until one of them has written numba's disk cache. Later runs only load that cache."""
-    workers = getattr(config.option, "numprocesses", None)
-    if hasattr(config, "workerinput") or not workers or config.option.collectonly:
-        return
-    from lidia_core.warmup import compile_kernels
-
-    compile_kernels()
-
-
 @pytest.fixture
 def square_camera() -> Camera:
     """100 × 100 px, f = 50 px: a 90° field of view."""

@@ -213,13 +213,22 @@ def test_compile_kernels_leaves_one_signature_per_kernel_for_every_kind_of_call(
     from lidia_core.warmup import compile_kernels
 
     compile_kernels()
-    compiled = {name: set(getattr(kernels, name).signatures) for name in ("fov_pairs", "accumulate")}
+    names = ("fov_pairs", "accumulate", "mounted_light_rays", "accumulate_sets", "fov_mask")
+    compiled = {name: set(getattr(kernels, name).signatures) for name in names}
     T = demo_ring(6)
     lamp = Spotlight.from_degrees((0, 0, 0), (0, 0, 1), 30.0, frame="camera")
-    for kwargs in (dict(), dict(normals=demo.normals), dict(metric="min_eig"), dict(normals=demo.normals,
-                   include_landmark_ids=True)):  # fmt: skip
-        score(demo.landmarks, demo.scene, demo.camera, T, [SUN, lamp], **kwargs)
+    for lights in ([SUN, lamp], [SUN, lamp, OFF_CENTRE, MOUNTED_SUN]):
+        for kwargs in (dict(), dict(normals=demo.normals), dict(metric="min_eig"), dict(normals=demo.normals,
+                       include_landmark_ids=True)):  # fmt: skip
+            score(demo.landmarks, demo.scene, demo.camera, T, lights, **kwargs)
     score(demo.landmarks, None, demo.camera, T, [SUN])
+    score(demo.landmarks, None, demo.camera, T, [OFF_CENTRE])
+    from lidia_core.quality import score_light_sets
+
+    for kwargs in (dict(), dict(normals=demo.normals), dict(metric="logdet")):
+        score_light_sets(demo.landmarks, demo.scene, demo.camera, T, [[SUN], [Sun((0.2, 0.4, -1.0))]], **kwargs)
+    score_light_sets(demo.landmarks, demo.scene, demo.camera, T, [[SUN], [OFF_CENTRE]], normals=demo.normals)
+    fov_mask(demo.landmarks.points, T, demo.camera)
     # Nothing new was compiled: the calls a service makes find their kernels ready.
     assert {name: set(getattr(kernels, name).signatures) for name in compiled} == compiled
 

@@ -82,33 +82,21 @@ def test_one_field_path_over_rest_zenoh_and_the_cli(service, tmp_path, body, fie
     assert r.exit_code == 3 and f"p.json: {field}: " in r.stderr
 
 
-def test_rest_broken_json_says_line_and_column_and_puts_no_offset_in_field(service):
-    http, _ = service
-    text = '{\n  "poses": [\n    {"T_cw": [1,, 2]}\n  ]\n}'
-    try:
-        json.loads(text)
-    except json.JSONDecodeError as exc:
-        expected = (exc.lineno, exc.colno)  # Python's own count: line 3, column 17
-    body = assert_problem(http.post("/v1/maps/demo/quality", content=text.encode(),
-                                    headers={"content-type": "application/json"}), 422, "invalid-input")  # fmt: skip
-    assert body["field"] == "body"
-    assert f"line {expected[0]}, column {expected[1]}" in body["detail"] and not any(c.isdigit() for c in body["field"])
-
-
-def test_zenoh_broken_json_is_reported_as_over_rest(service):
+def test_broken_json_says_line_and_column_over_rest_and_zenoh_and_puts_no_offset_in_field(service):
     # One formatter: the same field and the same place in the text, whichever parser found it.
     http, session = service
     text = '{\n  "poses": [\n    {"T_cw": [1,, 2]}\n  ]\n}'
     try:
         json.loads(text)
     except json.JSONDecodeError as exc:
-        expected = f"line {exc.lineno}, column {exc.colno}"
+        expected = f"line {exc.lineno}, column {exc.colno}"  # Python's own count: line 3, column 17
     rest = assert_problem(http.post("/v1/maps/demo/quality", content=text.encode(),
                                     headers={"content-type": "application/json"}), 422, "invalid-input")  # fmt: skip
+    assert rest["field"] == "body" and expected in rest["detail"]
     for key in ("quality", "best-view", "plan"):
         (reply,) = list(session.get(f"lidia/v1/maps/demo/{key}", payload=text.encode(), timeout=30))
         zen = json.loads(reply.err.payload.to_bytes())
-        assert zen["status"] == 422 and zen["field"] == rest["field"] == "body"
+        assert zen["status"] == 422 and zen["field"] == "body"
         assert zen["detail"].startswith("body: not valid JSON at ") and expected in zen["detail"], zen["detail"]
 
 
