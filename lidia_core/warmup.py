@@ -39,19 +39,18 @@ def compile_kernels() -> None:
     camera = Camera(100.0, 100.0, 50.0, 50.0, 100, 100)
     T = look_at_T_cw([[0.3, 0.2, 4.0]], [0.0, 0.0, 0.0])
     lights = [Sun((0.0, 0.2, -1.0)), Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 40.0, frame="camera")]
-    # Camera-mounted lights away from the optical centre: a spotlight on an arm and a sun fixed to the camera.
+    for metric in ("trace", "logdet"):
+        score(landmarks, scene, camera, T, lights, metric=metric, include_landmark_ids=True)
+        score(landmarks, scene, camera, T, lights, metric=metric, normals=normals)
+        score(landmarks, None, camera, T, lights[:1], metric=metric)
+    # Camera-mounted lights away from the optical centre (a spotlight on an arm, a sun fixed to the camera) and
+    # sweeps of several light sets: one call each compiles what every metric and option uses.
     mounted = [Spotlight.from_degrees((0.2, 0.0, 0.0), (0.0, 0.0, 1.0), 40.0, frame="camera"),
                Sun((0.0, 0.0, 1.0), frame="camera")]  # fmt: skip
-    for metric in ("trace", "logdet"):
-        for these in (lights, lights + mounted):
-            score(landmarks, scene, camera, T, these, metric=metric, include_landmark_ids=True)
-            score(landmarks, scene, camera, T, these, metric=metric, normals=normals)
-        score(landmarks, None, camera, T, lights[:1], metric=metric)
-        score(landmarks, None, camera, T, mounted, metric=metric)
-        # Sweeps: several light sets summed in one pass (and with a mounted light, one by one).
-        score_light_sets(landmarks, scene, camera, T, [lights[:1], [Sun((0.3, 0.0, -1.0))], mounted], metric=metric,
-                         normals=normals)  # fmt: skip
-        score_light_sets(landmarks, scene, camera, T, [lights[:1], [Sun((0.3, 0.0, -1.0))]], metric=metric)
+    score(landmarks, scene, camera, T, lights + mounted, normals=normals)
+    score(landmarks, scene, camera, T, mounted)  # without normals: the paper's rule's read-only union
+    score(landmarks, None, camera, T, mounted)
+    score_light_sets(landmarks, scene, camera, T, [lights[:1], [Sun((0.3, 0.0, -1.0))]], normals=normals)
     fov_mask(landmarks.points, T, camera)  # the view's and the evaluation's field of view
     # The fast visibility mode's kernels, on a map large enough for it to apply.
     grid = np.random.default_rng(0).uniform(-1.0, 1.0, (culling.FAST_MIN_LANDMARKS, 3)) * [1.0, 1.0, 0.0]
