@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 import struct
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,12 @@ def check_count(count: int, limit: int | None, what: str, source: str) -> None:
         raise TooLarge(f"{source}: {count} {what}, over the limit of {limit}")
 
 
+#: NumPy parses a .npy header with ``ast.literal_eval``; CPython 3.11 may raise ``SystemError: AST constructor
+#: recursion depth mismatch`` when several threads parse at once (seen with concurrent map loads). Every .npy
+#: header this package reads, and every ``np.load`` of the store, holds this lock.
+NPY_LOCK = threading.Lock()
+
+
 def npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype]:
     """Shape and dtype of a ``.npy`` file from its header, checked against the file's size.
 
@@ -31,7 +38,7 @@ def npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype]:
     object arrays, and dtypes other than real numbers (complex, strings, records).
     """
     size = path.stat().st_size
-    with open(path, "rb") as fh:
+    with open(path, "rb") as fh, NPY_LOCK:
         try:
             version = np.lib.format.read_magic(fh)
             if version == (1, 0):

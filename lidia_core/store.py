@@ -47,6 +47,7 @@ import numpy as np
 
 from lidia_core.errors import BuiltinMap, InvalidInput, MapCorrupt, MapExists, MapNotFound
 from lidia_core.geometry import Camera, frozen
+from lidia_core.headers import NPY_LOCK
 from lidia_core.landmarks import LandmarkMap
 from lidia_core.raycast import Scene
 
@@ -128,7 +129,7 @@ def check_files(path: Path, name: str, manifest: dict) -> None:
     for filename, shape in _expected_shapes(manifest).items():
         file = path / filename
         try:
-            with open(file, "rb") as fh:
+            with open(file, "rb") as fh, NPY_LOCK:
                 version = np.lib.format.read_magic(fh)
                 if version == (1, 0):
                     stored_shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
@@ -527,7 +528,8 @@ class MapStore:
             try:
                 if sha256_of(file) != manifest["checksums"][filename]:
                     raise MapCorrupt(f"map {name!r}: {filename} does not match its checksum")
-                return np.load(file, allow_pickle=False)
+                with NPY_LOCK:
+                    return np.load(file, allow_pickle=False)
             except MapCorrupt:
                 raise
             except (OSError, KeyError, ValueError, EOFError) as exc:
