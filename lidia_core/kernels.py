@@ -306,16 +306,12 @@ def mounted_light_rays(n, occluded, use_occlusion, pose_idx, lm_idx, points, cen
             facing = normals[m, 0] * tx + normals[m, 1] * ty + normals[m, 2] * tz
             if side == 1:  # the normal turned towards the camera
                 facing = -facing
-            if side_rule:
-                pending = facing >= -grazing * reach
-            else:
-                lit, _ = _lit_by_world_and_lamps(b, m, side, vx, vy, vz, d2, cos_view, lit_world, lamp_axes,
-                                                 lamp_cos, lamp_intensity, lit_world, False)  # fmt: skip
-                pending = not (lit or extra_lit[k]) or facing > 0.0
-        else:
+        if graded and side_rule:
+            pending = facing >= -grazing * reach
+        else:  # the pairs no light lights yet (and, for the graded model, those facing this light)
             lit, _ = _lit_by_world_and_lamps(b, m, side, vx, vy, vz, d2, cos_view, lit_world, lamp_axes, lamp_cos,
                                              lamp_intensity, lit_world, False)  # fmt: skip
-            pending = not (lit or extra_lit[k])
+            pending = not (lit or extra_lit[k]) or (graded and facing > 0.0)
         if not pending:
             continue
         if not is_sun:  # eq. (23): within the cone (the lamp → landmark direction against the axis)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -152,6 +153,25 @@ class LandmarkMap:
             value = self.derived.setdefault(key, compute())
         return value
 
+    def kept(self, name: str, key, anchors: tuple, compute: Callable[[], object], keep: int):
+        """``compute()`` kept with the map for the last ``keep`` keys under ``name``: what scoring derives from
+        arrays a caller passes again and again (a cache's masks, a stored map's normals). ``key`` holds the ids of
+        ``anchors``; a hit needs the very same objects, which are kept alive with their entry, so an id cannot be
+        reused by another array while its entry lives."""
+        store = self.cached(name, dict)
+        with _KEPT_LOCK:
+            hit = store.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], anchors)):
+            return hit[1]
+        value = compute()
+        with _KEPT_LOCK:
+            while len(store) >= keep:
+                store.pop(next(iter(store)))
+            store[key] = (anchors, value)
+        return value
+
+
+_KEPT_LOCK = threading.Lock()
 
 #: Smallest bearing noise a map may have, radians: far below any camera's (a pixel of a 10,000 px focal length is
 #: 1e-4 rad), and far enough above the point where σ⁻²/d² overflows float64.

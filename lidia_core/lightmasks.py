@@ -7,7 +7,6 @@ A mask is P_illum of eq. (22)–(26) for one world-fixed light, ``(L,) bool``. T
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable
 
 import numpy as np
@@ -70,7 +69,6 @@ def world_masks(
 
 #: Light sets whose ordered masks and union a map keeps (:func:`ordered_world_masks`).
 _LIGHT_SETS_KEPT = 4
-_LIGHT_SETS_LOCK = threading.Lock()
 
 
 def ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, masks: MaskProvider | None):
@@ -86,22 +84,16 @@ def ordered_world_masks(landmarks: LandmarkMap, scene: Scene | None, lights, mas
         ordered_masks = world_masks(landmarks, scene, lights, masks, ordered=True)
         return ordered_masks, _union(ordered_masks, len(landmarks))
     given = tuple(masks(light) for light in lights)
+
+    def derive():
+        served = iter(given)
+        replay = lambda light: next(served)  # noqa: E731  (the arrays just fetched, in the provider's order)
+        ordered_masks = world_masks(landmarks, scene, lights, spatial(replay) if is_spatial(masks) else replay,
+                                    ordered=True)  # fmt: skip
+        return ordered_masks, _union(ordered_masks, len(landmarks))
+
     key = tuple((light.key, id(mask)) for light, mask in zip(lights, given))
-    kept = landmarks.cached("ordered light sets", dict)
-    with _LIGHT_SETS_LOCK:
-        hit = kept.get(key)
-    if hit is not None and all(a is b for a, b in zip(hit[0], given)):
-        return hit[1], hit[2]
-    served = iter(given)
-    replay = lambda light: next(served)  # noqa: E731  (the arrays just fetched, in the provider's order)
-    ordered_masks = world_masks(landmarks, scene, lights, spatial(replay) if is_spatial(masks) else replay,
-                                ordered=True)  # fmt: skip
-    union = _union(ordered_masks, len(landmarks))
-    with _LIGHT_SETS_LOCK:
-        while len(kept) >= _LIGHT_SETS_KEPT:
-            kept.pop(next(iter(kept)))
-        kept[key] = (given, ordered_masks, union)  # the given arrays are kept alive with their key
-    return ordered_masks, union
+    return landmarks.kept("ordered light sets", key, given, derive, _LIGHT_SETS_KEPT)
 
 
 def kept_nbytes(landmarks: LandmarkMap) -> int:

@@ -29,7 +29,6 @@ reference the tests hold this path to.
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -553,28 +552,20 @@ def _ordered_normals(
     the map's spatial order, in which the work runs. Read-only normals (a stored map's) are checked and permuted
     once and kept with the map, keyed by the very array: O(L) work a caller scoring one pose at a time would pay
     on every call."""
-    frozen_input = isinstance(normals, np.ndarray) and not normals.flags.writeable and scene is not None
-    if frozen_input:
-        kept = landmarks.cached("ordered normals", dict)
-        hit = kept.get(id(normals))
-        if hit is not None and hit[0] is normals:
-            return hit[1], graded or GradedParams()
-    given = normals
-    normals, graded = graded_inputs(normals, graded, len(landmarks), scene is not None)
-    ordered = landmarks.spatially_ordered
-    if normals is not None and ordered is not landmarks:
-        normals = normals[landmarks.spatial_order]
-    if frozen_input:
-        with _TABLES_LOCK:
-            while len(kept) >= 2:
-                kept.pop(next(iter(kept)))
-            kept[id(given)] = (given, normals)  # the given array kept alive with its key
-    return normals, graded
+    def derive():
+        checked, params = graded_inputs(normals, graded, len(landmarks), scene is not None)
+        if checked is not None and landmarks.spatially_ordered is not landmarks:
+            checked = checked[landmarks.spatial_order]
+        return checked, params
+
+    if isinstance(normals, np.ndarray) and not normals.flags.writeable and scene is not None:
+        checked, _ = landmarks.kept("ordered normals", id(normals), (normals,), derive, keep=2)
+        return checked, graded or GradedParams()  # the normals kept; this call's curves
+    return derive()
 
 
 #: Light sets whose tables (:func:`_world_tables`) a map keeps.
 _TABLES_KEPT = 4
-_TABLES_LOCK = threading.Lock()
 
 
 def _world_tables(ordered: LandmarkMap, lights, masks, union, normals, graded, lighting: str, mounted: bool,
@@ -588,29 +579,22 @@ def _world_tables(ordered: LandmarkMap, lights, masks, union, normals, graded, l
     O(L) work per light set; with ``kept`` (the masks come from a cache, the same arrays each call) the tables are
     kept with the map for the last few light sets, keyed by those arrays, the normals, the rule and the curves.
     """
+    def derive():
+        if lighting == "paper":  # both sides read the union (kept with the map for the last light sets)
+            lit_world = union
+        else:
+            lit_world = world_lit_sides(lights, masks, ordered.points, normals, lighting).ravel()
+        irradiance = detect = None
+        if normals is not None:
+            irradiance = world_irradiance_table(lights, masks, ordered.points, normals).ravel()
+            # d(E) of the world lights alone; with camera-mounted lights E is only known per pair
+            detect = detectability(irradiance, graded) if not mounted else _EMPTY
+        return lit_world, irradiance, detect if detect is not None else _EMPTY
+
+    if not kept:
+        return derive()
     key = (tuple(id(m) for m in masks), id(normals), lighting, graded, mounted)
-    store = ordered.cached("world tables", dict) if kept else None
-    if store is not None:
-        with _TABLES_LOCK:
-            hit = store.get(key)
-        if hit is not None and all(a is b for a, b in zip(hit[0], (*masks, normals))):
-            return hit[1]
-    if lighting == "paper":  # both sides read the union (kept with the map for the last light sets)
-        lit_world = union
-    else:
-        lit_world = world_lit_sides(lights, masks, ordered.points, normals, lighting).ravel()
-    irradiance = detect = None
-    if normals is not None:
-        irradiance = world_irradiance_table(lights, masks, ordered.points, normals).ravel()
-        # d(E) of the world lights alone; with camera-mounted lights E is only known per pair
-        detect = detectability(irradiance, graded) if not mounted else _EMPTY
-    tables = (lit_world, irradiance, detect if detect is not None else _EMPTY)
-    if store is not None:
-        with _TABLES_LOCK:
-            while len(store) >= _TABLES_KEPT:
-                store.pop(next(iter(store)))
-            store[key] = ((*masks, normals), tables)  # the arrays of the key kept alive with it
-    return tables
+    return ordered.kept("world tables", key, (*masks, normals), derive, _TABLES_KEPT)
 
 
 def score_from_position(

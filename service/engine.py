@@ -361,7 +361,7 @@ class Engine:
 
     def score(self, map_id: str, request: QualityRequest, gone: Callable[[], bool] | None = None) -> QualityResponse:
         """The quality operation on a wire request."""
-        self.check_pose_count(len(request.poses))
+        self.check_pose_count(len(request.poses))  # before converting them (score_poses checks its arrays too)
         options = handlers.request_options(request)
         T_cw = poses_to_T_cw(request.poses, request.camera_frame)
         stored, result = self.score_poses(map_id, T_cw, request.lights, options, gone)
