@@ -9,6 +9,26 @@ import trimesh
 from lidia_core import Camera, Scene
 from tests.scenes import grid_on_face
 
+# The suite runs with `--dist loadfile`: a module stays on one worker, and workers take modules in collection
+# order. The modules that take longest start first, so that none of them is left running alone at the end while
+# the other cores idle (the README's blocks run one after the other, for about two minutes).
+LONG_MODULES = (
+    "tests/test_readme.py",
+    "tests/service/test_docker.py",
+    "tests/core/evaluation/test_pipeline.py",
+    "tests/cli/test_serve_cli.py",
+    "tests/service/test_replica_processes.py",
+    "tests/cli/test_view_cli.py",
+    "tests/cli/test_first_hour_cli.py",
+    "tests/cluster/test_dask_sweep.py",
+    "tests/view/test_view_browser.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {module: i for i, module in enumerate(LONG_MODULES)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))  # stable: the rest in order
+
 
 @pytest.fixture
 def square_camera() -> Camera:

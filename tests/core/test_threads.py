@@ -52,9 +52,11 @@ def _in_a_process_of_its_own(name: str) -> bool:
     ones build an app at import) leave it in states these tests cannot own; alone, they see only their own."""
     if os.environ.get("LIDIA_TEST_ISOLATED") == "1":
         return False
-    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"{__file__}::{name}"],
-                            env={**os.environ, "LIDIA_TEST_ISOLATED": "1"}, capture_output=True, text=True,
-                            timeout=240)  # fmt: skip
+    # Plain pytest, without the plugins (hypothesis, schemathesis, xdist) that take seconds to load.
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-o", "addopts=", "-p", "no:cacheprovider",
+                             f"{__file__}::{name}"],
+                            env={**os.environ, "LIDIA_TEST_ISOLATED": "1", "PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1"},
+                            capture_output=True, text=True, timeout=240)  # fmt: skip
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-2000:]
     return True
 
