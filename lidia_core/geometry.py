@@ -50,6 +50,16 @@ def unit_vector(value, field: str) -> np.ndarray:
     return vec / norm
 
 
+def read_only(arr: np.ndarray | None) -> np.ndarray | None:
+    """``arr`` itself if it is read-only, else a read-only view of it (no copy). The compiled kernels take
+    their inputs read-only: numba compiles a kernel once per argument type, and writability is part of it."""
+    if arr is None or not arr.flags.writeable:
+        return arr
+    view = arr.view()
+    view.setflags(write=False)
+    return view
+
+
 def frozen(arr: np.ndarray) -> np.ndarray:
     """A read-only, C-contiguous copy, for arrays held by frozen dataclasses."""
     out = np.array(arr, copy=True, order="C")

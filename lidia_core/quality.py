@@ -37,7 +37,7 @@ import numpy as np
 from lidia_core import culling, kernels
 from lidia_core.chunks import MIN_TASK_PAIRS, chunk_plan, culled_plan, run_chunks
 from lidia_core.errors import InvalidInput
-from lidia_core.geometry import Camera, camera_centers, frozen, validate_poses_T_cw
+from lidia_core.geometry import Camera, camera_centers, frozen, read_only, validate_poses_T_cw
 from lidia_core.information import (
     check_metric,
     check_perturbation,
@@ -291,8 +291,10 @@ def _grown(array: np.ndarray, keep: int, rows: int) -> np.ndarray:
 
 
 _EMPTY_BOOL = np.zeros(0, dtype=bool)
-_EMPTY_VECTORS = np.zeros((0, 3))
 _EMPTY = np.zeros(0)
+# Absent inputs: read-only, as every input array of the kernels is (:func:`~lidia_core.geometry.read_only`).
+_NONE_VECTORS = frozen(np.zeros((0, 3)))
+_NONE = frozen(np.zeros(0))
 _NO_FRAME = frozen(np.array([0.0, 0.0, 0.0, 1.0]))
 _NO_CURVE = frozen(np.zeros(4))
 _NO_FIMS = np.zeros((3, 0, 6, 6))
@@ -322,8 +324,8 @@ def _score_chunk(job: _Job, T_cw: np.ndarray, prepared) -> dict:
     kernels.accumulate(
         k, hit, occluded is not None, pose_idx, lm_idx, job.points, centers, job.sq_norms,
         job.perturbation == "world", job.inv_sigma2, job.lit_world, lamp_axes, job.lamp_cos,
-        job.lamp_intensity, graded, job.normals if graded else _EMPTY_VECTORS,
-        job.world_irradiance if graded else _EMPTY, job.world_detectability if graded else _EMPTY,
+        job.lamp_intensity, graded, job.normals if graded else _NONE_VECTORS,
+        job.world_irradiance if graded else _NONE, job.world_detectability if graded else _NONE,
         job.detect_curve, job.view_curve, bool(job.spots), extra_lit, extra_energy, job.select_weighted, full, sums,
         fims, n_geo, n_lidia, selected,
     )  # fmt: skip
@@ -373,7 +375,7 @@ def _mounted_lights(job: _Job, T_cw: np.ndarray, prepared, hit: np.ndarray, lamp
         c = kernels.mounted_light_rays(
             k, hit, occluded is not None, pose_idx, lm_idx, job.points, centers, job.lit_world, lamp_axes,
             job.lamp_cos, job.lamp_intensity, graded, job.lighting == "side",
-            job.normals if graded else _EMPTY_VECTORS, GRAZING_COS, axes, axes if is_sun else positions, is_sun,
+            job.normals if graded else _NONE_VECTORS, GRAZING_COS, axes, axes if is_sun else positions, is_sun,
             -2.0 if is_sun else light.cos_half_angle, light.intensity, job.shadow_len, job.frame, job.surface_eps,
             with_rays, extra_lit, pairs, gains, origins, directions, tfar,
         )  # fmt: skip
@@ -516,16 +518,16 @@ def _score_job(
         scene=scene,
         camera=camera,
         points32=points32,
-        lit_world=lit_world,
+        lit_world=read_only(lit_world),
         mounted=mounted,
         shadow_len=shadow_len,
         metric=metric,
         perturbation=perturbation,
         include_ids=include_landmark_ids,
-        normals=normals,
+        normals=read_only(normals),
         graded=graded if normals is not None else None,
-        world_irradiance=table,
-        world_detectability=world_detect,
+        world_irradiance=read_only(table),
+        world_detectability=read_only(world_detect),
         sq_norms=ordered.sq_norms,
         inv_sigma2=_inv_square(landmarks.sigma),
         intrinsics=camera.intrinsics,
@@ -534,8 +536,8 @@ def _score_job(
         lamps=lamps,
         spots=tuple(light for light in mounted if not _is_headlamp(light)),
         surface_eps=scene.surface_epsilon if scene is not None else 0.0,
-        lamp_cos=np.array([light.cos_half_angle for light in lamps], dtype=np.float64) if lamps else _EMPTY,
-        lamp_intensity=np.array([light.intensity for light in lamps], dtype=np.float64) if lamps else _EMPTY,
+        lamp_cos=frozen([light.cos_half_angle for light in lamps]) if lamps else _NONE,
+        lamp_intensity=frozen([light.intensity for light in lamps]) if lamps else _NONE,
         detect_curve=detect_coefficients(graded) if normals is not None else _NO_CURVE,
         view_curve=view_coefficients(graded) if normals is not None else _NO_CURVE,
         lighting=applied,
@@ -847,7 +849,7 @@ def _world_sets_chunk(shared: _SharedSets, T_cw: np.ndarray, prepared) -> list[d
     kernels.accumulate_sets(
         k, hit, occluded is not None, pose_idx, lm_idx, job.points, centers, job.sq_norms,
         job.perturbation == "world", job.inv_sigma2, shared.lit_sets, graded,
-        job.normals if graded else _EMPTY_VECTORS, shared.detect_sets, job.view_curve, full, sums, fims, n_geo,
+        job.normals if graded else _NONE_VECTORS, shared.detect_sets, job.view_curve, full, sums, fims, n_geo,
         n_lidia,
     )  # fmt: skip
     totals = fims if full else sums

@@ -439,7 +439,10 @@ def test_the_image_compiles_the_kernels_at_build_into_a_cache_its_user_owns(inst
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=240)
     built = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "numba").rglob("*.nbc")}
-    assert {n.split(".")[1].split("-")[0] for n in built} >= {"fov_pairs", "accumulate", "first_bad_pose"}
+    kernels = [n.split(".")[1].split("-")[0] for n in built]  # kernels.<name>-<line>.py311.<k>.nbc
+    assert set(kernels) >= {"fov_pairs", "accumulate", "mounted_light_rays", "culled_pairs", "first_bad_pose"}
+    # One compiled version each: the kernels take every input read-only, so no call compiles a second one.
+    assert sorted(kernels) == sorted(set(kernels)), kernels
     subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=240)
     assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "numba").rglob("*.nbc")} == built
 
