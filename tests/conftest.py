@@ -9,9 +9,10 @@ import trimesh
 from lidia_core import Camera, Scene
 from tests.scenes import grid_on_face
 
-# The suite runs with `--dist loadfile`: a module stays on one worker, and workers take modules in collection
-# order. The modules that take longest start first, so that none of them is left running alone at the end while
-# the other cores idle (the README's blocks run one after the other, for about two minutes).
+# The suite runs with `--dist loadfile --no-loadscope-reorder`: a module stays on one worker, and each worker,
+# when it runs low, takes the next module in collection order. The modules that take longest come first (longest
+# first), so that none of them is left running alone at the end while the other cores idle (the README's blocks
+# run one after the other, for about two minutes).
 LONG_MODULES = (
     "tests/test_readme.py",
     "tests/service/test_docker.py",
