@@ -1077,7 +1077,7 @@ def view_cmd(
 def eval_cmd(
     scene: Annotated[str, typer.Option("--scene", help="'demo' or a mesh file (PLY, OBJ, STL, GLB, OFF).")] = "demo",
     scale: Annotated[float, typer.Option("--scale", help="Multiply the mesh by this (model units → metres).")] = 1.0,
-    quick: Annotated[bool, typer.Option("--quick", metavar="", help="A smoke run of every stage (about 20 s on two cores).")] = False,
+    quick: Annotated[bool, typer.Option("--quick", metavar="", help="A smoke run of every stage, at half the image resolution (about 10 s on two cores).")] = False,
     out: Annotated[Path, typer.Option("--out", help="Output folder: results.json, table.md, PNGs, the map.")] = Path(
         "eval-out"
     ),
@@ -1104,13 +1104,14 @@ def eval_cmd(
         mesh = read_mesh(path)
         mesh.apply_scale(scale)
         name = re.sub(r"[^a-z0-9_-]", "-", path.stem.lower()) or "scene"
-    es = make_scene(name, mesh, demo_camera())
+    cfg = EvalConfig.make(quick=quick, seed=seed)
+    es = make_scene(name, mesh, demo_camera().scaled(cfg.image_scale))
     console = _stderr_console()
     if not console.is_terminal:  # a log: one line per stage (bars on a terminal only)
         from lidia_cli.progress import StageLines
 
         lines = StageLines("eval")
-        results = run(es, EvalConfig.make(quick=quick, seed=seed), out, progress=lines)
+        results = run(es, cfg, out, progress=lines)
         lines.finish()
         typer.echo((out / "table.md").read_text())
         typer.echo(f"wrote {out / 'results.json'}, {out / 'table.md'} and the plots in {results['seconds']} s", err=True)
@@ -1123,7 +1124,7 @@ def eval_cmd(
                 tasks[stage] = progress.add_task(stage, total=n)
             progress.update(tasks[stage], completed=i, total=n)
 
-        results = run(es, EvalConfig.make(quick=quick, seed=seed), out, progress=report)
+        results = run(es, cfg, out, progress=report)
     typer.echo((out / "table.md").read_text())
     typer.echo(f"wrote {out / 'results.json'}, {out / 'table.md'} and the plots in {results['seconds']} s", err=True)
 

@@ -116,6 +116,17 @@ class Camera:
             raise InvalidInput("K", "expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
         return cls(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width, height=height)
 
+    def scaled(self, factor: float) -> Camera:
+        """The same camera at ``factor`` times its resolution: focal lengths, principal point and image size times
+        ``factor`` (pixel edges map to pixel edges, as pixel (i, j) spans ``[i, i+1] × [j, j+1]``), so that a point
+        projects to ``factor`` times its pixel coordinates. The scaled size must be whole pixels."""
+        width, height = self.width * factor, self.height * factor
+        if not (factor > 0 and width == round(width) and height == round(height)):
+            raise InvalidInput("factor", f"{factor!r} does not give a whole number of pixels from "
+                                         f"{self.width} × {self.height}")  # fmt: skip
+        return Camera(fx=self.fx * factor, fy=self.fy * factor, cx=self.cx * factor, cy=self.cy * factor,
+                      width=int(round(width)), height=int(round(height)))  # fmt: skip
+
     @property
     def K(self) -> np.ndarray:
         """The calibration matrix, ``(3, 3) float64``."""

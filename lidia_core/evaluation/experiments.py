@@ -74,14 +74,18 @@ class EvalConfig:
     #: The lighting rule of the predictions: the side-aware default (the demo's bodies are closed: it changes only
     #: landmarks the sun grazes)
     lighting: str = "side"
+    #: The images' resolution relative to the scene's camera (:meth:`~lidia_core.geometry.Camera.scaled`, applied
+    #: by :func:`make_scene`'s caller): the quick run renders and searches a quarter of the pixels
+    image_scale: float = 1.0
 
     @classmethod
     def make(cls, quick: bool = False, seed: int = 0) -> EvalConfig:
         if quick:
-            # A smoke run of every stage and output (about 15 s on 2 cores): two suns, a few poses per range.
+            # A smoke run of every stage and output (about 10 s on 2 cores): two suns, a few poses per range,
+            # images at half the resolution.
             suns = {k: DEFAULT_SUNS[k] for k in ("from +x", "from -z, low")}
             return cls(quick=True, seed=seed, suns=suns, n_db_images=12, n_fidelity=3, n_view_positions=1,
-                       n_directions=100)  # fmt: skip
+                       n_directions=100, image_scale=0.5)  # fmt: skip
         return cls(quick=False, seed=seed)
 
 

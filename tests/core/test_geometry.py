@@ -413,6 +413,27 @@ def test_camera_project_is_the_pinhole_model():
     np.testing.assert_allclose(cam.project(pts), [[320.0, 200.0], [420.0, 162.5], [-480.0, 500.0]])
 
 
+@pytest.mark.parametrize("factor", [0.5, 0.25, 2.0])
+def test_a_scaled_camera_projects_to_scaled_pixels_and_its_pixel_edges_to_pixel_edges(factor):
+    cam = Camera(fx=400.0, fy=300.0, cx=320.0, cy=200.0, width=640, height=400)
+    small = cam.scaled(factor)
+    assert (small.width, small.height) == (640 * factor, 400 * factor)
+    pts = np.array([[0.0, 0.0, 2.0], [1.0, -0.5, 4.0], [-2.0, 1.0, 1.0]])
+    np.testing.assert_allclose(small.project(pts), factor * cam.project(pts), rtol=1e-15)
+    # The image's corners (pixel edges 0 and width) stay its corners: the field of view is unchanged.
+    corner_rays = np.array(
+        [[-cam.cx / cam.fx, -cam.cy / cam.fy, 1.0], [(640 - cam.cx) / cam.fx, (400 - cam.cy) / cam.fy, 1.0]]
+    )
+    np.testing.assert_allclose(small.project(corner_rays), [[0.0, 0.0], [small.width, small.height]], atol=1e-12)
+
+
+@pytest.mark.parametrize("factor", [0.33, 0.0, -0.5])
+def test_a_scale_that_gives_no_whole_pixels_raises_invalid_input(factor):
+    with pytest.raises(InvalidInput) as err:
+        Camera(fx=400.0, fy=300.0, cx=320.0, cy=200.0, width=640, height=400).scaled(factor)
+    assert err.value.field == "factor"
+
+
 @pytest.mark.parametrize(
     ("kwargs", "field"),
     [

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from lidia_core import Camera, Sun, look_at_T_cw
+from lidia_core import Sun, look_at_T_cw
 from lidia_core.demo import demo_camera, spacecraft_mesh
 from lidia_core.evaluation.experiments import EvalConfig, make_scene, run
 from lidia_core.evaluation.localize import LocalizeParams, database_references, localize, nearby_references, pose_errors
@@ -90,7 +90,7 @@ TINY = EvalConfig(quick=True, seed=5, suns={"from +x": (-1.0, 0.0, 0.0), "from +
 #: The demo camera at half its size (f = 250 px): a quarter of the pixels to render and search, and still enough
 #: features that, with TINY's seed, a closer-range pose and a closer-range view localize, so that every output
 #: (the Spearman correlations, Table I's shares) is computed from real values rather than left empty.
-TINY_CAMERA = Camera(250.0, 250.0, 160.0, 120.0, 320, 240)
+TINY_CAMERA = demo_camera().scaled(0.5)
 
 
 def test_tiny_end_to_end_run_writes_every_output_with_sane_values(tmp_path):
