@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from lidia_core import culling
+from lidia_core.errors import InvalidInput
 from lidia_core.fov import fov_mask
 from lidia_core.geometry import Camera, look_at_T_cw
 from lidia_core.landmarks import LandmarkMap
@@ -28,10 +29,25 @@ def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
         culling.landmark_tree(ordered)  # the fast visibility mode's
 
 
-def compile_kernels() -> None:
+def compile_kernels(visibility: tuple[str, ...] = ("exact", "fast")) -> None:
     """Compile :mod:`lidia_core.kernels` for the argument types :func:`score` passes them (or load them from
     numba's disk cache), on a four-landmark scene: a server calls this at start so that its first request does
-    not wait a few seconds for the compiler."""
+    not wait a few seconds for the compiler.
+
+    visibility : the visibility modes whose kernels to compile; a build may compile each in a process of its own,
+                 at once (numba's compiler holds the interpreter), into the same cache
+    """
+    unknown = set(visibility) - {"exact", "fast"}
+    if unknown:
+        raise InvalidInput("visibility", f"unknown modes {sorted(unknown)}; the modes are 'exact' and 'fast'")
+    if "exact" in visibility:
+        _compile_exact()
+    if "fast" in visibility:
+        _compile_fast()
+
+
+def _warmup_scene() -> tuple:
+    """A square of two triangles, four landmarks on and under it, a camera above, a sun and a headlamp."""
     scene = Scene(np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]]),
                   np.array([[0, 1, 2], [0, 2, 3]]))  # fmt: skip
     landmarks = LandmarkMap(np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.2, 0.0], [0.0, 0.0, -1.0]]))
@@ -39,6 +55,11 @@ def compile_kernels() -> None:
     camera = Camera(100.0, 100.0, 50.0, 50.0, 100, 100)
     T = look_at_T_cw([[0.3, 0.2, 4.0]], [0.0, 0.0, 0.0])
     lights = [Sun((0.0, 0.2, -1.0)), Spotlight.from_degrees((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 40.0, frame="camera")]
+    return scene, landmarks, normals, camera, T, lights
+
+
+def _compile_exact() -> None:
+    scene, landmarks, normals, camera, T, lights = _warmup_scene()
     for metric in ("trace", "logdet"):
         score(landmarks, scene, camera, T, lights, metric=metric, include_landmark_ids=True)
         score(landmarks, scene, camera, T, lights, metric=metric, normals=normals)
@@ -52,7 +73,11 @@ def compile_kernels() -> None:
     score(landmarks, None, camera, T, mounted)
     score_light_sets(landmarks, scene, camera, T, [lights[:1], [Sun((0.3, 0.0, -1.0))]], normals=normals)
     fov_mask(landmarks.points, T, camera)  # the view's and the evaluation's field of view
-    # The fast visibility mode's kernels, on a map large enough for it to apply.
+
+
+def _compile_fast() -> None:
+    """The fast visibility mode's kernels, on a map large enough for it to apply."""
+    scene, _, _, camera, T, lights = _warmup_scene()
     grid = np.random.default_rng(0).uniform(-1.0, 1.0, (culling.FAST_MIN_LANDMARKS, 3)) * [1.0, 1.0, 0.0]
     large = LandmarkMap(grid)
     score(large, scene, camera, T, lights[:1], visibility="fast")

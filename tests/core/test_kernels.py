@@ -233,6 +233,15 @@ def test_compile_kernels_leaves_one_signature_per_kernel_for_every_kind_of_call(
     assert {name: set(getattr(kernels, name).signatures) for name in compiled} == compiled
 
 
+def test_compile_kernels_takes_the_visibility_modes_and_refuses_others():
+    from lidia_core.errors import InvalidInput
+    from lidia_core.warmup import compile_kernels
+
+    with pytest.raises(InvalidInput) as err:
+        compile_kernels(("exact", "quick"))
+    assert err.value.field == "visibility" and "'quick'" in str(err.value)
+
+
 def test_a_landmark_whose_squared_distance_underflows_is_at_the_centre_as_in_the_reference():
     T = look_at_T_cw([[0.0, 0.0, -5.0]], [0.0, 0.0, 0.0])
     C = camera_centers(T)[0]
