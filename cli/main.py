@@ -1009,13 +1009,18 @@ def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
 
     panels, responses = [], []
     lines = StageLines("plan --plot") if not _stderr_console().is_terminal else None
+    fif = None  # FIF is geometry alone: no light changes its plan (the same samples, the same qualities)
     for title, specs in cases.items():
         req = request.model_copy(update={"lights": parse_lights(specs)})
         paths = {}
         if lines is not None:
             lines(f"plans under {title}", 0, 2)
         for model in ("fif", "lidia"):
-            res = plan_request(stored, req.model_copy(update={"model": model}))
+            if model == "fif" and fif is not None:
+                res = fif
+            else:
+                res = plan_request(stored, req.model_copy(update={"model": model}))
+                fif = res if model == "fif" else fif
             if lines is not None:
                 lines(f"plans under {title}", len(paths) + 1, 2)
             responses.append((title, res))
