@@ -1110,7 +1110,7 @@ def eval_cmd(
         mesh.apply_scale(scale)
         name = re.sub(r"[^a-z0-9_-]", "-", path.stem.lower()) or "scene"
     cfg = EvalConfig.make(quick=quick, seed=seed)
-    es = make_scene(name, mesh, demo_camera().scaled(cfg.image_scale))
+    es = make_scene(name, mesh, demo_camera())
     console = _stderr_console()
     if not console.is_terminal:  # a log: one line per stage (bars on a terminal only)
         from lidia_cli.progress import StageLines

@@ -32,12 +32,15 @@ RUN groupadd --gid 10001 lidia \
     && mkdir -p /data/store \
     && chown -R 10001:10001 /data
 
-# The scoring kernels are compiled here, once, not at each new container's start (about 8 s): numba caches them in
+# The scoring kernels are compiled here, once, not at each new container's start (about 20 s on 2 cores; the two
+# visibility modes' in two processes at once, as numba's compiler holds the interpreter): numba caches them in
 # NUMBA_CACHE_DIR, owned by the service's user because numba uses a cache directory only where it may write. The
 # cache is specific to the CPU it was compiled on; on another CPU model the server compiles at its first start.
 ENV NUMBA_CACHE_DIR=/opt/lidia/numba-cache
 RUN mkdir -p "$NUMBA_CACHE_DIR" \
-    && python -c "from lidia_core.warmup import compile_kernels; compile_kernels()" \
+    && { python -c "from lidia_core.warmup import compile_kernels; compile_kernels(('exact',))" & exact=$!; } \
+    && python -c "from lidia_core.warmup import compile_kernels; compile_kernels(('fast',))" \
+    && wait "$exact" \
     && chown -R 10001:10001 "$NUMBA_CACHE_DIR"
 
 # Every setting is a LIDIA_* variable (service/settings.py). Inside a container the server listens on all interfaces,

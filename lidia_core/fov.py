@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from lidia_core import kernels
-from lidia_core.geometry import Camera
+from lidia_core.geometry import Camera, read_only
 
 
 def fov_normals(T_cw: np.ndarray, camera: Camera) -> np.ndarray:
@@ -52,8 +52,9 @@ def fov_mask(points: np.ndarray, T_cw: np.ndarray, camera: Camera) -> np.ndarray
     returns : (B, L) bool; a landmark at the camera centre itself counts as inside (callers drop those with
               d² < ``kernels.MIN_SQ_DISTANCE``)
     """
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    T_cw = np.ascontiguousarray(T_cw, dtype=np.float64)
+    # read-only views: one compiled version of the kernel, whoever owns the arrays
+    points = read_only(np.ascontiguousarray(points, dtype=np.float64))
+    T_cw = read_only(np.ascontiguousarray(T_cw, dtype=np.float64))
     out = np.empty((T_cw.shape[0], points.shape[0]), dtype=bool)
     kernels.fov_mask(points, T_cw, camera.intrinsics, out)
     return out

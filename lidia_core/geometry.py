@@ -121,7 +121,7 @@ class Camera:
         ``factor`` (pixel edges map to pixel edges, as pixel (i, j) spans ``[i, i+1] × [j, j+1]``), so that a point
         projects to ``factor`` times its pixel coordinates. The scaled size must be whole pixels."""
         width, height = self.width * factor, self.height * factor
-        if not (factor > 0 and width == round(width) and height == round(height)):
+        if not (np.isfinite(factor) and factor > 0 and width == round(width) and height == round(height)):
             raise InvalidInput("factor", f"{factor!r} does not give a whole number of pixels from "
                                          f"{self.width} × {self.height}")  # fmt: skip
         return Camera(fx=self.fx * factor, fy=self.fy * factor, cx=self.cx * factor, cy=self.cy * factor,

@@ -19,8 +19,10 @@ They release the GIL, so chunks run on every core at once. Each is a literal tra
 expressions it replaces (:func:`lidia_core.fov.fov_mask`, :meth:`lidia_core.raycast.Scene.segment_rays`,
 :func:`lidia_core.information.trace_from_offsets`, :func:`lidia_core.photometry.detectability` and
 :func:`~lidia_core.photometry.view_weight`); ``tests/core/test_kernels.py`` holds them to it. They are compiled
-on first use (about a second) and cached on disk by numba, beside this file or in the user's cache directory
-(``NUMBA_CACHE_DIR`` moves it); later processes load them in a fraction of that.
+on first use (under a second to several seconds each) and cached on disk by numba, beside this file or in the
+user's cache directory (``NUMBA_CACHE_DIR`` moves it); later processes load them in a fraction of that. Their
+inputs are passed read-only (:func:`lidia_core.geometry.read_only`): numba compiles one version per argument type,
+and writability is part of the type.
 """
 
 from __future__ import annotations

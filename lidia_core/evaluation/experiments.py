@@ -15,7 +15,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -74,8 +74,8 @@ class EvalConfig:
     #: The lighting rule of the predictions: the side-aware default (the demo's bodies are closed: it changes only
     #: landmarks the sun grazes)
     lighting: str = "side"
-    #: The images' resolution relative to the scene's camera (:meth:`~lidia_core.geometry.Camera.scaled`, applied
-    #: by :func:`make_scene`'s caller): the quick run renders and searches a quarter of the pixels
+    #: The images' resolution relative to the scene's camera (:meth:`~lidia_core.geometry.Camera.scaled`): the
+    #: quick run renders and searches a quarter of the pixels
     image_scale: float = 1.0
 
     @classmethod
@@ -161,7 +161,8 @@ def _localize_at(es: EvalScene, fmap: FeatureMap, stored, T: np.ndarray, lights,
 def run(
     es: EvalScene, cfg: EvalConfig, out: Path, store=None, progress: Callable[[str, int, int], None] | None = None
 ) -> dict:
-    """Build the map, run both experiments, write results.json, table.md and the plots under ``out``."""
+    """Build the map, run both experiments, write results.json, table.md and the plots under ``out``: with the
+    scene's camera at ``cfg.image_scale`` times its resolution."""
     from lidia_core.evaluation import require_extras
 
     require_extras("cv2", "matplotlib")
@@ -171,6 +172,8 @@ def run(
     from lidia_core.ingest import consistency
 
     started = time.perf_counter()
+    if cfg.image_scale != 1.0:
+        es = replace(es, camera=es.camera.scaled(cfg.image_scale))
     out.mkdir(parents=True, exist_ok=True)
     report = progress or (lambda stage, i, n: None)
     mp = MapBuildParams(n_images=cfg.n_db_images, radii=(es.database_radius, 0.45 * es.database_radius),
@@ -242,6 +245,7 @@ def run(
     results = {
         "scene": es.name,
         "config": asdict(cfg),
+        "camera": es.camera.to_dict(),  # the images' camera (the scene's, at cfg.image_scale)
         "map": {
             "n_landmarks": int(fmap.points.shape[0]),
             "n_images": len(fmap.images),

@@ -427,7 +427,7 @@ def test_a_scaled_camera_projects_to_scaled_pixels_and_its_pixel_edges_to_pixel_
     np.testing.assert_allclose(small.project(corner_rays), [[0.0, 0.0], [small.width, small.height]], atol=1e-12)
 
 
-@pytest.mark.parametrize("factor", [0.33, 0.0, -0.5])
+@pytest.mark.parametrize("factor", [0.33, 0.0, -0.5, float("inf"), float("nan")])
 def test_a_scale_that_gives_no_whole_pixels_raises_invalid_input(factor):
     with pytest.raises(InvalidInput) as err:
         Camera(fx=400.0, fy=300.0, cx=320.0, cy=200.0, width=640, height=400).scaled(factor)

@@ -433,17 +433,20 @@ def test_the_image_compiles_the_kernels_at_build_into_a_cache_its_user_owns(inst
     assert cache, "the image sets NUMBA_CACHE_DIR"
     (run,) = [r for r in only(instructions, "RUN") if "compile_kernels" in r]
     assert re.search(rf'chown -R 10001:10001 "?(\$NUMBA_CACHE_DIR|{re.escape(cache)})"?', run)
-    code = re.search(r'python -c "([^"]+)"', run).group(1)
-    # The build's own command, run here into a fresh cache: it leaves the compiled kernels, and a second process
-    # (a new container) loads them: it adds no compiled kernel of its own.
+    codes = re.findall(r'python -c "([^"]+)"', run)
+    assert len(codes) == 2 and "&" in run and "wait" in run  # the two visibility modes, at once
+    # The build's own commands, run here at once into a fresh cache: they leave the compiled kernels, and a second
+    # process (a new container) warming every kernel, as `lidia serve` does, loads them: it adds none of its own.
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
-    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=240)
+    builds = [subprocess.Popen([sys.executable, "-c", code], env=env) for code in codes]
+    assert [b.wait(timeout=240) for b in builds] == [0, 0]
     built = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "numba").rglob("*.nbc")}
     kernels = [n.split(".")[1].split("-")[0] for n in built]  # kernels.<name>-<line>.py311.<k>.nbc
     assert set(kernels) >= {"fov_pairs", "accumulate", "mounted_light_rays", "culled_pairs", "first_bad_pose"}
     # One compiled version each: the kernels take every input read-only, so no call compiles a second one.
     assert sorted(kernels) == sorted(set(kernels)), kernels
-    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=240)
+    serve_warmup = "from lidia_core.warmup import compile_kernels; compile_kernels()"
+    subprocess.run([sys.executable, "-c", serve_warmup], env=env, check=True, timeout=240)
     assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "numba").rglob("*.nbc")} == built
 
 

@@ -85,20 +85,20 @@ def test_a_dark_query_does_not_localize(small_map):
     assert not loc.success and loc.inlier_idx.size == 0
 
 
+#: Images at half the demo camera's size (f = 250 px): a quarter of the pixels to render and search, and still
+#: enough features that, with TINY's seed, a closer-range pose and a closer-range view localize, so that every
+#: output (the Spearman correlations, Table I's shares) is computed from real values rather than left empty.
 TINY = EvalConfig(quick=True, seed=5, suns={"from +x": (-1.0, 0.0, 0.0), "from +z": (0.0, 0.0, -1.0)}, n_db_images=10,
-                  n_fidelity=2, n_view_positions=1, n_directions=40)  # fmt: skip
-#: The demo camera at half its size (f = 250 px): a quarter of the pixels to render and search, and still enough
-#: features that, with TINY's seed, a closer-range pose and a closer-range view localize, so that every output
-#: (the Spearman correlations, Table I's shares) is computed from real values rather than left empty.
-TINY_CAMERA = demo_camera().scaled(0.5)
+                  n_fidelity=2, n_view_positions=1, n_directions=40, image_scale=0.5)  # fmt: skip
 
 
 def test_tiny_end_to_end_run_writes_every_output_with_sane_values(tmp_path):
-    es = make_scene("demo", spacecraft_mesh(), TINY_CAMERA)
+    es = make_scene("demo", spacecraft_mesh(), demo_camera())
     results = run(es, TINY, tmp_path / "a")
     for name in ("results.json", "table.md", "fidelity_database.png", "fidelity_closer.png"):
         assert (tmp_path / "a" / name).stat().st_size > 100
     doc = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert doc["config"]["image_scale"] == 0.5 and doc["camera"]["width"] == 320  # the images it was run with
     assert len(doc["fidelity"]) == 8 and len(doc["views"]) == 4 and doc["map"]["n_landmarks"] > 100
     for row in doc["fidelity"]:
         assert 0.0 <= row["lidia"] <= row["fif"] + 1e-9
