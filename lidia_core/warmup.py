@@ -80,7 +80,8 @@ def _compile_fast() -> None:
     scene, _, _, camera, T, lights = _warmup_scene()
     grid = np.random.default_rng(0).uniform(-1.0, 1.0, (culling.FAST_MIN_LANDMARKS, 3)) * [1.0, 1.0, 0.0]
     large = LandmarkMap(grid)
-    score(large, scene, camera, T, lights[:1], visibility="fast")
+    # More poses than the probe that decides whether culling pays (its field-of-view counts have a kernel too).
+    score(large, scene, camera, np.repeat(T, culling.PROBE_POSES + 1, axis=0), lights[:1], visibility="fast")
     score(large, None, camera, T, lights[:1], visibility="fast")
     from lidia_core.viewpoint import best_view
 

@@ -213,7 +213,8 @@ def test_compile_kernels_leaves_one_signature_per_kernel_for_every_kind_of_call(
     from lidia_core.warmup import compile_kernels
 
     compile_kernels()
-    names = ("fov_pairs", "accumulate", "mounted_light_rays", "accumulate_sets", "fov_mask")
+    names = ("fov_pairs", "accumulate", "mounted_light_rays", "accumulate_sets", "fov_mask", "culled_pairs",
+             "fov_count", "depth_rays")  # fmt: skip
     compiled = {name: set(getattr(kernels, name).signatures) for name in names}
     T = demo_ring(6)
     lamp = Spotlight.from_degrees((0, 0, 0), (0, 0, 1), 30.0, frame="camera")
@@ -229,6 +230,13 @@ def test_compile_kernels_leaves_one_signature_per_kernel_for_every_kind_of_call(
         score_light_sets(demo.landmarks, demo.scene, demo.camera, T, [[SUN], [Sun((0.2, 0.4, -1.0))]], **kwargs)
     score_light_sets(demo.landmarks, demo.scene, demo.camera, T, [[SUN], [OFF_CENTRE]], normals=demo.normals)
     fov_mask(demo.landmarks.points, T, demo.camera)
+    # The fast visibility mode on a map large enough for it, with more poses than its probe.
+    from lidia_core import culling
+
+    grid = np.random.default_rng(1).uniform(-1.0, 1.0, (culling.FAST_MIN_LANDMARKS, 3)) * [3.0, 3.0, 0.0]
+    large = LandmarkMap(grid)
+    T_fast = look_at_T_cw(np.tile([0.5, 0.2, 5.0], (culling.PROBE_POSES + 3, 1)), [0.0, 0.0, 0.0])
+    score(large, demo.scene, demo.camera, T_fast, [SUN], visibility="fast", normals=None)
     # Nothing new was compiled: the calls a service makes find their kernels ready.
     assert {name: set(getattr(kernels, name).signatures) for name in compiled} == compiled
 
