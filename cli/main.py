@@ -1020,7 +1020,8 @@ def _plan_plot(stored, request, out: Path, given_lights: bool) -> None:
                 res = fif
             else:
                 res = plan_request(stored, req.model_copy(update={"model": model}))
-                fif = res if model == "fif" else fif
+            if model == "fif":
+                fif = res
             if lines is not None:
                 lines(f"plans under {title}", len(paths) + 1, 2)
             responses.append((title, res))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 from lidia_core import culling
-from lidia_core.errors import InvalidInput
 from lidia_core.fov import fov_mask
 from lidia_core.geometry import Camera, look_at_T_cw
 from lidia_core.landmarks import LandmarkMap
@@ -29,7 +28,7 @@ def prepare_map(landmarks: LandmarkMap, scene: Scene | None) -> None:
         culling.landmark_tree(ordered)  # the fast visibility mode's
 
 
-def compile_kernels(visibility: tuple[str, ...] = ("exact", "fast")) -> None:
+def compile_kernels(visibility: tuple[str, ...] = culling.VISIBILITY_MODES) -> None:
     """Compile :mod:`lidia_core.kernels` for the argument types :func:`score` passes them (or load them from
     numba's disk cache), on a four-landmark scene: a server calls this at start so that its first request does
     not wait a few seconds for the compiler.
@@ -37,9 +36,8 @@ def compile_kernels(visibility: tuple[str, ...] = ("exact", "fast")) -> None:
     visibility : the visibility modes whose kernels to compile; a build may compile each in a process of its own,
                  at once (numba's compiler holds the interpreter), into the same cache
     """
-    unknown = set(visibility) - {"exact", "fast"}
-    if unknown:
-        raise InvalidInput("visibility", f"unknown modes {sorted(unknown)}; the modes are 'exact' and 'fast'")
+    for mode in visibility:
+        culling.check_visibility(mode)
     if "exact" in visibility:
         _compile_exact()
     if "fast" in visibility:
