@@ -236,7 +236,7 @@ def test_compile_kernels_leaves_one_signature_per_kernel_for_every_kind_of_call(
     grid = np.random.default_rng(1).uniform(-1.0, 1.0, (culling.FAST_MIN_LANDMARKS, 3)) * [3.0, 3.0, 0.0]
     large = LandmarkMap(grid)
     T_fast = look_at_T_cw(np.tile([0.5, 0.2, 5.0], (culling.PROBE_POSES + 3, 1)), [0.0, 0.0, 0.0])
-    score(large, demo.scene, demo.camera, T_fast, [SUN], visibility="fast", normals=None)
+    score(large, demo.scene, demo.camera, T_fast, [SUN], visibility="fast")
     # Nothing new was compiled: the calls a service makes find their kernels ready.
     assert {name: set(getattr(kernels, name).signatures) for name in compiled} == compiled
 
